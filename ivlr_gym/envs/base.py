@@ -1,0 +1,226 @@
+"""The unwrapped env every suite adapter derives from: the shared obs/action contract.
+
+Subclasses bind a simulator through a handful of hooks (``_load_task``, ``_reset_backend``,
+``_backend_step``, ``_proprio``, ``_render``, ``_success``); this class owns everything that
+must behave the same on every suite: action validation, the step budget, the episode
+identity derived from ``(task_id, episode, seed)``, success/termination semantics and
+render-on-demand.
+
+Render on demand: rendering is most of a step's cost on a CPU (≈ 75 ms per LIBERO camera
+against ≈ 15 ms of physics). ``request_images(False)`` makes the following steps skip the
+cameras; their ``image``/``wrist_image`` entries are then all zeros and
+``info["images_rendered"]`` is False. ``reset()`` always renders (the trace generator reads
+o_0). A policy tells the evaluator which steps it reads images on (``needs_images()``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ivlr_gym.contract import (
+    INSTRUCTION_BYTES,
+    action_space,
+    base_obs_spaces,
+    encode_text,
+    validate_action,
+)
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Everything that identifies one evaluation episode; the episode state derives from it."""
+
+    task_id: int
+    episode: int
+    """Index of the trial within its task; LIBERO uses init state ``episode``."""
+    seed: int
+
+
+def episode_seed(base_seed: int, task_id: int, episode: int) -> int:
+    """A seed that depends only on the episode's identity, never on how many resets ran."""
+    return int(np.random.SeedSequence([base_seed, task_id, episode]).generate_state(1)[0])
+
+
+class SuiteEnv(gym.Env):
+    """Base class of the suite adapters (see the module docstring for the contract)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    suite: str = ""
+    """Suite name as shown in result tables (e.g. ``LIBERO-Long``)."""
+    has_wrist: bool = True
+    has_grasp_metric: bool = False
+    """Whether ``info["grasp"]`` is meaningful (SimplerEnv and ManiSkill report grasping)."""
+
+    def __init__(
+        self,
+        task_names: list[str],
+        task_id: int | None,
+        image_size: tuple[int, int] | int,
+        max_episode_steps: int,
+        render_mode: str | None = "rgb_array",
+    ) -> None:
+        if isinstance(image_size, int):
+            image_size = (image_size, image_size)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.task_names = list(task_names)
+        if task_id is not None and not 0 <= task_id < len(self.task_names):
+            raise ValueError(
+                f"task_id={task_id} is out of range: {self.suite} has {len(self.task_names)} "
+                f"tasks (0..{len(self.task_names) - 1})"
+            )
+        self.fixed_task_id = task_id
+        self.max_episode_steps = int(max_episode_steps)
+        self.render_mode = render_mode
+        self.observation_space = spaces.Dict(base_obs_spaces(self.image_size, self.has_wrist))
+        self.action_space = action_space()
+        self.task_id: int = task_id if task_id is not None else 0
+        self.episode: EpisodeSpec | None = None
+        self._episodes_started = 0
+        self._elapsed = 0
+        self._render_next = True
+        self._grasped_ever = False
+        self._last_images: dict[str, np.ndarray] = {}
+        self._instruction_bytes = np.zeros(INSTRUCTION_BYTES, np.uint8)
+
+    # ---- public API beyond gymnasium ------------------------------------------------------
+    @property
+    def instruction(self) -> str:
+        return self._instruction(self.task_id)
+
+    @property
+    def task_name(self) -> str:
+        return self.task_names[self.task_id]
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.task_names)
+
+    def request_images(self, on: bool) -> None:
+        """Render cameras on the following steps (True) or skip them (False)."""
+        self._render_next = bool(on)
+
+    def task_ids(self) -> list[int]:
+        """The tasks this env covers (one when made with ``task_id``)."""
+        return [self.fixed_task_id] if self.fixed_task_id is not None else list(range(self.num_tasks))
+
+    def privileged_state(self) -> dict[str, Any]:
+        """Object poses, gripper state and goal/eval predicates — for oracles and annotators."""
+        raise NotImplementedError
+
+    def perturb_eef(self, delta_xyz) -> np.ndarray:
+        """Displace the end effector by ``delta_xyz`` metres (stress test); returns the achieved
+        displacement. The controller steps it takes do not count against the step budget."""
+        delta = np.asarray(delta_xyz, dtype=np.float64).reshape(-1)
+        if delta.shape != (3,) or not np.all(np.isfinite(delta)):
+            raise ValueError(f"perturb_eef expects 3 finite numbers (metres), got {delta_xyz!r}")
+        return self._perturb_eef(delta)
+
+    # ---- gymnasium ------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        task_id = options.pop("task_id", None)
+        episode = options.pop("episode", None)
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; known: task_id, episode")
+        if task_id is None:
+            if self.fixed_task_id is not None:
+                task_id = self.fixed_task_id
+            else:  # walk through the suite so one env covers it
+                task_id = self._episodes_started % self.num_tasks
+        if not 0 <= int(task_id) < self.num_tasks:
+            raise ValueError(f"task_id={task_id} out of range 0..{self.num_tasks - 1} for {self.suite}")
+        if episode is None:
+            episode = self._episodes_started // (1 if self.fixed_task_id is not None else self.num_tasks)
+        if seed is None:
+            seed = episode_seed(0, int(task_id), int(episode))
+        self._episodes_started += 1
+        self.task_id = int(task_id)
+        self.episode = EpisodeSpec(self.task_id, int(episode), int(seed))
+        self._instruction_bytes = encode_text(self.instruction, INSTRUCTION_BYTES)
+        self._elapsed = 0
+        self._grasped_ever = False
+        self._reset_backend(self.episode)
+        self._render_next = True
+        obs = self._observation()
+        return obs, self._info(success=False)
+
+    def step(self, action):
+        if self.episode is None:
+            raise RuntimeError("call reset() before step()")
+        act = validate_action(action)
+        self._backend_step(act)
+        self._elapsed += 1
+        success = bool(self._success())
+        grasp = self._grasping()
+        self._grasped_ever = self._grasped_ever or grasp
+        obs = self._observation()
+        truncated = (not success) and self._elapsed >= self.max_episode_steps
+        return obs, float(success), success, truncated, self._info(success=success)
+
+    def render(self):
+        if "image" not in self._last_images:
+            self._last_images = self._render()
+        return self._last_images["image"].copy()
+
+    # ---- shared helpers -----------------------------------------------------------------
+    def _observation(self) -> dict[str, np.ndarray]:
+        if self._render_next:
+            self._last_images = self._render()
+            images = self._last_images
+        else:
+            h, w = self.image_size
+            images = {k: np.zeros((h, w, 3), np.uint8) for k in self._image_keys()}
+        self._images_fresh = self._render_next
+        obs = {k: images[k].copy() for k in self._image_keys()}
+        obs["state"] = np.asarray(self._proprio(), dtype=np.float32)
+        obs["instruction"] = self._instruction_bytes.copy()
+        return obs
+
+    def _image_keys(self) -> tuple[str, ...]:
+        return ("image", "wrist_image") if self.has_wrist else ("image",)
+
+    def _info(self, success: bool) -> dict[str, Any]:
+        assert self.episode is not None
+        info = {
+            "success": success,
+            "task_id": self.episode.task_id,
+            "task_name": self.task_name,
+            "episode": self.episode.episode,
+            "seed": self.episode.seed,
+            "elapsed_steps": self._elapsed,
+            "images_rendered": self._images_fresh,
+        }
+        if self.has_grasp_metric:
+            info["grasp"] = self._grasped_ever
+        return info
+
+    # ---- hooks --------------------------------------------------------------------------
+    def _instruction(self, task_id: int) -> str:
+        raise NotImplementedError
+
+    def _reset_backend(self, episode: EpisodeSpec) -> None:
+        raise NotImplementedError
+
+    def _backend_step(self, action: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _proprio(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _render(self) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def _success(self) -> bool:
+        raise NotImplementedError
+
+    def _grasping(self) -> bool:
+        return False
+
+    def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
+        raise NotImplementedError

@@ -1,0 +1,128 @@
+"""Env ids of ivlr-gym and the factory gymnasium calls for them.
+
+Ids are registered with entry-point strings so ``import ivlr_gym`` imports no simulator.
+``gym.make(id, trace_generator=g, max_stages=..., keyframe_size=...)`` returns the adapter
+already wrapped in :class:`wrappers.TraceWrapper`.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+
+from ivlr_gym.errors import UnknownEnvError
+
+
+@dataclass(frozen=True)
+class EnvEntry:
+    env_id: str
+    kind: str
+    """Adapter family: ``libero``, ``maniskill`` or ``simpler``."""
+    key: str
+    """Suite key (LIBERO), ManiSkill task id, or SimplerEnv task name."""
+
+
+_LIBERO = {"Spatial": "spatial", "Object": "object", "Goal": "goal", "Long": "long", "90": "90"}
+MANISKILL_TASKS = (
+    "StackCube",
+    "StackPyramid",
+    "PickCube",
+    "PushCube",
+    "PullCube",
+    "PlugCharger",
+    "PegInsertionSide",
+    "LiftPegUpright",
+    "PullCubeTool",
+    "PlaceSphere",
+)
+SIMPLER_TASKS = ("Spoon", "Carrot", "Stack", "Eggplant")
+
+ENTRIES: dict[str, EnvEntry] = {}
+for _name, _key in _LIBERO.items():
+    _id = f"IVLR-Libero{_name}-v0"
+    ENTRIES[_id] = EnvEntry(_id, "libero", _key)
+for _task in MANISKILL_TASKS:
+    _id = f"IVLR-ManiSkill-{_task}-v0"
+    ENTRIES[_id] = EnvEntry(_id, "maniskill", f"{_task}-v1")
+for _task in SIMPLER_TASKS:
+    _id = f"IVLR-SimplerWidowX-{_task}-v0"
+    ENTRIES[_id] = EnvEntry(_id, "simpler", _task)
+ENV_IDS: tuple[str, ...] = tuple(ENTRIES)
+
+
+def register_envs() -> None:
+    """Register every id with gymnasium (idempotent)."""
+    for env_id, entry in ENTRIES.items():
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point="ivlr_gym.registration:make_env",
+            kwargs={"kind": entry.kind, "key": entry.key},
+            disable_env_checker=False,
+        )
+
+
+def check_env_id(env_id: str) -> EnvEntry:
+    """Return the entry of ``env_id`` or raise an error listing the known ids."""
+    if env_id in ENTRIES:
+        return ENTRIES[env_id]
+    close = difflib.get_close_matches(env_id, ENV_IDS, n=3)
+    hint = f" Did you mean {' or '.join(close)}?" if close else ""
+    raise UnknownEnvError(
+        f"unknown env id {env_id!r}.{hint} Known ids: {', '.join(ENV_IDS)}"
+    )
+
+
+def list_envs() -> list[str]:
+    return list(ENV_IDS)
+
+
+def make(env_id: str, **kwargs: Any) -> gym.Env:
+    """``gym.make`` with an error that lists the known ids when ``env_id`` is unknown."""
+    check_env_id(env_id)
+    return gym.make(env_id, **kwargs)
+
+
+def make_adapter(kind: str, key: str, **kwargs: Any) -> gym.Env:
+    """Build the unwrapped suite adapter (imports its simulator)."""
+    if kind == "libero":
+        from ivlr_gym.envs.libero import LiberoEnv
+
+        return LiberoEnv(suite=key, **kwargs)
+    if kind == "maniskill":
+        from ivlr_gym.envs.maniskill import ManiSkillEnv
+
+        return ManiSkillEnv(task=key, **kwargs)
+    if kind == "simpler":
+        from ivlr_gym.envs.simpler import SimplerWidowXEnv
+
+        return SimplerWidowXEnv(task=key, **kwargs)
+    raise ValueError(f"unknown adapter kind {kind!r}")
+
+
+def make_env(
+    kind: str,
+    key: str,
+    trace_generator: Any = None,
+    max_stages: int | None = None,
+    keyframe_size: tuple[int, int] | int | None = None,
+    **kwargs: Any,
+) -> gym.Env:
+    """Gymnasium entry point: the adapter, wrapped in the trace hook when a generator is given."""
+    env = make_adapter(kind, key, **kwargs)
+    if trace_generator is None:
+        if max_stages is not None or keyframe_size is not None:
+            raise ValueError("max_stages/keyframe_size only apply with a trace_generator")
+        return env
+    from wrappers.trace import TraceWrapper  # call-time import keeps the layers one-directional
+
+    opts: dict[str, Any] = {}
+    if max_stages is not None:
+        opts["max_stages"] = max_stages
+    if keyframe_size is not None:
+        opts["keyframe_size"] = keyframe_size
+    return TraceWrapper(env, trace_generator, **opts)
