@@ -81,6 +81,7 @@ class SuiteEnv(gym.Env):
         self.task_id: int = task_id if task_id is not None else 0
         self.episode: EpisodeSpec | None = None
         self._episodes_started = 0
+        self._base_seed = 0
         self._elapsed = 0
         self._render_next = True
         self._grasped_ever = False
@@ -123,6 +124,9 @@ class SuiteEnv(gym.Env):
     # ---- gymnasium ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        if seed is not None:  # gymnasium semantics: an explicit seed restarts the sequence
+            self._base_seed = int(seed)
+            self._episodes_started = 0
         options = dict(options or {})
         task_id = options.pop("task_id", None)
         episode = options.pop("episode", None)
@@ -138,7 +142,7 @@ class SuiteEnv(gym.Env):
         if episode is None:
             episode = self._episodes_started // (1 if self.fixed_task_id is not None else self.num_tasks)
         if seed is None:
-            seed = episode_seed(0, int(task_id), int(episode))
+            seed = episode_seed(self._base_seed, int(task_id), int(episode))
         self._episodes_started += 1
         self.task_id = int(task_id)
         self.episode = EpisodeSpec(self.task_id, int(episode), int(seed))

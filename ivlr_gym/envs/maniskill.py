@@ -1,0 +1,206 @@
+"""ManiSkill3 tabletop tasks on the CPU (PhysX) backend with end-effector delta control.
+
+Action mapping: the harness's 7-D action goes to ManiSkill's ``pd_ee_delta_pose`` controller
+(normalised: ±1 ↔ ±0.1 m and ±0.1 rad, rotation as axis-angle in the root-aligned body frame);
+the gripper sign is flipped, since ManiSkill's normalised gripper action is +1 open / −1 closed
+and the harness uses −1 open / +1 close.
+
+Success is the task's own ``evaluate()["success"]``; ``info["grasp"]`` is whether the task's
+grasp flag (``is_grasped``, ``is_cubeA_grasped``, ...) was ever true in the episode.
+
+Rendering: the env is made with ``obs_mode="state_dict"`` so physics steps never render;
+camera frames are captured only when the observation is requested
+(``SuiteEnv.request_images``). ``base_camera`` → ``image``, ``hand_camera`` → ``wrist_image``
+(robot ``panda_wristcam``; ``wrist=False`` uses the one-camera ``panda``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ivlr_gym.contract import quat_to_axis_angle
+from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv
+from ivlr_gym.envs.renderers import vulkan_error
+
+INSTRUCTIONS = {
+    "StackCube-v1": "pick up the red cube and stack it on top of the green cube",
+    "StackPyramid-v1": "place the red cube next to the green cube and stack the blue cube on top of both",
+    "PickCube-v1": "pick up the red cube and move it to the green goal position",
+    "PushCube-v1": "push the cube forward into the target region",
+    "PullCube-v1": "pull the cube back onto the target region",
+    "PlugCharger-v1": "pick up the charger and plug it into the receptacle",
+    "PegInsertionSide-v1": "pick up the peg and insert its orange end into the hole in the box",
+    "LiftPegUpright-v1": "lift the peg lying on the table into an upright position",
+    "PullCubeTool-v1": "use the L-shaped tool to pull the cube closer",
+    "PlaceSphere-v1": "pick up the sphere and place it into the shallow bin",
+}
+MAX_EPISODE_STEPS = {
+    # ManiSkill's registered budgets are tuned for RL with joint control; end-effector control
+    # along motion-planned paths needs longer. These budgets cover the scripted expert's paths.
+    "StackCube-v1": 200,
+    "StackPyramid-v1": 450,
+    "PickCube-v1": 150,
+    "PushCube-v1": 100,
+    "PullCube-v1": 100,
+    "PlugCharger-v1": 300,
+    "PegInsertionSide-v1": 300,
+    "LiftPegUpright-v1": 200,
+    "PullCubeTool-v1": 250,
+    "PlaceSphere-v1": 150,
+}
+POS_SCALE = 0.1
+"""Metres per unit of normalised Δposition in ``pd_ee_delta_pose``."""
+ROT_SCALE = 0.1
+"""Radians per unit of normalised Δrotation in ``pd_ee_delta_pose``."""
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    """ManiSkill returns batched torch tensors even with one env: take env 0 as numpy."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    return x[0] if x.ndim > 0 and x.shape[0] == 1 else x
+
+
+def harness_to_backend_action(action: np.ndarray) -> np.ndarray:
+    """Harness (gripper −1 open/+1 close) → ManiSkill normalised action (+1 open/−1 close)."""
+    out = np.array(action, dtype=np.float32, copy=True)
+    out[6] = -out[6]
+    return out
+
+
+def grasp_flag(info: dict[str, Any]) -> bool:
+    """True when any of the task's grasp entries (``is_grasped``, ``is_cubeA_grasped``...) is set."""
+    return any(bool(to_numpy(v)) for k, v in info.items() if "grasp" in k and k.startswith("is_"))
+
+
+class ManiSkillEnv(SuiteEnv):
+    """One ManiSkill3 task as a single-task suite (``task_id`` is always 0)."""
+
+    has_grasp_metric = True
+    control_mode = "pd_ee_delta_pose"
+    camera_keys = {"image": "base_camera", "wrist_image": "hand_camera"}
+
+    def __init__(
+        self,
+        task: str = "StackCube-v1",
+        task_id: int | None = None,
+        image_size: int | tuple[int, int] = 128,
+        wrist: bool = True,
+        max_episode_steps: int | None = None,
+        render_mode: str | None = "rgb_array",
+        **backend_kwargs: Any,
+    ) -> None:
+        self.backend_id = task
+        self.suite = f"ManiSkill-{task.split('-v')[0]}"
+        self.has_wrist = wrist
+        budget = max_episode_steps or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
+        super().__init__([task.split("-v")[0]], task_id, image_size, budget, render_mode)
+        self._ms = self._make_backend(task, backend_kwargs)
+        self._info_raw: dict[str, Any] = {}
+        self._last_gripper = -1.0
+
+    # ---- backend --------------------------------------------------------------------------
+    @staticmethod
+    def _registered_budget(task: str) -> int:
+        import gymnasium as gym
+
+        return int(gym.spec(task).max_episode_steps or 200)
+
+    def _backend_make_kwargs(self) -> dict[str, Any]:
+        h, w = self.image_size
+        return dict(
+            obs_mode="state_dict",
+            control_mode=self.control_mode,
+            sim_backend="physx_cpu",
+            render_mode=None,
+            robot_uids="panda_wristcam" if self.has_wrist else "panda",
+            sensor_configs=dict(width=w, height=h),
+        )
+
+    def _make_backend(self, task: str, extra: dict[str, Any]):
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+        kwargs = self._backend_make_kwargs()
+        kwargs.update(extra)
+        try:
+            env = gym.make(task, **kwargs)
+        except RuntimeError as exc:
+            if any(word in str(exc).lower() for word in ("vulkan", "render", "device")):
+                raise vulkan_error(exc) from exc
+            raise
+        return env.unwrapped
+
+    @property
+    def backend(self):
+        """The unwrapped ManiSkill ``BaseEnv`` (batched torch API, one env)."""
+        return self._ms
+
+    def _instruction(self, task_id: int) -> str:
+        return INSTRUCTIONS.get(self.backend_id, self.backend_id)
+
+    # ---- hooks --------------------------------------------------------------------------
+    def _reset_backend(self, episode: EpisodeSpec) -> None:
+        _, self._info_raw = self._ms.reset(seed=episode.seed)
+        self._last_gripper = -1.0
+
+    def _backend_step(self, action: np.ndarray) -> None:
+        self._last_gripper = float(action[6])
+        _, _, _, _, self._info_raw = self._ms.step(harness_to_backend_action(action))
+
+    def _proprio(self) -> np.ndarray:
+        pose = self._ms.agent.tcp.pose
+        p, q_wxyz = to_numpy(pose.p), to_numpy(pose.q)
+        qpos = to_numpy(self._ms.agent.robot.get_qpos())
+        return np.concatenate([p, quat_to_axis_angle(np.r_[q_wxyz[1:], q_wxyz[0]]), qpos[-2:]])
+
+    def _render(self) -> dict[str, np.ndarray]:
+        data = self._ms._get_obs_sensor_data()
+        return {
+            key: np.ascontiguousarray(to_numpy(data[cam]["rgb"]), dtype=np.uint8)
+            for key, cam in self.camera_keys.items()
+            if key in self._image_keys()
+        }
+
+    def _success(self) -> bool:
+        return bool(to_numpy(self._info_raw.get("success", False)))
+
+    def _grasping(self) -> bool:
+        return grasp_flag(self._info_raw)
+
+    # ---- privileged access ----------------------------------------------------------------
+    def privileged_state(self) -> dict[str, Any]:
+        u = self._ms
+        actors = {
+            name: {"pos": to_numpy(a.pose.p), "quat_wxyz": to_numpy(a.pose.q)}
+            for name, a in u.scene.actors.items()
+        }
+        evaluation = {k: to_numpy(v) for k, v in u.evaluate().items()}
+        pose = u.agent.tcp.pose
+        return {
+            "tcp_pos": to_numpy(pose.p),
+            "tcp_quat_wxyz": to_numpy(pose.q),
+            "qpos": to_numpy(u.agent.robot.get_qpos()),
+            "objects": actors,
+            "evaluate": evaluation,
+            "success": bool(evaluation.get("success", False)),
+        }
+
+    def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
+        start = to_numpy(self._ms.agent.tcp.pose.p).astype(np.float64)
+        target = start + delta
+        for _ in range(30):
+            err = target - to_numpy(self._ms.agent.tcp.pose.p)
+            if np.linalg.norm(err) < 0.002:
+                break
+            move = np.clip(err / POS_SCALE, -1, 1)
+            self._backend_step(np.concatenate([move, np.zeros(3), [self._last_gripper]]).astype(np.float32))
+        return to_numpy(self._ms.agent.tcp.pose.p) - start
+
+    def close(self) -> None:
+        if getattr(self, "_ms", None) is not None:
+            self._ms.close()
+            self._ms = None

@@ -1,0 +1,102 @@
+"""The policy protocol every evaluator in ivlr-gym talks to, and a base class with a chunk queue.
+
+A policy is anything with ``reset(seed=None)``, ``act(obs) -> action`` (7-D, the harness
+convention) and stable-baselines3's ``predict``, so
+``stable_baselines3.common.evaluation.evaluate_policy`` works unchanged. Optional hooks:
+
+* ``generate_trace(obs) -> Trace`` — the policy is its own trace generator;
+* ``bind(env)`` — privileged policies (scripted experts) get the env they act in; evaluate()
+  calls it in every worker process;
+* ``needs_images() -> bool`` — whether the *next* ``act`` reads camera images; the
+  evaluator skips rendering on steps where it returns False.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from ivlr_gym.contract import ACTION_DIM
+
+
+@runtime_checkable
+class Policy(Protocol):
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+
+    def predict(
+        self,
+        observation: dict[str, np.ndarray],
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]: ...
+
+
+class ChunkedPolicy:
+    """Base class: ``predict_chunk`` returns (K, 7) actions; ``act`` hands them out one by one.
+
+    The queue is cleared on ``reset`` together with anything a subclass caches per episode
+    (override ``_reset_episode``), so no action of one episode leaks into the next.
+    """
+
+    uses_images: bool = True
+    """Whether ``predict_chunk`` reads ``image``/``wrist_image`` (False lets envs skip rendering)."""
+
+    def __init__(self, chunk_size: int = 1) -> None:
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        self.chunk_size = int(chunk_size)
+        self._queues: dict[int, deque[np.ndarray]] = {}
+
+    # ---- subclass hooks -------------------------------------------------------------------
+    def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        raise NotImplementedError
+
+    def _reset_episode(self, seed: int | None) -> None:
+        """Drop per-episode caches (traces, plans)."""
+
+    # ---- protocol -------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        self._queues.clear()
+        self._reset_episode(seed)
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return self._act(obs, slot=0)
+
+    def needs_images(self) -> bool:
+        return self.uses_images and not self._queues.get(0)
+
+    def _act(self, obs: dict[str, np.ndarray], slot: int) -> np.ndarray:
+        queue = self._queues.setdefault(slot, deque())
+        if not queue:
+            chunk = np.asarray(self.predict_chunk(obs), dtype=np.float32).reshape(-1, ACTION_DIM)
+            if len(chunk) == 0:
+                raise RuntimeError(f"{type(self).__name__}.predict_chunk returned an empty chunk")
+            queue.extend(chunk[: self.chunk_size])
+        return queue.popleft()
+
+    def predict(
+        self,
+        observation: dict[str, np.ndarray],
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """stable-baselines3's interface; a leading batch axis (VecEnv) gets one queue per env."""
+        batched = np.asarray(observation["state"]).ndim == 2
+        if not batched:
+            if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
+                self._queues.pop(0, None)
+            return self._act(observation, slot=0), state
+        n = len(observation["state"])
+        starts = np.zeros(n, bool) if episode_start is None else np.asarray(episode_start, bool)
+        actions = []
+        for i in range(n):
+            if starts[i]:
+                self._queues.pop(i, None)
+            actions.append(self._act({k: v[i] for k, v in observation.items()}, slot=i))
+        return np.stack(actions), state
