@@ -1,0 +1,14 @@
+"""Evaluation on the suites' official protocols (see ``runner.evaluate``)."""
+
+from ivlr_gym.evaluation.results import EpisodeRecord, EvalResult, merge_results, read_records
+from ivlr_gym.evaluation.runner import EvaluationError, evaluate, parse_shard
+
+__all__ = [
+    "EpisodeRecord",
+    "EvalResult",
+    "EvaluationError",
+    "evaluate",
+    "merge_results",
+    "parse_shard",
+    "read_records",
+]

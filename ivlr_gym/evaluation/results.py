@@ -1,0 +1,188 @@
+"""Episode records and the result tables built from them (JSON lines on disk, resumable)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import warnings
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Iterable
+
+EPISODES_FILE = "episodes.jsonl"
+
+
+@dataclass
+class EpisodeRecord:
+    """One finished (or crashed) episode; one JSON line in ``episodes.jsonl``."""
+
+    env_id: str
+    suite: str
+    task_id: int
+    task_name: str
+    episode: int
+    seed: int
+    success: bool
+    length: int
+    grasp: bool | None = None
+    trace_seconds: float | None = None
+    policy_ms_per_step: float | None = None
+    wall_seconds: float = 0.0
+    error: str | None = None
+    video: str | None = None
+    storyboard: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.env_id, self.task_id, self.episode)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "EpisodeRecord":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+def read_records(path: str | os.PathLike) -> list[EpisodeRecord]:
+    """Read ``episodes.jsonl``; a torn last line (crash mid-write) is skipped with a warning."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / EPISODES_FILE
+    if not path.exists():
+        return []
+    records = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(EpisodeRecord.from_dict(json.loads(line)))
+        except (json.JSONDecodeError, TypeError) as exc:
+            warnings.warn(f"{path}:{n}: unreadable episode record skipped ({exc}); it will be re-run")
+    return records
+
+
+def _mean(values: Iterable[float | None]) -> float | None:
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    return sum(vals) / len(vals) if vals else None
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def _num(x: float | None, fmt: str) -> str:
+    return "–" if x is None else format(x, fmt)
+
+
+@dataclass
+class EvalResult:
+    """Per-task and per-suite success over a set of episode records."""
+
+    records: list[EpisodeRecord]
+    policy_name: str = "policy"
+
+    def _by(self, key) -> dict[Any, list[EpisodeRecord]]:
+        groups: dict[Any, list[EpisodeRecord]] = {}
+        for r in sorted(self.records, key=lambda r: (r.suite, r.task_id, r.episode)):
+            groups.setdefault(key(r), []).append(r)
+        return groups
+
+    def per_task(self) -> list[dict[str, Any]]:
+        rows = []
+        for (suite, task_id), recs in self._by(lambda r: (r.suite, r.task_id)).items():
+            grasps = [r.grasp for r in recs if r.grasp is not None]
+            rows.append(
+                {
+                    "suite": suite,
+                    "task_id": task_id,
+                    "task_name": recs[0].task_name,
+                    "episodes": len(recs),
+                    "success": sum(r.success for r in recs) / len(recs),
+                    "grasp": sum(grasps) / len(grasps) if grasps else None,
+                    "mean_length": _mean(r.length for r in recs),
+                    "trace_seconds": _mean(r.trace_seconds for r in recs),
+                    "policy_ms_per_step": _mean(r.policy_ms_per_step for r in recs),
+                    "errors": sum(r.error is not None for r in recs),
+                }
+            )
+        return rows
+
+    def per_suite(self) -> dict[str, dict[str, Any]]:
+        """Suite → success (mean over its tasks' episodes), grasp, episode count."""
+        out = {}
+        for suite, recs in self._by(lambda r: r.suite).items():
+            grasps = [r.grasp for r in recs if r.grasp is not None]
+            out[suite] = {
+                "episodes": len(recs),
+                "success": sum(r.success for r in recs) / len(recs),
+                "grasp": sum(grasps) / len(grasps) if grasps else None,
+                "errors": sum(r.error is not None for r in recs),
+            }
+        return out
+
+    @property
+    def success_rate(self) -> float:
+        return sum(r.success for r in self.records) / max(len(self.records), 1)
+
+    def table(self) -> str:
+        """Markdown: a paper-style summary row (suites as columns), then the per-task table."""
+        suites = self.per_suite()
+        names = list(suites)
+        head = "| Method | " + " | ".join(names) + (" | Average |" if len(names) > 1 else " |")
+        sep = "|---" * (len(names) + 1 + (len(names) > 1)) + "|"
+        vals = [_pct(suites[s]["success"]) for s in names]
+        if len(names) > 1:
+            vals.append(_pct(sum(suites[s]["success"] for s in names) / len(names)))
+        lines = [head, sep, f"| {self.policy_name} | " + " | ".join(vals) + " |", ""]
+        lines.append(
+            "| Suite | Task | Episodes | Success (%) | Grasp (%) | Mean length | Trace (s) "
+            "| Policy (ms/step) | Errors |"
+        )
+        lines.append("|---|---|---|---|---|---|---|---|---|")
+        for row in self.per_task():
+            lines.append(
+                f"| {row['suite']} | {row['task_id']}: {row['task_name']} | {row['episodes']} "
+                f"| {_pct(row['success'])} | {_pct(row['grasp'])} | {_num(row['mean_length'], '.1f')} "
+                f"| {_num(row['trace_seconds'], '.2f')} | {_num(row['policy_ms_per_step'], '.2f')} "
+                f"| {row['errors']} |"
+            )
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy_name,
+            "success": self.success_rate,
+            "suites": self.per_suite(),
+            "tasks": self.per_task(),
+            "episodes": [asdict(r) for r in self.records],
+        }
+
+    def to_json(self, path: str | os.PathLike | None = None) -> str:
+        text = json.dumps(self.to_dict(), indent=2)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    @classmethod
+    def load(cls, folder: str | os.PathLike, policy_name: str = "policy") -> "EvalResult":
+        return cls(read_records(folder), policy_name)
+
+
+def merge_results(folders: Iterable[str | os.PathLike], out: str | os.PathLike | None = None) -> EvalResult:
+    """Join the episode files of several shards (one record per episode key; first wins)."""
+    seen: dict[tuple, EpisodeRecord] = {}
+    for folder in folders:
+        for rec in read_records(folder):
+            seen.setdefault(rec.key, rec)
+    result = EvalResult(list(seen.values()))
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        with open(out / EPISODES_FILE, "w") as fh:
+            for rec in sorted(result.records, key=lambda r: r.key):
+                fh.write(rec.to_json() + "\n")
+    return result

@@ -1,0 +1,355 @@
+"""``evaluate(policy, env)``: a suite's protocol, one JSON line per episode, resumable, parallel.
+
+Episodes are identified by ``(task_id, episode)``; the seed derives from them and the base
+seed, so a rerun (or another shard, or a worker process) reproduces the same episode.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import time
+import traceback
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import gymnasium as gym
+import numpy as np
+
+from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv, episode_seed
+from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, read_records
+
+DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
+"""Trials per task of each suite's official protocol (ManiSkill: 50, like LIBERO)."""
+
+
+class EvaluationError(RuntimeError):
+    """An episode failed with an exception and ``on_error="raise"``."""
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    out_dir: str | None = None
+    video: bool = False
+    storyboard: bool = False
+    on_error: str = "raise"
+    """``raise``: stop at the first exception (records so far are kept); ``record``: record
+    it as a failed episode and go on. A worker process that dies is always recorded."""
+
+
+def parse_shard(shard: str | tuple[int, int] | None) -> tuple[int, int] | None:
+    """``"i/n"`` → (i, n) with 0 <= i < n."""
+    if shard is None:
+        return None
+    if isinstance(shard, str):
+        try:
+            i, n = (int(x) for x in shard.split("/"))
+        except ValueError:
+            raise ValueError(f"shard must look like 'i/n' (e.g. '0/4'), got {shard!r}") from None
+    else:
+        i, n = shard
+    if not 0 <= i < n:
+        raise ValueError(f"shard {i}/{n}: need 0 <= i < n")
+    return i, n
+
+
+def episode_specs(
+    suite_env: SuiteEnv, episodes: int, tasks: Iterable[int] | None, seed: int
+) -> list[EpisodeSpec]:
+    task_ids = list(tasks) if tasks is not None else suite_env.task_ids()
+    return [
+        EpisodeSpec(t, e, episode_seed(seed, t, e)) for t in task_ids for e in range(episodes)
+    ]
+
+
+def default_episodes(suite_env: SuiteEnv) -> int:
+    for prefix, n in DEFAULT_EPISODES.items():
+        if suite_env.suite.startswith(prefix):
+            return n
+    return 50
+
+
+def policy_name(policy: Any) -> str:
+    return getattr(policy, "name", None) or type(policy).__name__
+
+
+def _env_id(env: gym.Env) -> str:
+    return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+
+
+def prepare_env(env: gym.Env, policy: Any) -> gym.Env:
+    """Attach the policy's trace generator when the env has none; bind privileged policies."""
+    from wrappers.trace import TraceWrapper, find_trace_wrapper
+
+    if find_trace_wrapper(env) is None and hasattr(policy, "generate_trace"):
+        env = TraceWrapper(env, policy)
+    if hasattr(policy, "bind"):
+        policy.bind(env)
+    return env
+
+
+def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions, env_id: str) -> EpisodeRecord:
+    """Roll out one episode of the protocol; images are rendered only when someone reads them."""
+    base: SuiteEnv = env.unwrapped
+    start = time.perf_counter()
+    policy.reset(seed=spec.seed)
+    obs, info = env.reset(seed=spec.seed, options={"task_id": spec.task_id, "episode": spec.episode})
+    trace = info.get("trace")
+    wants = getattr(policy, "needs_images", lambda: True)
+    frames = [_frame(obs)] if opts.video else []
+    policy_seconds, steps, done = 0.0, 0, False
+    while not done:
+        t0 = time.perf_counter()
+        action = policy.act(obs)
+        policy_seconds += time.perf_counter() - t0
+        base.request_images(opts.video or wants())
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        done = terminated or truncated
+        if opts.video:
+            frames.append(_frame(obs))
+    record = EpisodeRecord(
+        env_id=env_id,
+        suite=base.suite,
+        task_id=spec.task_id,
+        task_name=base.task_name,
+        episode=spec.episode,
+        seed=spec.seed,
+        success=bool(info.get("success", False)),
+        length=steps,
+        grasp=info.get("grasp"),
+        trace_seconds=info.get("trace_seconds") if trace is not None else None,
+        policy_ms_per_step=1000.0 * policy_seconds / max(steps, 1),
+        wall_seconds=time.perf_counter() - start,
+    )
+    if opts.out_dir is not None:
+        stem = Path(opts.out_dir) / f"task{spec.task_id:02d}_ep{spec.episode:03d}"
+        if opts.video and frames:
+            import imageio.v2 as imageio
+
+            imageio.mimsave(f"{stem}.mp4", frames, fps=20, macro_block_size=1)
+            record.video = f"{stem.name}.mp4"
+        if opts.storyboard and trace is not None:
+            trace.storyboard(f"{stem}_trace.png")
+            record.storyboard = f"{stem.name}_trace.png"
+    return record
+
+
+def _frame(obs: dict[str, np.ndarray]) -> np.ndarray:
+    parts = [obs["image"]] + ([obs["wrist_image"]] if "wrist_image" in obs else [])
+    return np.concatenate(parts, axis=1)
+
+
+def _failed_record(env_id: str, suite: str, task_names: list[str], spec: EpisodeSpec, error: str) -> EpisodeRecord:
+    return EpisodeRecord(
+        env_id=env_id,
+        suite=suite,
+        task_id=spec.task_id,
+        task_name=task_names[spec.task_id],
+        episode=spec.episode,
+        seed=spec.seed,
+        success=False,
+        length=0,
+        error=error,
+    )
+
+
+class _Writer:
+    """Appends records to ``episodes.jsonl`` and flushes each line to disk at once."""
+
+    def __init__(self, out_dir: str | None):
+        self.path = Path(out_dir) / EPISODES_FILE if out_dir else None
+
+    def write(self, record: EpisodeRecord) -> None:
+        if self.path is None:
+            return
+        with open(self.path, "a") as fh:
+            fh.write(record.to_json() + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _check_config(out_dir: Path, config: dict[str, Any]) -> None:
+    path = out_dir / "config.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        clash = {k: (old.get(k), v) for k, v in config.items() if k in old and old[k] != v}
+        if clash:
+            raise ValueError(
+                f"{out_dir} holds results of another evaluation (differs in {clash}); "
+                "use a new out_dir or delete the old one"
+            )
+    else:
+        path.write_text(json.dumps(config, indent=2))
+
+
+def evaluate(
+    policy: Any,
+    env: gym.Env | str,
+    episodes: int | None = None,
+    tasks: Iterable[int] | None = None,
+    seed: int = 0,
+    out_dir: str | os.PathLike | None = None,
+    video: bool = False,
+    storyboard: bool = False,
+    workers: int = 1,
+    shard: str | tuple[int, int] | None = None,
+    progress: bool = True,
+    on_error: str = "raise",
+    env_kwargs: dict[str, Any] | None = None,
+) -> EvalResult:
+    """Evaluate ``policy`` on ``env`` (an IVLR env or its id) with the suite's protocol.
+
+    Args:
+        episodes: trials per task (default: the suite's protocol, 50 for LIBERO, 24 SimplerEnv).
+        tasks: task ids to run (default: every task the env covers).
+        seed: base seed; each episode's seed derives from (seed, task_id, episode).
+        out_dir: folder for ``episodes.jsonl`` (+ videos/storyboards); an existing one resumes.
+        workers: simulator processes (>1 rebuilds the env from ``env.spec`` in each).
+        shard: ``"i/n"`` runs every n-th episode starting at i (merge with ``merge_results``).
+        on_error: ``"raise"`` or ``"record"`` (exceptions become failed episodes).
+    Returns:
+        An :class:`EvalResult` over every episode of this evaluation (resumed ones included).
+    """
+    if on_error not in ("raise", "record"):
+        raise ValueError(f"on_error must be 'raise' or 'record', got {on_error!r}")
+    if isinstance(env, str):
+        from ivlr_gym.registration import make
+
+        env = make(env, **(env_kwargs or {}))
+    base = env.unwrapped
+    if not isinstance(base, SuiteEnv):
+        raise TypeError(f"evaluate() needs an ivlr-gym env, got {type(base).__name__}")
+    env_id = _env_id(env)
+    n_episodes = episodes if episodes is not None else default_episodes(base)
+    specs = episode_specs(base, n_episodes, tasks, seed)
+    sh = parse_shard(shard)
+    if sh is not None:
+        specs = specs[sh[0] :: sh[1]]
+    opts = EvalOptions(str(out_dir) if out_dir else None, video, storyboard, on_error)
+    done: dict[tuple, EpisodeRecord] = {}
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        _check_config(out, {"env_id": env_id, "policy": policy_name(policy), "seed": seed})
+        done = {r.key: r for r in read_records(out)}
+    todo = [s for s in specs if (env_id, s.task_id, s.episode) not in done]
+    writer = _Writer(opts.out_dir)
+    records = [done[(env_id, s.task_id, s.episode)] for s in specs if (env_id, s.task_id, s.episode) in done]
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(specs), initial=len(records), disable=not progress, desc=env_id)
+
+    def finish(rec: EpisodeRecord) -> None:
+        writer.write(rec)
+        records.append(rec)
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(r.success for r in records) / len(records):.2f}")
+
+    try:
+        if todo and workers <= 1:
+            env = prepare_env(env, policy)
+            for spec in todo:
+                try:
+                    rec = run_episode(env, policy, spec, opts, env_id)
+                except Exception as exc:
+                    if on_error == "raise":
+                        raise
+                    rec = _failed_record(env_id, base.suite, base.task_names, spec, _describe(exc))
+                finish(rec)
+        elif todo:
+            if env.spec is None:
+                raise ValueError("workers > 1 needs an env made with gym.make (it rebuilds env.spec)")
+            kwargs = {k: v for k, v in env.spec.kwargs.items() if k not in ("kind", "key")}
+            _run_parallel(env_id, kwargs, policy, todo, workers, opts, base, finish)
+    finally:
+        bar.close()
+    return EvalResult(records, policy_name(policy))
+
+
+def _describe(exc: BaseException) -> str:
+    return "".join(traceback.format_exception_only(type(exc), exc)).strip()
+
+
+# ---- worker processes ----------------------------------------------------------------------
+def _worker_main(env_id, env_kwargs, policy, opts, tasks, results) -> None:
+    """One simulator per process: build env and policy, run the episodes sent on ``tasks``."""
+    import ivlr_gym  # noqa: F401  (registers the ids in the fresh interpreter)
+
+    env = prepare_env(gym.make(env_id, **env_kwargs), policy)
+    while True:
+        spec = tasks.get()
+        if spec is None:
+            break
+        try:
+            rec = run_episode(env, policy, spec, opts, env_id)
+            results.put(("ok", asdict(rec)))
+        except Exception as exc:
+            results.put(("error", (asdict(spec), _describe(exc), traceback.format_exc())))
+    env.close()
+
+
+def _run_parallel(env_id, env_kwargs, policy, todo, workers, opts, base, finish) -> None:
+    ctx = mp.get_context("spawn")
+    results = ctx.Queue()
+    pending = list(reversed(todo))
+    slots: dict[int, dict[str, Any]] = {}
+
+    def start(wid: int) -> None:
+        tasks = ctx.Queue()
+        proc = ctx.Process(
+            target=_worker_main, args=(env_id, env_kwargs, policy, opts, tasks, results), daemon=True
+        )
+        proc.start()
+        slots[wid] = {"proc": proc, "tasks": tasks, "spec": None}
+        feed(wid)
+
+    def feed(wid: int) -> None:
+        slot = slots[wid]
+        slot["spec"] = pending.pop() if pending else None
+        slot["tasks"].put(slot["spec"])
+
+    def slot_of(spec_dict: dict[str, Any]) -> int:
+        for wid, slot in slots.items():
+            if slot["spec"] is not None and asdict(slot["spec"]) == spec_dict:
+                return wid
+        raise RuntimeError(f"result for an episode no worker holds: {spec_dict}")
+
+    for wid in range(min(workers, len(todo))):
+        start(wid)
+    try:
+        while any(s["spec"] is not None for s in slots.values()):
+            try:
+                kind, payload = results.get(timeout=0.5)
+            except queue_mod.Empty:
+                for wid, slot in list(slots.items()):
+                    if slot["spec"] is not None and not slot["proc"].is_alive():
+                        spec = slot["spec"]
+                        err = f"worker process died (exit code {slot['proc'].exitcode})"
+                        finish(_failed_record(env_id, base.suite, base.task_names, spec, err))
+                        slot["spec"] = None
+                        if pending:
+                            start(wid)
+                continue
+            if kind == "ok":
+                wid = slot_of({k: payload[k] for k in ("task_id", "episode", "seed")})
+                finish(EpisodeRecord.from_dict(payload))
+            else:
+                spec_dict, message, tb = payload
+                wid = slot_of(spec_dict)
+                if opts.on_error == "raise":
+                    raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{tb}")
+                finish(_failed_record(env_id, base.suite, base.task_names, EpisodeSpec(**spec_dict), message))
+            feed(wid)
+    finally:
+        for slot in slots.values():
+            if slot["proc"].is_alive():
+                slot["tasks"].put(None)
+        for slot in slots.values():
+            slot["proc"].join(timeout=10)
+            if slot["proc"].is_alive():
+                slot["proc"].terminate()

@@ -1,0 +1,260 @@
+"""Privileged scripted expert for the ManiSkill3 envs, built on ManiSkill's motion-planning solutions.
+
+Why this design: ManiSkill ships a tested ``solve(env, seed)`` per task (mplib screw/RRT
+planning), but it drives the robot in ``pd_joint_pos`` while the harness acts through
+normalised ``pd_ee_delta_pose``. Replaying joint targets through another controller would
+drift, so instead the expert
+
+1. copies the harness episode into a private state-only ``pd_joint_pos`` env of the same task
+   (same seed, then ``set_state_dict`` of the harness state) and runs the task's ``solve`` there,
+   recording after every planner step the TCP pose (in the robot-base frame) and the commanded
+   gripper state — the plan;
+2. tracks that list of waypoints closed-loop in the harness: each step it reads the live TCP
+   pose from the harness backend and commands the (clipped) pose error to the current waypoint
+   as a Δpose action, so controller lag and contact disturbances are corrected every step.
+
+Action conventions (checked against ``mani_skill/agents/controllers/pd_ee_pose.py`` 3.0.x):
+the controller applies ``target_q = delta_q * current_q`` in the robot-base frame with
+``delta_q`` built from *XYZ Euler angles* equal to ``action[3:6] * rot_lower`` — and
+``rot_lower`` is −0.1, so a normalised rotation action turns the hand by −0.1 × action rad.
+The expert therefore sends ``-euler_XYZ(delta) / 0.1``. The planner's gripper value is
+ManiSkill's +1 open / −1 closed; the harness wants −1 open / +1 close, so it is negated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ivlr_gym.contract import GRIPPER_CLOSE, GRIPPER_OPEN
+from policies.base import ChunkedPolicy
+
+POS_SCALE = 0.1
+"""Metres per unit of normalised Δposition (ManiSkill's ``pd_ee_delta_pose`` bounds)."""
+ROT_SCALE = 0.1
+"""Radians per unit of normalised Δrotation."""
+
+SOLUTIONS = {
+    "StackCube-v1": "solveStackCube",
+    "StackPyramid-v1": "solveStackPyramid",
+    "PickCube-v1": "solvePickCube",
+    "PushCube-v1": "solvePushCube",
+    "PullCube-v1": "solvePullCube",
+    "PlugCharger-v1": "solvePlugCharger",
+    "PegInsertionSide-v1": "solvePegInsertionSide",
+    "LiftPegUpright-v1": "solveLiftPegUpright",
+    "PullCubeTool-v1": "solvePullCubeTool",
+    "PlaceSphere-v1": "solvePlaceSphere",
+}
+"""ManiSkill task id → name of its solver in ``mani_skill.examples.motionplanning.panda.solutions``."""
+
+
+def _np(x: Any) -> np.ndarray:
+    """Batched torch tensor (one env) → numpy array of env 0."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x, dtype=np.float64)
+    return x[0] if x.ndim > 1 else x
+
+
+def _base_pose(backend) -> tuple[np.ndarray, Rotation]:
+    """TCP pose of ``backend``'s robot in its base frame: (position, rotation)."""
+    root = backend.agent.robot.pose
+    tcp = backend.agent.tcp.pose
+    r_root = Rotation.from_quat(_np(root.q)[[1, 2, 3, 0]])
+    r_tcp = Rotation.from_quat(_np(tcp.q)[[1, 2, 3, 0]])
+    p = r_root.inv().apply(_np(tcp.p) - _np(root.p))
+    return p, r_root.inv() * r_tcp
+
+
+@dataclass
+class Plan:
+    """Recorded waypoints: TCP positions (N, 3), rotations (N), gripper in harness sign (N)."""
+
+    pos: list[np.ndarray] = field(default_factory=list)
+    rot: list[Rotation] = field(default_factory=list)
+    grip: list[float] = field(default_factory=list)
+    success: bool = False
+
+    def __len__(self) -> int:
+        return len(self.pos)
+
+
+class _Replay(gym.Wrapper):
+    """Planning env whose ``reset`` restores a given state and whose ``step`` records the plan."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.state: dict | None = None
+        self.plan = Plan()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        if self.state is not None:
+            self.env.unwrapped.set_state_dict(self.state)
+            obs = self.env.unwrapped.get_obs()
+        self.plan = Plan()
+        return obs, info
+
+    def step(self, action):
+        out = self.env.step(action)
+        p, r = _base_pose(self.env.unwrapped)
+        self.plan.pos.append(p)
+        self.plan.rot.append(r)
+        # pd_joint_pos: the last entry is the gripper, ManiSkill sign (+1 open, -1 closed)
+        self.plan.grip.append(GRIPPER_CLOSE if float(np.asarray(action)[-1]) < 0 else GRIPPER_OPEN)
+        return out
+
+
+class ManiSkillExpert(ChunkedPolicy):
+    """Tracks a ManiSkill motion-planning solution through the harness's Δ end-effector action.
+
+    Usage: ``env.reset(seed=s); expert.bind(env); expert.reset(seed=s)``, then
+    ``env.step(expert.act(obs))``. Plans on the first ``act`` of each episode.
+
+    Args:
+        pos_tol: metres within which a waypoint counts as reached before a gripper change / the end.
+        rot_tol: radians, likewise.
+        lag_tol: the pointer only advances while the TCP is within this distance of the target.
+        settle_steps: the most steps spent waiting on one waypoint.
+        gain: proportional gain on the pose error (1 = command the full error each step).
+        attempts: planning attempts when the plan's own rollout fails (the best is kept).
+    """
+
+    uses_images = False
+
+    def __init__(
+        self,
+        pos_tol: float = 0.004,
+        rot_tol: float = 0.05,
+        lag_tol: float = 0.02,
+        settle_steps: int = 12,
+        gain: float = 1.0,
+        attempts: int = 3,
+    ) -> None:
+        super().__init__(chunk_size=1)
+        self.pos_tol, self.rot_tol, self.lag_tol = pos_tol, rot_tol, lag_tol
+        self.settle_steps, self.gain, self.attempts = settle_steps, gain, attempts
+        self._env = None
+        self._planners: dict[tuple[str, str], _Replay] = {}
+        self.plan: Plan | None = None
+        self._ptr = 0
+        self._waited = 0
+
+    # ---- binding --------------------------------------------------------------------------
+    def bind(self, env: gym.Env) -> None:
+        """Attach to a harness ManiSkill env (possibly wrapped)."""
+        from ivlr_gym.envs.maniskill import ManiSkillEnv
+
+        inner = getattr(env, "unwrapped", env)
+        if not isinstance(inner, ManiSkillEnv):
+            raise ValueError(f"ManiSkillExpert needs an ivlr_gym ManiSkill env, got {type(inner).__name__}")
+        if inner.backend_id not in SOLUTIONS:
+            raise ValueError(
+                f"no ManiSkill motion-planning solution for {inner.backend_id!r}; "
+                f"supported: {', '.join(sorted(SOLUTIONS))}"
+            )
+        self._env = inner
+
+    def _solver(self) -> Callable:
+        from mani_skill.examples.motionplanning.panda import solutions
+
+        return getattr(solutions, SOLUTIONS[self._env.backend_id])
+
+    def _planning_env(self) -> _Replay:
+        """The cached state-only ``pd_joint_pos`` twin of the harness task."""
+        robot = self._env.backend.agent.uid
+        key = (self._env.backend_id, robot)
+        if key not in self._planners:
+            import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+            env = gym.make(
+                self._env.backend_id,
+                obs_mode="state",
+                control_mode="pd_joint_pos",
+                sim_backend="physx_cpu",
+                render_mode=None,
+                robot_uids=robot,
+                sensor_configs=dict(width=16, height=16),
+            )
+            self._planners[key] = _Replay(env)
+        return self._planners[key]
+
+    # ---- planning -------------------------------------------------------------------------
+    def _make_plan(self) -> Plan:
+        harness = self._env.backend
+        seed = self._env.episode.seed if self._env.episode is not None else None
+        replay = self._planning_env()
+        replay.state = harness.get_state_dict()
+        solve = self._solver()
+        best: Plan | None = None
+        for _ in range(max(1, self.attempts)):
+            replay.reset(seed=seed)
+            self._check_same_state(harness, replay.unwrapped)
+            try:
+                solve(replay, seed=seed, debug=False, vis=False)
+            except Exception:  # noqa: BLE001  (a planner failure must not end the episode)
+                pass
+            plan = replay.plan
+            plan.success = bool(_np(replay.unwrapped.evaluate()["success"]).reshape(-1)[0])
+            if best is None or (plan.success and not best.success) or len(best) == 0:
+                best = plan
+            if plan.success:
+                break
+        return best
+
+    @staticmethod
+    def _check_same_state(harness, twin) -> None:
+        for name, actor in harness.scene.actors.items():
+            other = twin.scene.actors.get(name)
+            if other is not None and not np.allclose(_np(actor.pose.raw_pose), _np(other.pose.raw_pose), atol=1e-4):
+                raise RuntimeError(f"planning env did not take the harness state: actor {name!r} differs")
+
+    # ---- acting ---------------------------------------------------------------------------
+    def _reset_episode(self, seed: int | None) -> None:
+        self.plan = None
+        self._ptr = 0
+        self._waited = 0
+
+    def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self._env is None:
+            raise RuntimeError("call ManiSkillExpert.bind(env) before acting")
+        if self.plan is None:
+            self.plan = self._make_plan()
+        plan = self.plan
+        if len(plan) == 0:
+            return np.array([[0, 0, 0, 0, 0, 0, GRIPPER_OPEN]], np.float32)
+        p, r = _base_pose(self._env.backend)
+        i = self._ptr
+        pos_err = np.linalg.norm(plan.pos[i] - p)
+        rot_err = (plan.rot[i] * r.inv()).magnitude()
+        last = i == len(plan) - 1
+        critical = last or plan.grip[i + 1] != plan.grip[i]
+        reached = pos_err < self.pos_tol and rot_err < self.rot_tol
+        self._waited += 1
+        if not last and (
+            (reached if critical else pos_err < self.lag_tol) or self._waited >= self.settle_steps
+        ):
+            self._ptr, self._waited = i + 1, 0
+        return self._action(plan.pos[self._ptr], plan.rot[self._ptr], plan.grip[self._ptr], p, r)[None]
+
+    def _action(self, tp: np.ndarray, tr: Rotation, grip: float, p: np.ndarray, r: Rotation) -> np.ndarray:
+        """Δpose action moving (p, r) toward (tp, tr), in the harness convention."""
+        dpos = np.clip(self.gain * (tp - p) / POS_SCALE, -1.0, 1.0)
+        rotvec = (tr * r.inv()).as_rotvec() * self.gain
+        angle = np.linalg.norm(rotvec)
+        if angle > ROT_SCALE:
+            rotvec *= ROT_SCALE / angle
+        euler = Rotation.from_rotvec(rotvec).as_euler("XYZ")  # the controller's parametrisation
+        drot = np.clip(-euler / ROT_SCALE, -1.0, 1.0)  # rot_lower = -0.1 flips the sign
+        return np.concatenate([dpos, drot, [grip]]).astype(np.float32)
+
+    def close(self) -> None:
+        """Close the cached planning envs."""
+        for env in self._planners.values():
+            env.close()
+        self._planners.clear()
