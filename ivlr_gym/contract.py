@@ -6,6 +6,8 @@ Text travels in observations as fixed-size, zero-padded UTF-8 byte arrays: gymna
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from gymnasium import spaces
 
@@ -45,21 +47,21 @@ def validate_action(action, dim: int = ACTION_DIM) -> np.ndarray:
     """Return ``action`` as float32 (dim,), or raise a ValueError naming what is wrong.
 
     Values outside [-1, 1] are clipped (the controllers saturate there anyway); NaN/inf is
-    rejected because it would silently corrupt the simulator state.
+    rejected because it would silently corrupt the simulator state. This runs every step, so
+    the common case (a finite float array of the right shape) takes the shortest path.
     """
-    arr = np.asarray(action, dtype=np.float64)
+    arr = np.asarray(action, dtype=np.float32)
     if arr.shape != (dim,):
-        if arr.size == dim:
-            arr = arr.reshape(dim)
-        else:
+        if arr.size != dim:
             raise ValueError(
                 f"action has shape {arr.shape}, expected ({dim},): Δxyz (3), Δ axis-angle (3), "
                 f"gripper (1). A batched or chunked action must be split before env.step()."
             )
-    if not np.all(np.isfinite(arr)):
+        arr = arr.reshape(dim)
+    if not np.isfinite(arr).all():
         bad = [i for i in range(dim) if not np.isfinite(arr[i])]
         raise ValueError(f"action contains non-finite values at indices {bad}: {arr.tolist()}")
-    return np.clip(arr, -1.0, 1.0).astype(np.float32)
+    return np.clip(arr, -1.0, 1.0)
 
 
 def image_space(height: int, width: int) -> spaces.Box:
@@ -77,18 +79,17 @@ def base_obs_spaces(image_size: tuple[int, int], wrist: bool) -> dict[str, space
     return out
 
 
-def quat_to_axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
+def quat_to_axis_angle(quat_xyzw) -> np.ndarray:
     """Quaternion (x, y, z, w) → axis-angle with the angle in [0, π].
 
     The sign of w is normalised first, so q and −q (the same rotation) give the same vector —
-    the antipodal trap that makes naive conversions jump by 2π.
+    the antipodal trap that makes naive conversions jump by 2π. Scalar math: it runs per step.
     """
-    q = np.asarray(quat_xyzw, dtype=np.float64)
-    q = q / max(np.linalg.norm(q), 1e-12)
-    if q[3] < 0:
-        q = -q
-    sin_half = np.linalg.norm(q[:3])
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    sin_half = math.sqrt(x * x + y * y + z * z)
     if sin_half < 1e-9:
         return np.zeros(3)
-    angle = 2.0 * np.arctan2(sin_half, q[3])
-    return q[:3] / sin_half * angle
+    scale = 2.0 * math.atan2(sin_half, w) / sin_half
+    return np.array([x * scale, y * scale, z * scale])

@@ -23,6 +23,8 @@ ManiSkill's +1 open / −1 closed; the harness wants −1 open / +1 close, so it
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -30,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ivlr_gym.contract import GRIPPER_CLOSE, GRIPPER_OPEN
+from ivlr_gym.contract import GRIPPER_OPEN
 from policies.base import ChunkedPolicy
 
 POS_SCALE = 0.1
@@ -52,6 +54,10 @@ SOLUTIONS = {
 }
 """ManiSkill task id → name of its solver in ``mani_skill.examples.motionplanning.panda.solutions``."""
 
+HELD_OBJECT = {"PlugCharger-v1": "charger", "PegInsertionSide-v1": "peg"}
+"""Insertion tasks: while the object is grasped the expert tracks the *object's* planned pose
+(the object settles in the gripper differently in the harness than in the planning rollout)."""
+
 
 def _np(x: Any) -> np.ndarray:
     """Batched torch tensor (one env) → numpy array of env 0."""
@@ -61,23 +67,24 @@ def _np(x: Any) -> np.ndarray:
     return x[0] if x.ndim > 1 else x
 
 
-def _base_pose(backend) -> tuple[np.ndarray, Rotation]:
-    """TCP pose of ``backend``'s robot in its base frame: (position, rotation)."""
+def _base_pose(backend, pose=None) -> tuple[np.ndarray, Rotation]:
+    """``pose`` (default: the TCP's) in the frame of ``backend``'s robot base: (position, rotation)."""
     root = backend.agent.robot.pose
-    tcp = backend.agent.tcp.pose
+    pose = backend.agent.tcp.pose if pose is None else pose
     r_root = Rotation.from_quat(_np(root.q)[[1, 2, 3, 0]])
-    r_tcp = Rotation.from_quat(_np(tcp.q)[[1, 2, 3, 0]])
-    p = r_root.inv().apply(_np(tcp.p) - _np(root.p))
-    return p, r_root.inv() * r_tcp
+    r_pose = Rotation.from_quat(_np(pose.q)[[1, 2, 3, 0]])
+    return r_root.inv().apply(_np(pose.p) - _np(root.p)), r_root.inv() * r_pose
 
 
 @dataclass
 class Plan:
-    """Recorded waypoints: TCP positions (N, 3), rotations (N), gripper in harness sign (N)."""
+    """Recorded waypoints (robot-base frame): TCP pose, gripper in harness sign, held-object pose."""
 
     pos: list[np.ndarray] = field(default_factory=list)
     rot: list[Rotation] = field(default_factory=list)
     grip: list[float] = field(default_factory=list)
+    obj: list[tuple[np.ndarray, Rotation] | None] = field(default_factory=list)
+    """Pose of the held object (``HELD_OBJECT``) where the planner was grasping it, else None."""
     success: bool = False
 
     def __len__(self) -> int:
@@ -87,9 +94,10 @@ class Plan:
 class _Replay(gym.Wrapper):
     """Planning env whose ``reset`` restores a given state and whose ``step`` records the plan."""
 
-    def __init__(self, env: gym.Env) -> None:
+    def __init__(self, env: gym.Env, held: str | None = None) -> None:
         super().__init__(env)
         self.state: dict | None = None
+        self.held = held
         self.plan = Plan()
 
     def reset(self, **kwargs):
@@ -102,12 +110,41 @@ class _Replay(gym.Wrapper):
 
     def step(self, action):
         out = self.env.step(action)
-        p, r = _base_pose(self.env.unwrapped)
+        u = self.env.unwrapped
+        p, r = _base_pose(u)
         self.plan.pos.append(p)
         self.plan.rot.append(r)
-        # pd_joint_pos: the last entry is the gripper, ManiSkill sign (+1 open, -1 closed)
-        self.plan.grip.append(GRIPPER_CLOSE if float(np.asarray(action)[-1]) < 0 else GRIPPER_OPEN)
+        # pd_joint_pos: the last entry is the gripper, ManiSkill sign (+1 open, -1 closed);
+        # kept continuous (LiftPegUpright closes to -0.6 only)
+        self.plan.grip.append(-float(np.asarray(action)[-1]))
+        obj = getattr(u, self.held) if self.held else None
+        held = obj is not None and bool(_np(u.agent.is_grasping(obj)).reshape(-1)[0])
+        self.plan.obj.append(_base_pose(u, obj.pose) if held else None)
         return out
+
+
+@contextlib.contextmanager
+def _screw_falls_back_to_rrt():
+    """While planning, a failed straight-line (screw) move retries with RRTConnect.
+
+    Several solutions give up when ``plan_screw`` hits a joint limit (e.g. PegInsertionSide's
+    re-orientation); RRTConnect usually finds a path and the rollout check catches bad ones.
+    Patches the solver class only inside the ``with`` block (this process, single thread)."""
+    from mani_skill.examples.motionplanning.panda.motionplanner import PandaArmMotionPlanningSolver as S
+
+    screw = S.move_to_pose_with_screw
+
+    def move(self, pose, dry_run: bool = False, refine_steps: int = 0):
+        res = screw(self, pose, dry_run=dry_run, refine_steps=refine_steps)
+        if isinstance(res, int) and res == -1 and not dry_run:
+            res = self.move_to_pose_with_RRTConnect(pose, refine_steps=refine_steps)
+        return res
+
+    S.move_to_pose_with_screw = move
+    try:
+        yield
+    finally:
+        S.move_to_pose_with_screw = screw
 
 
 class ManiSkillExpert(ChunkedPolicy):
@@ -181,7 +218,7 @@ class ManiSkillExpert(ChunkedPolicy):
                 robot_uids=robot,
                 sensor_configs=dict(width=16, height=16),
             )
-            self._planners[key] = _Replay(env)
+            self._planners[key] = _Replay(env, HELD_OBJECT.get(self._env.backend_id))
         return self._planners[key]
 
     # ---- planning -------------------------------------------------------------------------
@@ -196,7 +233,8 @@ class ManiSkillExpert(ChunkedPolicy):
             replay.reset(seed=seed)
             self._check_same_state(harness, replay.unwrapped)
             try:
-                solve(replay, seed=seed, debug=False, vis=False)
+                with _screw_falls_back_to_rrt(), contextlib.redirect_stdout(io.StringIO()):
+                    solve(replay, seed=seed, debug=False, vis=False)
             except Exception:  # noqa: BLE001  (a planner failure must not end the episode)
                 pass
             plan = replay.plan
@@ -228,19 +266,37 @@ class ManiSkillExpert(ChunkedPolicy):
         plan = self.plan
         if len(plan) == 0:
             return np.array([[0, 0, 0, 0, 0, 0, GRIPPER_OPEN]], np.float32)
-        p, r = _base_pose(self._env.backend)
+        backend = self._env.backend
+        p, r = _base_pose(backend)
         i = self._ptr
-        pos_err = np.linalg.norm(plan.pos[i] - p)
-        rot_err = (plan.rot[i] * r.inv()).magnitude()
+        tp, tr = self._target(i, p, r)
+        pos_err = np.linalg.norm(tp - p)
+        rot_err = (tr * r.inv()).magnitude()
         last = i == len(plan) - 1
-        critical = last or plan.grip[i + 1] != plan.grip[i]
+        critical = last or abs(plan.grip[i + 1] - plan.grip[i]) > 1e-3
         reached = pos_err < self.pos_tol and rot_err < self.rot_tol
         self._waited += 1
         if not last and (
             (reached if critical else pos_err < self.lag_tol) or self._waited >= self.settle_steps
         ):
             self._ptr, self._waited = i + 1, 0
-        return self._action(plan.pos[self._ptr], plan.rot[self._ptr], plan.grip[self._ptr], p, r)[None]
+        return self._action(*self._target(self._ptr, p, r), plan.grip[self._ptr], p, r)[None]
+
+    def _target(self, i: int, p: np.ndarray, r: Rotation) -> tuple[np.ndarray, Rotation]:
+        """TCP target of waypoint ``i``; for a held object, the TCP pose that puts the object
+        where the plan had it, given how the object sits in the gripper now."""
+        plan, backend = self.plan, self._env.backend
+        name = HELD_OBJECT.get(self._env.backend_id)
+        if plan.obj[i] is None or name is None:
+            return plan.pos[i], plan.rot[i]
+        obj = getattr(backend, name)
+        if not bool(_np(backend.agent.is_grasping(obj)).reshape(-1)[0]):
+            return plan.pos[i], plan.rot[i]
+        op, orot = _base_pose(backend, obj.pose)
+        tp, trot = plan.obj[i]
+        # target_tcp = target_obj * obj^-1 * tcp
+        rot = trot * orot.inv() * r
+        return tp + (trot * orot.inv()).apply(p - op), rot
 
     def _action(self, tp: np.ndarray, tr: Rotation, grip: float, p: np.ndarray, r: Rotation) -> np.ndarray:
         """Δpose action moving (p, r) toward (tp, tr), in the harness convention."""

@@ -56,6 +56,11 @@ ROT_SCALE = 0.1
 """Radians per unit of normalised Δrotation in ``pd_ee_delta_pose``."""
 
 
+def to_bool(x: Any) -> bool:
+    """A batched (1,) torch/numpy flag as a Python bool."""
+    return bool(x.item() if hasattr(x, "item") else x)
+
+
 def to_numpy(x: Any) -> np.ndarray:
     """ManiSkill returns batched torch tensors even with one env: take env 0 as numpy."""
     if hasattr(x, "detach"):
@@ -73,7 +78,7 @@ def harness_to_backend_action(action: np.ndarray) -> np.ndarray:
 
 def grasp_flag(info: dict[str, Any]) -> bool:
     """True when any of the task's grasp entries (``is_grasped``, ``is_cubeA_grasped``...) is set."""
-    return any(bool(to_numpy(v)) for k, v in info.items() if "grasp" in k and k.startswith("is_"))
+    return any(to_bool(v) for k, v in info.items() if k.startswith("is_") and "grasp" in k)
 
 
 class ManiSkillEnv(SuiteEnv):
@@ -100,6 +105,7 @@ class ManiSkillEnv(SuiteEnv):
         super().__init__([task.split("-v")[0]], task_id, image_size, budget, render_mode)
         self._ms = self._make_backend(task, backend_kwargs)
         self._info_raw: dict[str, Any] = {}
+        self._obs_raw: dict[str, Any] = {}
         self._last_gripper = -1.0
 
     # ---- backend --------------------------------------------------------------------------
@@ -144,18 +150,18 @@ class ManiSkillEnv(SuiteEnv):
 
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:
-        _, self._info_raw = self._ms.reset(seed=episode.seed)
+        self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed)
         self._last_gripper = -1.0
 
     def _backend_step(self, action: np.ndarray) -> None:
         self._last_gripper = float(action[6])
-        _, _, _, _, self._info_raw = self._ms.step(harness_to_backend_action(action))
+        self._obs_raw, _, _, _, self._info_raw = self._ms.step(harness_to_backend_action(action))
 
     def _proprio(self) -> np.ndarray:
-        pose = self._ms.agent.tcp.pose
-        p, q_wxyz = to_numpy(pose.p), to_numpy(pose.q)
-        qpos = to_numpy(self._ms.agent.robot.get_qpos())
-        return np.concatenate([p, quat_to_axis_angle(np.r_[q_wxyz[1:], q_wxyz[0]]), qpos[-2:]])
+        # The backend step already computed tcp pose and qpos (state_dict obs): reuse them.
+        tcp = to_numpy(self._obs_raw["extra"]["tcp_pose"])
+        qpos = to_numpy(self._obs_raw["agent"]["qpos"])
+        return np.concatenate([tcp[:3], quat_to_axis_angle(tcp[[4, 5, 6, 3]]), qpos[-2:]])
 
     def _render(self) -> dict[str, np.ndarray]:
         data = self._ms._get_obs_sensor_data()
@@ -166,7 +172,7 @@ class ManiSkillEnv(SuiteEnv):
         }
 
     def _success(self) -> bool:
-        return bool(to_numpy(self._info_raw.get("success", False)))
+        return to_bool(self._info_raw.get("success", False))
 
     def _grasping(self) -> bool:
         return grasp_flag(self._info_raw)

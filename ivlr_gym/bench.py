@@ -1,0 +1,140 @@
+"""``ivlr-gym bench env``: harness overhead, render-on-demand and parallel-evaluation ratios.
+
+Each ratio compares two things measured in the same run, interleaved in blocks so a noisy
+machine affects both sides alike; the medians over blocks are reported.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from ivlr_gym.trace import Stage, Trace
+
+
+class StaticTrace:
+    """A fixed 8-stage trace with keyframes, so the wrapper copies real-sized arrays."""
+
+    def __init__(self, stages: int = 8, size: int = 64) -> None:
+        rng = np.random.default_rng(0)
+        self.trace = Trace(
+            [Stage(f"stage {i}", rng.integers(0, 255, (size, size, 3), dtype=np.uint8)) for i in range(stages)]
+        )
+
+    def generate_trace(self, obs: dict[str, np.ndarray]) -> Trace:
+        return self.trace
+
+
+def interleaved(a: Callable[[], float], b: Callable[[], float], blocks: int = 5) -> tuple[float, float]:
+    """Median of ``blocks`` alternating measurements of ``a`` and ``b``."""
+    ta, tb = [], []
+    for _ in range(blocks):
+        ta.append(a())
+        tb.append(b())
+    return statistics.median(ta), statistics.median(tb)
+
+
+def bench_overhead(env_id: str, steps: int, **make_kwargs: Any) -> dict[str, float]:
+    """Wrapped step (adapter + TraceWrapper + gymnasium's make wrappers) vs the raw backend step."""
+    import gymnasium as gym
+
+    env = gym.make(env_id, trace_generator=StaticTrace(), **make_kwargs)
+    base = env.unwrapped
+    steps = min(steps, base.max_episode_steps)  # both sides step one episode, no reset inside
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.3, 0.3, (steps, 7)).astype(np.float32)
+    raw_step = _raw_stepper(base)
+
+    def wrapped_block() -> float:
+        env.reset(seed=0)
+        base.request_images(False)
+        start = time.perf_counter()
+        for a in actions:
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        return (time.perf_counter() - start) / steps
+
+    def raw_block() -> float:
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for a in actions:
+            raw_step(a)
+        return (time.perf_counter() - start) / steps
+
+    raw, wrapped = interleaved(raw_block, wrapped_block)
+    env.close()
+    return {"raw_ms": 1e3 * raw, "wrapped_ms": 1e3 * wrapped, "ratio": wrapped / raw}
+
+
+def _raw_stepper(base) -> Callable[[np.ndarray], Any]:
+    """The backend's own step with the action already in its convention (no harness code)."""
+    from ivlr_gym.envs.libero import LiberoEnv
+
+    if isinstance(base, LiberoEnv):
+        sim = base.backend
+        return lambda a: sim.step(a.astype(np.float64))
+    from ivlr_gym.envs.maniskill import harness_to_backend_action
+
+    ms = base.backend
+    return lambda a, conv=harness_to_backend_action: ms.step(conv(a))
+
+
+def bench_render_on_demand(steps: int, every: int = 8) -> dict[str, float]:
+    """LIBERO-Long agentview + wrist at 128 px: images every step vs every ``every``-th step."""
+    import gymnasium as gym
+
+    env = gym.make("IVLR-LiberoLong-v0", task_id=0)
+    base = env.unwrapped
+    zero = np.zeros(7, np.float32)
+    zero[6] = -1
+
+    def run(period: int) -> float:
+        env.reset(seed=0, options={"task_id": 0, "episode": 0})
+        start = time.perf_counter()
+        for t in range(steps):
+            base.request_images(t % period == period - 1)
+            env.step(zero)
+        return steps / (time.perf_counter() - start)
+
+    every_step, sparse = interleaved(lambda: run(1), lambda: run(every), blocks=3)
+    env.close()
+    return {"steps_per_s_every_step": every_step, f"steps_per_s_every_{every}": sparse, "ratio": sparse / every_step}
+
+
+def bench_parallel(episodes: int) -> dict[str, float]:
+    """Episodes/hour of evaluate() on state-only ManiSkill PickCube with 1 and 2 workers."""
+    import ivlr_gym
+    from policies import RandomPolicy
+
+    out = {}
+    for workers in (1, 2):
+        start = time.perf_counter()
+        ivlr_gym.evaluate(
+            RandomPolicy(), "IVLR-ManiSkill-PickCube-v0", episodes=episodes, workers=workers,
+            progress=False, env_kwargs={"wrist": False},
+        )
+        out[f"episodes_per_hour_{workers}w"] = episodes * 3600 / (time.perf_counter() - start)
+    out["ratio"] = out["episodes_per_hour_2w"] / out["episodes_per_hour_1w"]
+    return out
+
+
+def main(what: str, args: Any) -> int:
+    if what != "env":
+        raise SystemExit(f"unknown benchmark {what!r}")
+    rows: list[tuple[str, dict[str, float]]] = []
+    rows.append(("overhead ManiSkill StackCube (state)", bench_overhead("IVLR-ManiSkill-StackCube-v0", args.steps, wrist=False)))
+    if not args.skip_libero:
+        rows.append(("overhead LIBERO-Long task 0 (no cameras)", bench_overhead("IVLR-LiberoLong-v0", args.steps, task_id=0)))
+        rows.append(("render on demand LIBERO-Long (1/8 vs 1/1)", bench_render_on_demand(min(args.steps, 80))))
+    if not args.skip_parallel:
+        rows.append(("parallel eval ManiSkill PickCube (2 vs 1 workers)", bench_parallel(args.episodes)))
+    print("| benchmark | measurements | ratio |")
+    print("|---|---|---|")
+    for name, res in rows:
+        detail = ", ".join(f"{k}={v:.2f}" for k, v in res.items() if k != "ratio")
+        print(f"| {name} | {detail} | {res['ratio']:.3f} |")
+    return 0

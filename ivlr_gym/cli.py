@@ -1,0 +1,119 @@
+"""``ivlr-gym``: list envs, evaluate policies, merge shards, run benchmarks."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Any, Sequence
+
+POLICIES = {
+    "random": "policies.random_policy:RandomPolicy",
+    "maniskill-expert": "policies.maniskill_expert:ManiSkillExpert",
+}
+"""Short names for ``--policy``; anything else is read as ``module:Class``."""
+
+DEFAULT_ENV = "IVLR-ManiSkill-StackCube-v0"
+DEFAULT_POLICY = "maniskill-expert"
+
+
+def load_policy(spec: str) -> Any:
+    """Build a policy from a short name or ``module:Class`` (no arguments)."""
+    target = POLICIES.get(spec, spec)
+    if ":" not in target:
+        raise SystemExit(f"unknown policy {spec!r}; use one of {sorted(POLICIES)} or module:Class")
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)()
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    from ivlr_gym.registration import ENTRIES
+
+    for env_id, entry in ENTRIES.items():
+        print(f"{env_id:40s} {entry.kind:10s} {entry.key}")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    import ivlr_gym
+
+    policy = load_policy(args.policy)
+    tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
+    result = ivlr_gym.evaluate(
+        policy,
+        args.env,
+        episodes=args.episodes,
+        tasks=tasks,
+        seed=args.seed,
+        out_dir=args.out,
+        video=args.video,
+        storyboard=args.storyboard,
+        workers=args.workers,
+        shard=args.shard,
+        on_error=args.on_error,
+        progress=not args.no_progress,
+    )
+    print(result.table())
+    if args.json:
+        result.to_json(args.json)
+    return 0
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from ivlr_gym.evaluation import merge_results
+
+    result = merge_results(args.folders, args.out)
+    print(result.table())
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from ivlr_gym import bench
+
+    return bench.main(args.what, args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ivlr-gym", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sub.add_parser("list-envs", help="print every registered env id").set_defaults(fn=_cmd_list)
+
+    ev = sub.add_parser("eval", help="evaluate a policy on a suite's protocol")
+    ev.add_argument("--env", default=DEFAULT_ENV, help=f"env id (default {DEFAULT_ENV})")
+    ev.add_argument("--policy", default=DEFAULT_POLICY, help=f"{sorted(POLICIES)} or module:Class")
+    ev.add_argument("--episodes", type=int, default=None, help="trials per task (default: protocol)")
+    ev.add_argument("--tasks", default=None, help="comma-separated task ids (default: all)")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--out", default=None, help="result folder (resumes when it exists)")
+    ev.add_argument("--workers", type=int, default=1, help="simulator processes")
+    ev.add_argument("--shard", default=None, help="i/n: run every n-th episode from i")
+    ev.add_argument("--video", action="store_true", help="write an mp4 per episode")
+    ev.add_argument("--storyboard", action="store_true", help="write each episode's trace PNG")
+    ev.add_argument("--on-error", default="raise", choices=["raise", "record"])
+    ev.add_argument("--json", default=None, help="also write the result as JSON here")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(fn=_cmd_eval)
+
+    mg = sub.add_parser("merge", help="merge shard result folders")
+    mg.add_argument("folders", nargs="+")
+    mg.add_argument("--out", required=True)
+    mg.set_defaults(fn=_cmd_merge)
+
+    bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
+    bn.add_argument("what", choices=["env"])
+    bn.add_argument("--steps", type=int, default=200, help="steps per timing loop")
+    bn.add_argument("--episodes", type=int, default=8, help="episodes for the parallel benchmark")
+    bn.add_argument("--skip-libero", action="store_true")
+    bn.add_argument("--skip-parallel", action="store_true")
+    bn.set_defaults(fn=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.fn(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""SimplerEnv-WidowX: the four Bridge digital twins of ManiSkill3, with the Bridge protocol.
+
+Protocol: 24 episodes per task, 60 control steps (eggplant 120) at 5 Hz, success and grasp
+(``is_src_obj_grasped`` ever true) both reported. The tasks need ManiSkill's downloaded
+assets (``bridge_v2_real2sim`` scenes and the ``widowx250s`` robot). Without them
+``gym.make`` raises :class:`MissingAssetsError` naming the command that fetches them —
+before ManiSkill would prompt on stdin — and removes the empty folder a failed download
+leaves behind (it breaks later runs with a confusing ``FileNotFoundError``).
+
+Action mapping (``arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos``, un-normalised
+arm): harness Δxyz × 0.05 m and Δ axis-angle × 0.25 rad cover the Bridge dataset's action
+range; gripper flipped (Bridge normalised +1 open / −1 close).
+
+Images: the ``3rd_view_camera`` renders at its calibrated 640×480 with the real-image
+greenscreen overlay and is resized to ``image_size``; no wrist camera. Physics steps run in
+``state_dict`` mode; the overlay's segmentation pass is switched on only while rendering.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ivlr_gym.envs.maniskill import ManiSkillEnv, grasp_flag, to_numpy
+from ivlr_gym.errors import MissingAssetsError
+from ivlr_gym.trace import resize_image
+
+SIMPLER_TASKS = {
+    "Spoon": ("PutSpoonOnTableClothInScene-v1", "put the spoon on the towel", 60),
+    "Carrot": ("PutCarrotOnPlateInScene-v1", "put carrot on plate", 60),
+    "Stack": ("StackGreenCubeOnYellowCubeBakedTexInScene-v1", "stack the green block on the yellow block", 60),
+    "Eggplant": ("PutEggplantInBasketScene-v1", "put eggplant into yellow basket", 120),
+}
+ASSET_IDS = ("bridge_v2_real2sim", "widowx250s")
+POS_SCALE = 0.05
+ROT_SCALE = 0.25
+DOWNLOAD_COMMAND = " && ".join(
+    f"python -m mani_skill.utils.download_asset {uid} -y" for uid in ASSET_IDS
+)
+
+
+def asset_paths() -> dict[str, Path]:
+    """Where ManiSkill looks for each asset the Bridge twins need (honours MS_ASSET_DIR)."""
+    from mani_skill.utils import assets
+
+    out = {}
+    for uid in ASSET_IDS:
+        source = assets.DATA_SOURCES[uid]
+        out[uid] = Path(source.output_dir) / source.target_path
+    return out
+
+
+def check_assets(paths: dict[str, Path] | None = None) -> None:
+    """Raise MissingAssetsError naming the fetch command; remove empty leftover folders."""
+    paths = asset_paths() if paths is None else paths
+    missing = []
+    for uid, path in paths.items():
+        if path.is_dir() and not any(path.iterdir()):
+            shutil.rmtree(path)  # a failed download's empty folder would pass ManiSkill's check
+        if not path.exists():
+            missing.append(f"{uid} ({path})")
+    if missing:
+        raise MissingAssetsError(
+            "SimplerEnv-WidowX needs ManiSkill assets that are not on disk: "
+            + ", ".join(missing)
+            + f". Fetch them on a machine with internet access: `{DOWNLOAD_COMMAND}` "
+            "(set MS_ASSET_DIR to put them elsewhere, then copy that folder here)."
+        )
+
+
+def harness_to_bridge_action(action: np.ndarray) -> np.ndarray:
+    """Harness 7-D action in [-1, 1] → Bridge WidowX controller units (m, rad, gripper +1 open)."""
+    a = np.asarray(action, dtype=np.float32)
+    return np.concatenate([a[:3] * POS_SCALE, a[3:6] * ROT_SCALE, -a[6:7]]).astype(np.float32)
+
+
+def bridge_metrics(info: dict[str, Any]) -> tuple[bool, bool]:
+    """(success, grasp) of one Bridge ``evaluate()`` dict."""
+    return bool(to_numpy(info.get("success", False))), grasp_flag(info)
+
+
+class SimplerWidowXEnv(ManiSkillEnv):
+    """One SimplerEnv-WidowX task (Bridge digital twin) under the harness contract."""
+
+    control_mode = "arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos"
+    camera_keys = {"image": "3rd_view_camera"}
+
+    def __init__(
+        self,
+        task: str = "Carrot",
+        task_id: int | None = None,
+        image_size: int | tuple[int, int] = 128,
+        max_episode_steps: int | None = None,
+        render_mode: str | None = "rgb_array",
+        **backend_kwargs: Any,
+    ) -> None:
+        if task not in SIMPLER_TASKS:
+            raise ValueError(f"unknown SimplerEnv-WidowX task {task!r}; known: {sorted(SIMPLER_TASKS)}")
+        backend_id, self._task_instruction, budget = SIMPLER_TASKS[task]
+        check_assets()
+        super().__init__(
+            backend_id,
+            task_id,
+            image_size,
+            wrist=False,
+            max_episode_steps=max_episode_steps or budget,
+            render_mode=render_mode,
+            **backend_kwargs,
+        )
+        self.suite = f"SimplerWidowX-{task}"
+
+    def _backend_make_kwargs(self) -> dict[str, Any]:
+        return dict(
+            obs_mode="state_dict", control_mode=self.control_mode, sim_backend="physx_cpu", render_mode=None
+        )
+
+    def _instruction(self, task_id: int) -> str:
+        return self._task_instruction
+
+    def _backend_step(self, action: np.ndarray) -> None:
+        self._last_gripper = float(action[6])
+        _, _, _, _, self._info_raw = self._ms.step(harness_to_bridge_action(action))
+
+    def _proprio(self) -> np.ndarray:
+        from ivlr_gym.contract import quat_to_axis_angle
+
+        pose = self._ms.agent.ee_pose_at_robot_base if hasattr(self._ms.agent, "ee_pose_at_robot_base") else self._ms.agent.tcp.pose
+        p, q_wxyz = to_numpy(pose.p), to_numpy(pose.q)
+        qpos = to_numpy(self._ms.agent.robot.get_qpos())
+        return np.concatenate([p, quat_to_axis_angle(np.r_[q_wxyz[1:], q_wxyz[0]]), qpos[-2:]])
+
+    @contextlib.contextmanager
+    def _visual_obs_mode(self, mode: str = "rgb+segmentation"):
+        """Let the digital twin's greenscreen see segmentation while this render runs."""
+        from mani_skill.envs.utils.observations import parse_obs_mode_to_struct
+
+        u = self._ms
+        saved = (u._obs_mode, u.obs_mode_struct)
+        u._obs_mode, u.obs_mode_struct = mode, parse_obs_mode_to_struct(mode)
+        try:
+            yield
+        finally:
+            u._obs_mode, u.obs_mode_struct = saved
+
+    def _render(self) -> dict[str, np.ndarray]:
+        with self._visual_obs_mode():
+            data = self._ms._get_obs_sensor_data()
+        rgb = np.ascontiguousarray(to_numpy(data["3rd_view_camera"]["rgb"]), dtype=np.uint8)
+        return {"image": resize_image(rgb, self.image_size)}
+
+    def _success(self) -> bool:
+        return bridge_metrics(self._info_raw)[0]
+
+    def _grasping(self) -> bool:
+        return bridge_metrics(self._info_raw)[1]
+
+    def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
+        start = self._proprio()[:3]
+        for _ in range(10):
+            err = start + delta - self._proprio()[:3]
+            if np.linalg.norm(err) < 0.002:
+                break
+            move = np.clip(err / POS_SCALE, -1, 1)
+            self._backend_step(np.concatenate([move, np.zeros(3), [self._last_gripper]]).astype(np.float32))
+        return self._proprio()[:3] - start
