@@ -85,6 +85,8 @@ class Plan:
     grip: list[float] = field(default_factory=list)
     obj: list[tuple[np.ndarray, Rotation] | None] = field(default_factory=list)
     """Pose of the held object (``HELD_OBJECT``) where the planner was grasping it, else None."""
+    segment: list[int] = field(default_factory=list)
+    """Index of the planner move each waypoint belongs to."""
     success: bool = False
 
     def __len__(self) -> int:
@@ -98,6 +100,7 @@ class _Replay(gym.Wrapper):
         super().__init__(env)
         self.state: dict | None = None
         self.held = held
+        self.segment = 0
         self.plan = Plan()
 
     def reset(self, **kwargs):
@@ -106,6 +109,7 @@ class _Replay(gym.Wrapper):
             self.env.unwrapped.set_state_dict(self.state)
             obs = self.env.unwrapped.get_obs()
         self.plan = Plan()
+        self.segment = 0
         return obs, info
 
     def step(self, action):
@@ -117,6 +121,7 @@ class _Replay(gym.Wrapper):
         # pd_joint_pos: the last entry is the gripper, ManiSkill sign (+1 open, -1 closed);
         # kept continuous (LiftPegUpright closes to -0.6 only)
         self.plan.grip.append(-float(np.asarray(action)[-1]))
+        self.plan.segment.append(self.segment)
         obj = getattr(u, self.held) if self.held else None
         held = obj is not None and bool(_np(u.agent.is_grasping(obj)).reshape(-1)[0])
         self.plan.obj.append(_base_pose(u, obj.pose) if held else None)
@@ -135,6 +140,8 @@ def _screw_falls_back_to_rrt():
     screw = S.move_to_pose_with_screw
 
     def move(self, pose, dry_run: bool = False, refine_steps: int = 0):
+        if not dry_run and isinstance(self.env, _Replay):
+            self.env.segment += 1
         res = screw(self, pose, dry_run=dry_run, refine_steps=refine_steps)
         if isinstance(res, int) and res == -1 and not dry_run:
             res = self.move_to_pose_with_RRTConnect(pose, refine_steps=refine_steps)
@@ -160,6 +167,7 @@ class ManiSkillExpert(ChunkedPolicy):
         settle_steps: the most steps spent waiting on one waypoint.
         gain: proportional gain on the pose error (1 = command the full error each step).
         attempts: planning attempts when the plan's own rollout fails (the best is kept).
+        insert_speed: cap on the normalised Δposition during an insertion (held-object tasks).
     """
 
     uses_images = False
@@ -172,10 +180,12 @@ class ManiSkillExpert(ChunkedPolicy):
         settle_steps: int = 12,
         gain: float = 1.0,
         attempts: int = 3,
+        insert_speed: float = 0.03,
     ) -> None:
         super().__init__(chunk_size=1)
         self.pos_tol, self.rot_tol, self.lag_tol = pos_tol, rot_tol, lag_tol
         self.settle_steps, self.gain, self.attempts = settle_steps, gain, attempts
+        self.insert_speed = insert_speed
         self._env = None
         self._planners: dict[tuple[str, str], _Replay] = {}
         self.plan: Plan | None = None
@@ -257,6 +267,7 @@ class ManiSkillExpert(ChunkedPolicy):
         self.plan = None
         self._ptr = 0
         self._waited = 0
+        self._grasp: tuple[np.ndarray, Rotation] | None = None
 
     def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         if self._env is None:
@@ -273,14 +284,20 @@ class ManiSkillExpert(ChunkedPolicy):
         pos_err = np.linalg.norm(tp - p)
         rot_err = (tr * r.inv()).magnitude()
         last = i == len(plan) - 1
-        critical = last or abs(plan.grip[i + 1] - plan.grip[i]) > 1e-3
-        reached = pos_err < self.pos_tol and rot_err < self.rot_tol
+        # stop points: the end of each planner move and every gripper change
+        critical = last or plan.segment[i + 1] != plan.segment[i] or abs(plan.grip[i + 1] - plan.grip[i]) > 1e-3
+        # before an insertion (the final move with a held object) align the object tightly
+        tight = not last and plan.obj[i] is not None and plan.segment[i + 1] == plan.segment[-1] != plan.segment[i]
+        scale = 0.25 if tight else 1.0
+        reached = pos_err < self.pos_tol * scale and rot_err < self.rot_tol * scale
         self._waited += 1
-        if not last and (
-            (reached if critical else pos_err < self.lag_tol) or self._waited >= self.settle_steps
-        ):
+        patience = self.settle_steps * (3 if tight else 1)
+        if not last and ((reached if critical else pos_err < self.lag_tol) or self._waited >= patience):
             self._ptr, self._waited = i + 1, 0
-        return self._action(*self._target(self._ptr, p, r), plan.grip[self._ptr], p, r)[None]
+        action = self._action(*self._target(self._ptr, p, r), plan.grip[self._ptr], p, r)
+        if plan.obj[self._ptr] is not None and plan.segment[self._ptr] == plan.segment[-1]:
+            action[:3] = np.clip(action[:3], -self.insert_speed, self.insert_speed)  # gentle insertion
+        return action[None]
 
     def _target(self, i: int, p: np.ndarray, r: Rotation) -> tuple[np.ndarray, Rotation]:
         """TCP target of waypoint ``i``; for a held object, the TCP pose that puts the object
@@ -292,11 +309,16 @@ class ManiSkillExpert(ChunkedPolicy):
         obj = getattr(backend, name)
         if not bool(_np(backend.agent.is_grasping(obj)).reshape(-1)[0]):
             return plan.pos[i], plan.rot[i]
-        op, orot = _base_pose(backend, obj.pose)
+        if self._grasp is None or plan.segment[i] != plan.segment[-1]:
+            # object pose in the TCP frame; latched during the final (insertion) move, where
+            # contact would make the object pivot in the fingers and the correction oscillate
+            op, orot = _base_pose(backend, obj.pose)
+            self._grasp = (r.inv().apply(op - p), r.inv() * orot)
+        gp, grot = self._grasp
         tp, trot = plan.obj[i]
-        # target_tcp = target_obj * obj^-1 * tcp
-        rot = trot * orot.inv() * r
-        return tp + (trot * orot.inv()).apply(p - op), rot
+        # target_tcp = target_obj * grasp^-1
+        rot = trot * grot.inv()
+        return tp - rot.apply(gp), rot
 
     def _action(self, tp: np.ndarray, tr: Rotation, grip: float, p: np.ndarray, r: Rotation) -> np.ndarray:
         """Δpose action moving (p, r) toward (tp, tr), in the harness convention."""

@@ -56,9 +56,10 @@ class TraceWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         max_stages: int = 8,
         keyframe_size: tuple[int, int] | int = (64, 64),
     ) -> None:
-        gym.utils.RecordConstructorArgs.__init__(
-            self, trace_generator=trace_generator, max_stages=max_stages, keyframe_size=keyframe_size
-        )
+        # The generator is left out of the recorded args: gymnasium compares recorded wrapper
+        # args when it rebuilds an env from its spec, and a copied generator never compares
+        # equal. gym.make passes the generator to the entry point through the spec's kwargs.
+        gym.utils.RecordConstructorArgs.__init__(self, max_stages=max_stages, keyframe_size=keyframe_size)
         gym.Wrapper.__init__(self, env)
         if isinstance(keyframe_size, int):
             keyframe_size = (keyframe_size, keyframe_size)

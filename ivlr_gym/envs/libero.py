@@ -144,6 +144,13 @@ class LiberoEnv(SuiteEnv):
         self._last_gripper = NOOP_ACTION[6]
         sim.seed(episode.seed)
         sim.reset()
+        # A soft reset keeps state of the previous episode that the init state does not cover:
+        # the Panda gripper's accumulated command (robosuite integrates it step by step) and
+        # MuJoCo's warm-start buffers. Clearing both makes an episode depend on
+        # (task, episode) only, whatever ran before it.
+        sim.env.sim.reset()
+        for robot in sim.env.robots:
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         self._raw_obs = sim.set_init_state(self._init_states[episode.episode])
         for _ in range(self.settle_steps):
             self._raw_obs, _, _, _ = sim.step(NOOP_ACTION)
