@@ -189,8 +189,8 @@ class ManiSkillExpert(ChunkedPolicy):
         self._env = None
         self._planners: dict[tuple[str, str], _Replay] = {}
         self.plan: Plan | None = None
-        self._ptr = 0
-        self._waited = 0
+        self._episode = None
+        self._reset_episode(None)
 
     # ---- binding --------------------------------------------------------------------------
     def bind(self, env: gym.Env) -> None:
@@ -268,11 +268,14 @@ class ManiSkillExpert(ChunkedPolicy):
         self._ptr = 0
         self._waited = 0
         self._grasp: tuple[np.ndarray, Rotation] | None = None
+        """The held object's pose in the TCP frame, latched during an insertion."""
 
     def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         if self._env is None:
             raise RuntimeError("call ManiSkillExpert.bind(env) before acting")
-        if self.plan is None:
+        if self.plan is None or self._episode is not self._env.episode:  # new episode, even unannounced
+            self._reset_episode(None)
+            self._episode = self._env.episode
             self.plan = self._make_plan()
         plan = self.plan
         if len(plan) == 0:

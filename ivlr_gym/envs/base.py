@@ -47,7 +47,11 @@ def episode_seed(base_seed: int, task_id: int, episode: int) -> int:
 
 
 class SuiteEnv(gym.Env):
-    """Base class of the suite adapters (see the module docstring for the contract)."""
+    """Base class of the suite adapters (see the module docstring for the contract).
+
+    Adapters take ``step_budget`` to override the suite's budget (``gym.make``'s own
+    ``max_episode_steps`` adds gymnasium's TimeLimit instead, which the adapter does not see).
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
     suite: str = ""

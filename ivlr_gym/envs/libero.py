@@ -66,7 +66,7 @@ class LiberoEnv(SuiteEnv):
         task_id: int | None = None,
         image_size: int | tuple[int, int] = 128,
         image_convention: str = "upright",
-        max_episode_steps: int | None = None,
+        step_budget: int | None = None,
         settle_steps: int = SETTLE_STEPS,
         render_mode: str | None = "rgb_array",
     ) -> None:
@@ -84,7 +84,7 @@ class LiberoEnv(SuiteEnv):
             names,
             task_id,
             image_size,
-            max_episode_steps or self.spec_suite.max_episode_steps,
+            step_budget or self.spec_suite.max_episode_steps,
             render_mode,
         )
         self._sim = None  # libero OffScreenRenderEnv of the loaded task

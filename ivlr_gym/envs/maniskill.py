@@ -94,14 +94,14 @@ class ManiSkillEnv(SuiteEnv):
         task_id: int | None = None,
         image_size: int | tuple[int, int] = 128,
         wrist: bool = True,
-        max_episode_steps: int | None = None,
+        step_budget: int | None = None,
         render_mode: str | None = "rgb_array",
         **backend_kwargs: Any,
     ) -> None:
         self.backend_id = task
         self.suite = f"ManiSkill-{task.split('-v')[0]}"
         self.has_wrist = wrist
-        budget = max_episode_steps or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
+        budget = step_budget or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
         super().__init__([task.split("-v")[0]], task_id, image_size, budget, render_mode)
         self._ms = self._make_backend(task, backend_kwargs)
         self._info_raw: dict[str, Any] = {}

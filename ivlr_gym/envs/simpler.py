@@ -94,7 +94,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
         task: str = "Carrot",
         task_id: int | None = None,
         image_size: int | tuple[int, int] = 128,
-        max_episode_steps: int | None = None,
+        step_budget: int | None = None,
         render_mode: str | None = "rgb_array",
         **backend_kwargs: Any,
     ) -> None:
@@ -107,7 +107,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
             task_id,
             image_size,
             wrist=False,
-            max_episode_steps=max_episode_steps or budget,
+            step_budget=step_budget or budget,
             render_mode=render_mode,
             **backend_kwargs,
         )

@@ -264,8 +264,7 @@ def evaluate(
         elif todo:
             if env.spec is None:
                 raise ValueError("workers > 1 needs an env made with gym.make (it rebuilds env.spec)")
-            kwargs = {k: v for k, v in env.spec.kwargs.items() if k not in ("kind", "key")}
-            _run_parallel(env_id, kwargs, policy, todo, workers, opts, base, finish)
+            _run_parallel(env_id, env.spec, policy, todo, workers, opts, base, finish)
     finally:
         bar.close()
     return EvalResult(records, policy_name(policy))
@@ -276,11 +275,12 @@ def _describe(exc: BaseException) -> str:
 
 
 # ---- worker processes ----------------------------------------------------------------------
-def _worker_main(env_id, env_kwargs, policy, opts, tasks, results) -> None:
-    """One simulator per process: build env and policy, run the episodes sent on ``tasks``."""
+def _worker_main(env_id, env_spec, policy, opts, tasks, results) -> None:
+    """One simulator per process: rebuild the env from its full spec (kwargs, TimeLimit and
+    wrappers included), then run the episodes sent on ``tasks``."""
     import ivlr_gym  # noqa: F401  (registers the ids in the fresh interpreter)
 
-    env = prepare_env(gym.make(env_id, **env_kwargs), policy)
+    env = prepare_env(gym.make(env_spec), policy)
     while True:
         spec = tasks.get()
         if spec is None:
@@ -293,7 +293,7 @@ def _worker_main(env_id, env_kwargs, policy, opts, tasks, results) -> None:
     env.close()
 
 
-def _run_parallel(env_id, env_kwargs, policy, todo, workers, opts, base, finish) -> None:
+def _run_parallel(env_id, env_spec, policy, todo, workers, opts, base, finish) -> None:
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
     pending = list(reversed(todo))
@@ -302,7 +302,7 @@ def _run_parallel(env_id, env_kwargs, policy, todo, workers, opts, base, finish)
     def start(wid: int) -> None:
         tasks = ctx.Queue()
         proc = ctx.Process(
-            target=_worker_main, args=(env_id, env_kwargs, policy, opts, tasks, results), daemon=True
+            target=_worker_main, args=(env_id, env_spec, policy, opts, tasks, results), daemon=True
         )
         proc.start()
         slots[wid] = {"proc": proc, "tasks": tasks, "spec": None}

@@ -1,0 +1,99 @@
+"""evaluate(): protocol accounting, resumable JSONL, shards/merge, workers, render requests."""
+
+import json
+
+import gymnasium as gym
+import pytest
+
+import ivlr_gym
+from ivlr_gym.envs.base import episode_seed
+from ivlr_gym.evaluation import EvaluationError, EvalResult, merge_results, read_records
+from policy_helpers import CountingPolicy, CrashOnEpisode, ImageChecker, RaisesPolicy
+
+pytestmark = pytest.mark.maniskill
+ENV = "IVLR-ManiSkill-PickCube-v0"
+FAST = {"wrist": False, "step_budget": 12}
+
+
+@pytest.fixture(scope="module")
+def pick_env():
+    env = gym.make(ENV, **FAST)
+    yield env
+    env.close()
+
+
+def test_records_seeds_and_table(pick_env, tmp_path):
+    result = ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=3, out_dir=tmp_path, progress=False, seed=4)
+    assert [r.episode for r in result.records] == [0, 1, 2]
+    assert [r.seed for r in result.records] == [episode_seed(4, 0, e) for e in range(3)]
+    assert all(r.length == 12 and not r.success and r.grasp is not None for r in result.records)
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[0])["env_id"] == ENV
+    table = result.table()
+    assert "| CountingPolicy | 0.0 |" in table and "| ManiSkill-PickCube | 0: PickCube | 3 | 0.0 | 0.0 | 12.0 |" in table
+    assert json.loads(result.to_json())["suites"]["ManiSkill-PickCube"]["episodes"] == 3
+
+
+def test_resume_runs_only_missing_episodes(pick_env, tmp_path):
+    first = CountingPolicy()
+    ivlr_gym.evaluate(first, pick_env, episodes=2, out_dir=tmp_path, progress=False)
+    with open(tmp_path / "episodes.jsonl", "a") as fh:
+        fh.write('{"env_id": "IVLR-Man')  # a torn line from a crash mid-write
+    second = CountingPolicy()
+    with pytest.warns(UserWarning, match="unreadable episode record"):
+        result = ivlr_gym.evaluate(second, pick_env, episodes=4, out_dir=tmp_path, progress=False)
+    assert first.resets == 2 and second.resets == 2
+    assert sorted(r.episode for r in result.records) == [0, 1, 2, 3]
+
+
+def test_out_dir_of_other_evaluation_is_refused(pick_env, tmp_path):
+    ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=1, out_dir=tmp_path, progress=False, seed=0)
+    with pytest.raises(ValueError, match="another evaluation"):
+        ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=1, out_dir=tmp_path, progress=False, seed=1)
+
+
+def test_rerun_reproduces_table(pick_env):
+    a = ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=2, progress=False)
+    b = ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=2, progress=False)
+    assert [(r.seed, r.success, r.length) for r in a.records] == [(r.seed, r.success, r.length) for r in b.records]
+
+
+def test_shards_merge_to_the_full_run(pick_env, tmp_path):
+    for i in range(2):
+        ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=3, out_dir=tmp_path / f"s{i}", shard=f"{i}/2", progress=False)
+    assert [r.episode for r in read_records(tmp_path / "s0")] == [0, 2]
+    merged = merge_results([tmp_path / "s0", tmp_path / "s1"], tmp_path / "all")
+    assert sorted(r.episode for r in merged.records) == [0, 1, 2]
+    assert len(EvalResult.load(tmp_path / "all").records) == 3
+    with pytest.raises(ValueError, match="i/n"):
+        ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=1, shard="2", progress=False)
+
+
+def test_policy_exception_raises_or_is_recorded(pick_env, tmp_path):
+    with pytest.raises(RuntimeError, match="policy bug"):
+        ivlr_gym.evaluate(RaisesPolicy(), pick_env, episodes=1, progress=False)
+    result = ivlr_gym.evaluate(RaisesPolicy(), pick_env, episodes=2, progress=False, on_error="record")
+    assert all(not r.success and "policy bug" in r.error for r in result.records)
+
+
+def test_images_rendered_only_on_decode_steps(pick_env):
+    policy = ImageChecker()
+    ivlr_gym.evaluate(policy, pick_env, episodes=1, progress=False)
+    assert len(policy.saw) == 3 and all(policy.saw)  # 12 steps / chunks of 4, each saw a fresh image
+
+
+def test_worker_crash_is_a_failed_episode_not_a_lost_run(tmp_path):
+    crash_seed = episode_seed(0, 0, 1)
+    result = ivlr_gym.evaluate(
+        CrashOnEpisode(crash_seed), ENV, episodes=4, workers=2, out_dir=tmp_path, progress=False, env_kwargs=FAST
+    )
+    by_episode = {r.episode: r for r in result.records}
+    assert sorted(by_episode) == [0, 1, 2, 3]
+    assert "worker process died (exit code 3)" in by_episode[1].error
+    assert all(by_episode[e].error is None and by_episode[e].length == 12 for e in (0, 2, 3))
+    assert len(read_records(tmp_path)) == 4
+
+
+def test_worker_exception_raises_with_traceback():
+    with pytest.raises(EvaluationError, match="policy bug"):
+        ivlr_gym.evaluate(RaisesPolicy(), ENV, episodes=2, workers=2, progress=False, env_kwargs=FAST)

@@ -1,0 +1,79 @@
+"""ManiSkill3 adapter on the real simulator (CPU PhysX, lavapipe Vulkan)."""
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import ivlr_gym
+from ivlr_gym.envs.maniskill import harness_to_backend_action, to_numpy
+
+pytestmark = pytest.mark.maniskill
+
+
+def test_obs_contract_and_check_env(stackcube_env):
+    obs, info = stackcube_env.reset(seed=0)
+    assert stackcube_env.observation_space.contains(obs)
+    assert set(obs) == {"image", "state", "instruction"}  # wrist=False: one camera
+    assert obs["image"].std() > 5 and info["images_rendered"]
+    assert ivlr_gym.decode_text(obs["instruction"]).startswith("pick up the red cube")
+    assert info["grasp"] is False and stackcube_env.unwrapped.max_episode_steps == 200
+    check_env(stackcube_env.unwrapped, skip_render_check=True)
+
+
+def test_state_matches_backend_tcp(stackcube_env):
+    obs, _ = stackcube_env.reset(seed=1)
+    tcp = to_numpy(stackcube_env.unwrapped.backend.agent.tcp.pose.p)
+    np.testing.assert_allclose(obs["state"][:3], tcp, atol=1e-5)
+
+
+def test_gripper_sign_convention(stackcube_env):
+    """Harness +1 closes the gripper (ManiSkill's normalised gripper action is the opposite)."""
+    stackcube_env.reset(seed=0)
+    assert harness_to_backend_action(np.r_[np.zeros(6), 1.0])[6] == -1.0
+    for _ in range(10):
+        obs, *_ = stackcube_env.step(np.r_[np.zeros(6), 1.0].astype(np.float32))
+    closed = obs["state"][6:]
+    for _ in range(10):
+        obs, *_ = stackcube_env.step(np.r_[np.zeros(6), -1.0].astype(np.float32))
+    assert closed.sum() < 0.02 < obs["state"][6:].sum()
+
+
+def test_position_action_moves_tcp_along_axis(stackcube_env):
+    obs, _ = stackcube_env.reset(seed=0)
+    start = obs["state"][:3].copy()
+    for _ in range(5):
+        obs, *_ = stackcube_env.step(np.array([0, 0, 0.5, 0, 0, 0, -1], np.float32))
+    delta = obs["state"][:3] - start
+    assert delta[2] > 0.05 and np.abs(delta[:2]).max() < 0.02
+
+
+def test_render_on_demand(stackcube_env):
+    base = stackcube_env.unwrapped
+    stackcube_env.reset(seed=0)
+    base.request_images(False)
+    obs, _, _, _, info = stackcube_env.step(np.zeros(7, np.float32))
+    assert obs["image"].max() == 0 and not info["images_rendered"]
+    base.request_images(True)
+    obs, _, _, _, info = stackcube_env.step(np.zeros(7, np.float32))
+    assert obs["image"].std() > 5 and info["images_rendered"]
+
+
+def test_privileged_state_and_perturbation(stackcube_env):
+    base = stackcube_env.unwrapped
+    stackcube_env.reset(seed=0)
+    state = base.privileged_state()
+    assert {"cubeA", "cubeB"} <= set(state["objects"])
+    assert set(state["evaluate"]) >= {"is_cubeA_grasped", "success"} and not state["success"]
+    moved = base.perturb_eef([0.0, 0.02, 0.0])
+    assert moved[1] == pytest.approx(0.02, abs=0.005)
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        base.perturb_eef([0.0, np.nan, 0.0])
+
+
+def test_same_seed_same_scene(stackcube_env):
+    base = stackcube_env.unwrapped
+    stackcube_env.reset(seed=7)
+    a = base.privileged_state()["objects"]["cubeA"]["pos"]
+    stackcube_env.reset(seed=8)
+    stackcube_env.reset(seed=7)
+    np.testing.assert_array_equal(a, base.privileged_state()["objects"]["cubeA"]["pos"])
