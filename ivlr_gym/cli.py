@@ -26,6 +26,22 @@ def load_policy(spec: str) -> Any:
     return getattr(importlib.import_module(module), name)()
 
 
+def parse_env_kwargs(pairs: Sequence[str] | None) -> dict[str, Any]:
+    """``["task_id=3", "image_size=224"]`` → {"task_id": 3, "image_size": 224} (JSON values, else str)."""
+    import json
+
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--env-kwarg expects key=value, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def _cmd_list(args: argparse.Namespace) -> int:
     from ivlr_gym.registration import ENTRIES
 
@@ -52,6 +68,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         shard=args.shard,
         on_error=args.on_error,
         progress=not args.no_progress,
+        env_kwargs=parse_env_kwargs(args.env_kwarg),
     )
     print(result.table())
     if args.json:
@@ -93,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--on-error", default="raise", choices=["raise", "record"])
     ev.add_argument("--json", default=None, help="also write the result as JSON here")
     ev.add_argument("--no-progress", action="store_true")
+    ev.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="passed to gym.make (repeatable)")
     ev.set_defaults(fn=_cmd_eval)
 
     mg = sub.add_parser("merge", help="merge shard result folders")

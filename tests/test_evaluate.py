@@ -97,3 +97,25 @@ def test_worker_crash_is_a_failed_episode_not_a_lost_run(tmp_path):
 def test_worker_exception_raises_with_traceback():
     with pytest.raises(EvaluationError, match="policy bug"):
         ivlr_gym.evaluate(RaisesPolicy(), ENV, episodes=2, workers=2, progress=False, env_kwargs=FAST)
+
+
+def test_video_and_storyboard_files(tmp_path):
+    from conftest import ListTraceGenerator
+
+    env = gym.make(ENV, trace_generator=ListTraceGenerator(2), **FAST)
+    try:
+        result = ivlr_gym.evaluate(CountingPolicy(), env, episodes=1, out_dir=tmp_path, video=True, storyboard=True, progress=False)
+    finally:
+        env.close()
+    rec = result.records[0]
+    assert (tmp_path / rec.video).stat().st_size > 1000
+    assert (tmp_path / rec.storyboard).exists() and rec.trace_seconds is not None
+
+
+def test_cli_eval_prints_table(tmp_path, capsys):
+    from ivlr_gym.cli import main
+
+    args = ["eval", "--env", ENV, "--policy", "random", "--episodes", "1", "--no-progress", "--out", str(tmp_path),
+            "--env-kwarg", "wrist=false", "--env-kwarg", "step_budget=5"]
+    assert main(args) == 0
+    assert "| ManiSkill-PickCube | 0: PickCube | 1 | 0.0 |" in capsys.readouterr().out

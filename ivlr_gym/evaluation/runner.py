@@ -97,7 +97,7 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions,
     start = time.perf_counter()
     policy.reset(seed=spec.seed)
     obs, info = env.reset(seed=spec.seed, options={"task_id": spec.task_id, "episode": spec.episode})
-    trace = info.get("trace")
+    trace, trace_seconds = info.get("trace"), info.get("trace_seconds")
     wants = getattr(policy, "needs_images", lambda: True)
     frames = [_frame(obs)] if opts.video else []
     policy_seconds, steps, done = 0.0, 0, False
@@ -121,7 +121,7 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions,
         success=bool(info.get("success", False)),
         length=steps,
         grasp=info.get("grasp"),
-        trace_seconds=info.get("trace_seconds") if trace is not None else None,
+        trace_seconds=trace_seconds,
         policy_ms_per_step=1000.0 * policy_seconds / max(steps, 1),
         wall_seconds=time.perf_counter() - start,
     )
