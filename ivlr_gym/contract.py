@@ -93,3 +93,26 @@ def quat_to_axis_angle(quat_xyzw) -> np.ndarray:
         return np.zeros(3)
     scale = 2.0 * math.atan2(sin_half, w) / sin_half
     return np.array([x * scale, y * scale, z * scale])
+
+
+def axis_angle_to_euler_xyz(rotvec) -> np.ndarray:
+    """Axis-angle → intrinsic XYZ Euler angles (R = Rx(a) Ry(b) Rz(c)).
+
+    ManiSkill's end-effector controllers read their rotation input as XYZ Euler angles; the
+    harness action carries axis-angle, so adapters convert with this (scalar math, per step).
+    """
+    x, y, z = (float(v) for v in rotvec)
+    theta = math.sqrt(x * x + y * y + z * z)
+    if theta < 1e-12:
+        return np.zeros(3)
+    kx, ky, kz = x / theta, y / theta, z / theta
+    s, c = math.sin(theta), math.cos(theta)
+    v = 1.0 - c
+    r00 = c + kx * kx * v
+    r01 = kx * ky * v - kz * s
+    r02 = kx * kz * v + ky * s
+    r12 = ky * kz * v - kx * s
+    r22 = c + kz * kz * v
+    return np.array(
+        [math.atan2(-r12, r22), math.asin(max(-1.0, min(1.0, r02))), math.atan2(-r01, r00)]
+    )

@@ -13,12 +13,11 @@ drift, so instead the expert
    pose from the harness backend and commands the (clipped) pose error to the current waypoint
    as a Δpose action, so controller lag and contact disturbances are corrected every step.
 
-Action conventions (checked against ``mani_skill/agents/controllers/pd_ee_pose.py`` 3.0.x):
-the controller applies ``target_q = delta_q * current_q`` in the robot-base frame with
-``delta_q`` built from *XYZ Euler angles* equal to ``action[3:6] * rot_lower`` — and
-``rot_lower`` is −0.1, so a normalised rotation action turns the hand by −0.1 × action rad.
-The expert therefore sends ``-euler_XYZ(delta) / 0.1``. The planner's gripper value is
-ManiSkill's +1 open / −1 closed; the harness wants −1 open / +1 close, so it is negated.
+Action conventions: the expert speaks the harness action like any policy — Δposition and
+Δ axis-angle in the robot-base frame (±1 ↔ ±0.1 m / rad), gripper −1 open / +1 close; the
+adapter converts to ManiSkill's Euler/sign conventions. The controller applies
+``target_q = delta_q * current_q``, so the rotation error is ``target * current⁻¹``. The
+planner's gripper value is ManiSkill's +1 open / −1 closed, so it is negated.
 """
 
 from __future__ import annotations
@@ -330,8 +329,7 @@ class ManiSkillExpert(ChunkedPolicy):
         angle = np.linalg.norm(rotvec)
         if angle > ROT_SCALE:
             rotvec *= ROT_SCALE / angle
-        euler = Rotation.from_rotvec(rotvec).as_euler("XYZ")  # the controller's parametrisation
-        drot = np.clip(-euler / ROT_SCALE, -1.0, 1.0)  # rot_lower = -0.1 flips the sign
+        drot = rotvec / ROT_SCALE  # harness axis-angle; norm <= 1 after the cap above
         return np.concatenate([dpos, drot, [grip]]).astype(np.float32)
 
     def close(self) -> None:

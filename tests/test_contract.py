@@ -41,3 +41,12 @@ def test_quat_to_axis_angle_matches_scipy_and_handles_antipodes():
         np.testing.assert_allclose(quat_to_axis_angle(q), expected, atol=1e-9)
         np.testing.assert_allclose(quat_to_axis_angle(-q), expected, atol=1e-9)
     np.testing.assert_array_equal(quat_to_axis_angle([0, 0, 0, 1]), np.zeros(3))
+
+
+def test_axis_angle_to_euler_xyz_matches_scipy():
+    from ivlr_gym.contract import axis_angle_to_euler_xyz
+
+    for rv in Rotation.random(20, random_state=2).as_rotvec() * 0.3:
+        expected = Rotation.from_rotvec(rv).as_euler("XYZ")  # intrinsic, as ManiSkill's controller
+        np.testing.assert_allclose(axis_angle_to_euler_xyz(rv), expected, atol=1e-9)
+    np.testing.assert_array_equal(axis_angle_to_euler_xyz(np.zeros(3)), np.zeros(3))

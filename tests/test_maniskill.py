@@ -77,3 +77,22 @@ def test_same_seed_same_scene(stackcube_env):
     stackcube_env.reset(seed=8)
     stackcube_env.reset(seed=7)
     np.testing.assert_array_equal(a, base.privileged_state()["objects"]["cubeA"]["pos"])
+
+
+def test_rotation_action_turns_hand_about_commanded_axis(stackcube_env):
+    """+z axis-angle in the harness turns the TCP positively about the base z axis
+    (ManiSkill's controller itself reads Euler angles with a flipped sign)."""
+    from scipy.spatial.transform import Rotation
+
+    base = stackcube_env.unwrapped
+    stackcube_env.reset(seed=0)
+
+    def tcp_rot():
+        q = to_numpy(base.backend.agent.tcp.pose.q)
+        return Rotation.from_quat(q[[1, 2, 3, 0]])
+
+    before = tcp_rot()
+    for _ in range(4):
+        stackcube_env.step(np.array([0, 0, 0, 0, 0, 0.5, -1], np.float32))
+    turn = (tcp_rot() * before.inv()).as_rotvec()
+    assert turn[2] > 0.04 and np.abs(turn[:2]).max() < 0.3 * turn[2]  # PD lag: ~40 % of 0.2 rad

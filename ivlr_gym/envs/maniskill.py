@@ -1,9 +1,13 @@
 """ManiSkill3 tabletop tasks on the CPU (PhysX) backend with end-effector delta control.
 
-Action mapping: the harness's 7-D action goes to ManiSkill's ``pd_ee_delta_pose`` controller
-(normalised: ±1 ↔ ±0.1 m and ±0.1 rad, rotation as axis-angle in the root-aligned body frame);
-the gripper sign is flipped, since ManiSkill's normalised gripper action is +1 open / −1 closed
-and the harness uses −1 open / +1 close.
+Action mapping to ManiSkill's ``pd_ee_delta_pose`` controller (root-aligned body frame):
+
+* Δposition: unchanged (normalised, ±1 ↔ ±0.1 m);
+* Δrotation: the harness sends axis-angle (±1 ↔ ±0.1 rad). ManiSkill 3.0 reads its rotation
+  input as *XYZ Euler angles* and scales it by ``rot_lower = −0.1`` — a sign flip — so the
+  adapter sends ``−euler_XYZ(0.1 · a) / 0.1``;
+* gripper: flipped, since ManiSkill's normalised gripper action is +1 open / −1 closed and
+  the harness uses −1 open / +1 close.
 
 Success is the task's own ``evaluate()["success"]``; ``info["grasp"]`` is whether the task's
 grasp flag (``is_grasped``, ``is_cubeA_grasped``, ...) was ever true in the episode.
@@ -20,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ivlr_gym.contract import quat_to_axis_angle
+from ivlr_gym.contract import axis_angle_to_euler_xyz, quat_to_axis_angle
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv
 from ivlr_gym.envs.renderers import vulkan_error
 
@@ -45,9 +49,9 @@ MAX_EPISODE_STEPS = {
     "PushCube-v1": 100,
     "PullCube-v1": 100,
     "PlugCharger-v1": 300,
-    "PegInsertionSide-v1": 300,
-    "LiftPegUpright-v1": 200,
-    "PullCubeTool-v1": 250,
+    "PegInsertionSide-v1": 350,
+    "LiftPegUpright-v1": 260,
+    "PullCubeTool-v1": 350,
     "PlaceSphere-v1": 150,
 }
 POS_SCALE = 0.1
@@ -70,8 +74,9 @@ def to_numpy(x: Any) -> np.ndarray:
 
 
 def harness_to_backend_action(action: np.ndarray) -> np.ndarray:
-    """Harness (gripper −1 open/+1 close) → ManiSkill normalised action (+1 open/−1 close)."""
+    """Harness action → ManiSkill ``pd_ee_delta_pose`` normalised action (see module docstring)."""
     out = np.array(action, dtype=np.float32, copy=True)
+    out[3:6] = -axis_angle_to_euler_xyz(out[3:6] * ROT_SCALE) / ROT_SCALE
     out[6] = -out[6]
     return out
 

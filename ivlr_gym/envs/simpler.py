@@ -9,7 +9,8 @@ leaves behind (it breaks later runs with a confusing ``FileNotFoundError``).
 
 Action mapping (``arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos``, un-normalised
 arm): harness Δxyz × 0.05 m and Δ axis-angle × 0.25 rad cover the Bridge dataset's action
-range; gripper flipped (Bridge normalised +1 open / −1 close).
+range; the rotation goes to the controller as XYZ Euler angles (its parametrisation, no scaling
+and so no sign flip here); gripper flipped (Bridge normalised +1 open / −1 close).
 
 Images: the ``3rd_view_camera`` renders at its calibrated 640×480 with the real-image
 greenscreen overlay and is resized to ``image_size``; no wrist camera. Physics steps run in
@@ -25,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ivlr_gym.contract import axis_angle_to_euler_xyz
 from ivlr_gym.envs.maniskill import ManiSkillEnv, grasp_flag, to_numpy
 from ivlr_gym.errors import MissingAssetsError
 from ivlr_gym.trace import resize_image
@@ -75,7 +77,8 @@ def check_assets(paths: dict[str, Path] | None = None) -> None:
 def harness_to_bridge_action(action: np.ndarray) -> np.ndarray:
     """Harness 7-D action in [-1, 1] → Bridge WidowX controller units (m, rad, gripper +1 open)."""
     a = np.asarray(action, dtype=np.float32)
-    return np.concatenate([a[:3] * POS_SCALE, a[3:6] * ROT_SCALE, -a[6:7]]).astype(np.float32)
+    euler = axis_angle_to_euler_xyz(a[3:6] * ROT_SCALE)
+    return np.concatenate([a[:3] * POS_SCALE, euler, -a[6:7]]).astype(np.float32)
 
 
 def bridge_metrics(info: dict[str, Any]) -> tuple[bool, bool]:
