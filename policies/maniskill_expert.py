@@ -32,12 +32,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ivlr_gym.contract import GRIPPER_OPEN
+from ivlr_gym.envs.maniskill import POS_SCALE, ROT_SCALE, to_bool, to_numpy
 from policies.base import ChunkedPolicy
 
-POS_SCALE = 0.1
-"""Metres per unit of normalised Δposition (ManiSkill's ``pd_ee_delta_pose`` bounds)."""
-ROT_SCALE = 0.1
-"""Radians per unit of normalised Δrotation."""
 
 SOLUTIONS = {
     "StackCube-v1": "solveStackCube",
@@ -59,11 +56,8 @@ HELD_OBJECT = {"PlugCharger-v1": "charger", "PegInsertionSide-v1": "peg"}
 
 
 def _np(x: Any) -> np.ndarray:
-    """Batched torch tensor (one env) → numpy array of env 0."""
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    x = np.asarray(x, dtype=np.float64)
-    return x[0] if x.ndim > 1 else x
+    """Batched torch tensor (one env) → float64 numpy array of env 0."""
+    return np.asarray(to_numpy(x), dtype=np.float64)
 
 
 def _base_pose(backend, pose=None) -> tuple[np.ndarray, Rotation]:
@@ -122,7 +116,7 @@ class _Replay(gym.Wrapper):
         self.plan.grip.append(-float(np.asarray(action)[-1]))
         self.plan.segment.append(self.segment)
         obj = getattr(u, self.held) if self.held else None
-        held = obj is not None and bool(_np(u.agent.is_grasping(obj)).reshape(-1)[0])
+        held = obj is not None and to_bool(u.agent.is_grasping(obj))
         self.plan.obj.append(_base_pose(u, obj.pose) if held else None)
         return out
 
@@ -247,7 +241,7 @@ class ManiSkillExpert(ChunkedPolicy):
             except Exception:  # noqa: BLE001  (a planner failure must not end the episode)
                 pass
             plan = replay.plan
-            plan.success = bool(_np(replay.unwrapped.evaluate()["success"]).reshape(-1)[0])
+            plan.success = to_bool(replay.unwrapped.evaluate()["success"])
             if best is None or (plan.success and not best.success) or len(best) == 0:
                 best = plan
             if plan.success:
@@ -309,7 +303,7 @@ class ManiSkillExpert(ChunkedPolicy):
         if plan.obj[i] is None or name is None:
             return plan.pos[i], plan.rot[i]
         obj = getattr(backend, name)
-        if not bool(_np(backend.agent.is_grasping(obj)).reshape(-1)[0]):
+        if not to_bool(backend.agent.is_grasping(obj)):
             return plan.pos[i], plan.rot[i]
         if self._grasp is None or plan.segment[i] != plan.segment[-1]:
             # object pose in the TCP frame; latched during the final (insertion) move, where
