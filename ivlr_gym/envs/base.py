@@ -59,6 +59,8 @@ class SuiteEnv(gym.Env):
     has_wrist: bool = True
     has_grasp_metric: bool = False
     """Whether ``info["grasp"]`` is meaningful (SimplerEnv and ManiSkill report grasping)."""
+    pos_scale: float = 0.05
+    """Metres of end-effector motion per unit of normalised Δposition action."""
 
     def __init__(
         self,
@@ -89,6 +91,7 @@ class SuiteEnv(gym.Env):
         self._elapsed = 0
         self._render_next = True
         self._grasped_ever = False
+        self._last_gripper = -1.0
         self._last_images: dict[str, np.ndarray] = {}
         self._instruction_bytes = np.zeros(INSTRUCTION_BYTES, np.uint8)
 
@@ -153,6 +156,7 @@ class SuiteEnv(gym.Env):
         self._instruction_bytes = encode_text(self.instruction, INSTRUCTION_BYTES)
         self._elapsed = 0
         self._grasped_ever = False
+        self._last_gripper = -1.0
         self._reset_backend(self.episode)
         self._render_next = True
         obs = self._observation()
@@ -162,6 +166,7 @@ class SuiteEnv(gym.Env):
         if self.episode is None:
             raise RuntimeError("call reset() before step()")
         act = validate_action(action)
+        self._last_gripper = float(act[6])
         self._backend_step(act)
         self._elapsed += 1
         success = bool(self._success())
@@ -230,5 +235,17 @@ class SuiteEnv(gym.Env):
     def _grasping(self) -> bool:
         return False
 
-    def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+    def _eef_pos(self) -> np.ndarray:
+        return np.asarray(self._proprio()[:3], dtype=np.float64)
+
+    def _perturb_eef(self, delta: np.ndarray, tol: float = 0.002, max_steps: int = 30) -> np.ndarray:
+        """Drive the end effector to start + delta with position-only actions, gripper held."""
+        start = self._eef_pos()
+        target = start + delta
+        for _ in range(max_steps):
+            err = target - self._eef_pos()
+            if np.linalg.norm(err) < tol:
+                break
+            move = np.clip(err / self.pos_scale, -1.0, 1.0)
+            self._backend_step(np.concatenate([move, np.zeros(3), [self._last_gripper]]).astype(np.float32))
+        return self._eef_pos() - start

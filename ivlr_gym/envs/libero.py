@@ -59,6 +59,7 @@ class LiberoEnv(SuiteEnv):
     """One LIBERO suite; every task of it, official init states, the suite's step budget."""
 
     has_wrist = True
+    pos_scale = 0.05  # robosuite OSC_POSE output_max for position
 
     def __init__(
         self,
@@ -141,7 +142,6 @@ class LiberoEnv(SuiteEnv):
             raise ValueError(
                 f"episode {episode.episode} has no official init state: {self.task_name} has {n}"
             )
-        self._last_gripper = NOOP_ACTION[6]
         sim.seed(episode.seed)
         sim.reset()
         # A soft reset keeps state of the previous episode that the init state does not cover:
@@ -156,7 +156,6 @@ class LiberoEnv(SuiteEnv):
             self._raw_obs, _, _, _ = sim.step(NOOP_ACTION)
 
     def _backend_step(self, action: np.ndarray) -> None:
-        self._last_gripper = action[6]
         self._raw_obs, _, _, _ = self.backend.step(action.astype(np.float64))
 
     def _proprio(self) -> np.ndarray:
@@ -224,18 +223,6 @@ class LiberoEnv(SuiteEnv):
         inner.sim.data.set_joint_qpos(joint, qpos)
         inner.sim.data.set_joint_qvel(joint, np.zeros(6))
         inner.sim.forward()
-
-    def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
-        start = np.array(self._raw_obs["robot0_eef_pos"])
-        target = start + delta
-        grip = float(self._last_gripper)
-        for _ in range(30):
-            err = target - np.asarray(self._raw_obs["robot0_eef_pos"])
-            if np.linalg.norm(err) < 0.002:
-                break
-            move = np.clip(err / 0.05, -1, 1)
-            self._backend_step(np.concatenate([move, np.zeros(3), [grip]]).astype(np.float32))
-        return np.asarray(self._raw_obs["robot0_eef_pos"]) - start
 
     def close(self) -> None:
         if self._sim is not None:

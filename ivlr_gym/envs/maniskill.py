@@ -90,6 +90,7 @@ class ManiSkillEnv(SuiteEnv):
     """One ManiSkill3 task as a single-task suite (``task_id`` is always 0)."""
 
     has_grasp_metric = True
+    pos_scale = POS_SCALE
     control_mode = "pd_ee_delta_pose"
     camera_keys = {"image": "base_camera", "wrist_image": "hand_camera"}
 
@@ -111,7 +112,6 @@ class ManiSkillEnv(SuiteEnv):
         self._ms = self._make_backend(task, backend_kwargs)
         self._info_raw: dict[str, Any] = {}
         self._obs_raw: dict[str, Any] = {}
-        self._last_gripper = -1.0
 
     # ---- backend --------------------------------------------------------------------------
     @staticmethod
@@ -156,10 +156,8 @@ class ManiSkillEnv(SuiteEnv):
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:
         self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed)
-        self._last_gripper = -1.0
 
     def _backend_step(self, action: np.ndarray) -> None:
-        self._last_gripper = float(action[6])
         self._obs_raw, _, _, _, self._info_raw = self._ms.step(harness_to_backend_action(action))
 
     def _proprio(self) -> np.ndarray:
@@ -199,17 +197,6 @@ class ManiSkillEnv(SuiteEnv):
             "evaluate": evaluation,
             "success": bool(evaluation.get("success", False)),
         }
-
-    def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
-        start = to_numpy(self._ms.agent.tcp.pose.p).astype(np.float64)
-        target = start + delta
-        for _ in range(30):
-            err = target - to_numpy(self._ms.agent.tcp.pose.p)
-            if np.linalg.norm(err) < 0.002:
-                break
-            move = np.clip(err / POS_SCALE, -1, 1)
-            self._backend_step(np.concatenate([move, np.zeros(3), [self._last_gripper]]).astype(np.float32))
-        return to_numpy(self._ms.agent.tcp.pose.p) - start
 
     def close(self) -> None:
         if getattr(self, "_ms", None) is not None:

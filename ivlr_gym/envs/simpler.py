@@ -90,6 +90,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
     """One SimplerEnv-WidowX task (Bridge digital twin) under the harness contract."""
 
     control_mode = "arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos"
+    pos_scale = POS_SCALE
     camera_keys = {"image": "3rd_view_camera"}
 
     def __init__(
@@ -125,7 +126,6 @@ class SimplerWidowXEnv(ManiSkillEnv):
         return self._task_instruction
 
     def _backend_step(self, action: np.ndarray) -> None:
-        self._last_gripper = float(action[6])
         _, _, _, _, self._info_raw = self._ms.step(harness_to_bridge_action(action))
 
     def _proprio(self) -> np.ndarray:
@@ -160,13 +160,3 @@ class SimplerWidowXEnv(ManiSkillEnv):
 
     def _grasping(self) -> bool:
         return bridge_metrics(self._info_raw)[1]
-
-    def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
-        start = self._proprio()[:3]
-        for _ in range(10):
-            err = start + delta - self._proprio()[:3]
-            if np.linalg.norm(err) < 0.002:
-                break
-            move = np.clip(err / POS_SCALE, -1, 1)
-            self._backend_step(np.concatenate([move, np.zeros(3), [self._last_gripper]]).astype(np.float32))
-        return self._proprio()[:3] - start
