@@ -111,3 +111,30 @@ def test_gym_make_with_generator_on_real_env():
         check_env(find_trace_wrapper(env), skip_render_check=True)
     finally:
         env.close()
+
+
+def test_evaluate_attaches_the_policys_generator(fake_env):
+    from policies import RandomPolicy
+
+    class PlanningPolicy(RandomPolicy):
+        uses_images = True
+
+        def __init__(self):
+            super().__init__(0, chunk_size=3)
+            self.generator = ListTraceGenerator(2)
+            self.seen_stage_masks = []
+
+        def generate_trace(self, obs):
+            return self.generator.generate_trace(obs)
+
+        def predict_chunk(self, obs):
+            self.seen_stage_masks.append(obs["trace_stage_mask"].tolist())
+            return super().predict_chunk(obs)
+
+    policy = PlanningPolicy()
+    result = ivlr_gym.evaluate(policy, fake_env, episodes=2, tasks=[0], progress=False)
+    assert policy.generator.calls == 2
+    assert all(r.trace_seconds is not None and r.success and r.length == 5 for r in result.records)
+    assert policy.seen_stage_masks[0][:3] == [1, 1, 0]
+    # render on demand: with chunks of 3, images were rendered at reset and after steps 3 only
+    assert fake_env.renders == 2 * 2
