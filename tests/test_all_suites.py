@@ -34,7 +34,8 @@ def test_maniskill_task(task):
     try:
         obs, info = env.reset(seed=0)
         assert obs["image"].shape == (64, 64, 3) and obs["wrist_image"].shape == (64, 64, 3)
-        assert not info["success"] and "grasp" in info
+        assert not info["success"]
+        assert ("grasp" in info) == env.unwrapped.has_grasp_metric
         check_env(env.unwrapped, skip_render_check=True)
     finally:
         env.close()

@@ -10,7 +10,8 @@ Action mapping to ManiSkill's ``pd_ee_delta_pose`` controller (root-aligned body
   the harness uses −1 open / +1 close.
 
 Success is the task's own ``evaluate()["success"]``; ``info["grasp"]`` is whether the task's
-grasp flag (``is_grasped``, ``is_cubeA_grasped``, ...) was ever true in the episode.
+grasp flag (``is_grasped``, ``is_cubeA_grasped``, ...) was ever true in the episode — only on
+tasks whose ``evaluate()`` has one (StackPyramid, LiftPegUpright, PegInsertionSide... do not).
 
 Rendering: the env is made with ``obs_mode="state_dict"`` so physics steps never render;
 camera frames are captured only when the observation is requested
@@ -81,9 +82,14 @@ def harness_to_backend_action(action: np.ndarray) -> np.ndarray:
     return out
 
 
+def grasp_keys(info: dict[str, Any]) -> list[str]:
+    """The task's grasp entries of ``evaluate()`` (``is_grasped``, ``is_cubeA_grasped``...)."""
+    return [k for k in info if k.startswith("is_") and "grasp" in k]
+
+
 def grasp_flag(info: dict[str, Any]) -> bool:
-    """True when any of the task's grasp entries (``is_grasped``, ``is_cubeA_grasped``...) is set."""
-    return any(to_bool(v) for k, v in info.items() if k.startswith("is_") and "grasp" in k)
+    """True when any of the task's grasp entries is set."""
+    return any(to_bool(info[k]) for k in grasp_keys(info))
 
 
 class ManiSkillEnv(SuiteEnv):
@@ -156,6 +162,7 @@ class ManiSkillEnv(SuiteEnv):
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:
         self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed)
+        self.has_grasp_metric = bool(grasp_keys(self._info_raw))
 
     def _backend_step(self, action: np.ndarray) -> None:
         self._obs_raw, _, _, _, self._info_raw = self._ms.step(harness_to_backend_action(action))
