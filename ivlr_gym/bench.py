@@ -28,16 +28,25 @@ class StaticTrace:
         return self.trace
 
 
-def interleaved(a: Callable[[], float], b: Callable[[], float], blocks: int = 5) -> tuple[float, float]:
-    """Median of ``blocks`` alternating measurements of ``a`` and ``b``."""
-    ta, tb = [], []
-    for _ in range(blocks):
-        ta.append(a())
-        tb.append(b())
-    return statistics.median(ta), statistics.median(tb)
+def paired(a: Callable[[], float], b: Callable[[], float], pairs: int = 12) -> tuple[float, float, float]:
+    """Median of ``a``, median of ``b`` and the median of the per-pair ratios b/a.
+
+    Pairs alternate their order (ab, ba, ab, ...) so drift in machine load cancels, and the
+    ratio is taken within each pair, where both sides saw nearly the same machine.
+    """
+    ta, tb, ratios = [], [], []
+    for i in range(pairs):
+        if i % 2 == 0:
+            x, y = a(), b()
+        else:
+            y, x = b(), a()
+        ta.append(x)
+        tb.append(y)
+        ratios.append(y / x)
+    return statistics.median(ta), statistics.median(tb), statistics.median(ratios)
 
 
-def bench_overhead(env_id: str, steps: int, **make_kwargs: Any) -> dict[str, float]:
+def bench_overhead(env_id: str, steps: int, pairs: int = 12, **make_kwargs: Any) -> dict[str, float]:
     """Wrapped step (adapter + TraceWrapper + gymnasium's make wrappers) vs the raw backend step."""
     import gymnasium as gym
 
@@ -46,6 +55,7 @@ def bench_overhead(env_id: str, steps: int, **make_kwargs: Any) -> dict[str, flo
     steps = min(steps, base.max_episode_steps)  # both sides step one episode, no reset inside
     rng = np.random.default_rng(0)
     actions = rng.uniform(-0.3, 0.3, (steps, 7)).astype(np.float32)
+    env.reset(seed=0)  # loads the task, so the backend exists
     raw_step = _raw_stepper(base)
 
     def wrapped_block() -> float:
@@ -65,9 +75,9 @@ def bench_overhead(env_id: str, steps: int, **make_kwargs: Any) -> dict[str, flo
             raw_step(a)
         return (time.perf_counter() - start) / steps
 
-    raw, wrapped = interleaved(raw_block, wrapped_block)
+    raw, wrapped, ratio = paired(raw_block, wrapped_block, pairs)
     env.close()
-    return {"raw_ms": 1e3 * raw, "wrapped_ms": 1e3 * wrapped, "ratio": wrapped / raw}
+    return {"raw_ms": 1e3 * raw, "wrapped_ms": 1e3 * wrapped, "ratio": ratio}
 
 
 def _raw_stepper(base) -> Callable[[np.ndarray], Any]:
@@ -100,9 +110,9 @@ def bench_render_on_demand(steps: int, every: int = 8) -> dict[str, float]:
             env.step(zero)
         return steps / (time.perf_counter() - start)
 
-    every_step, sparse = interleaved(lambda: run(1), lambda: run(every), blocks=3)
+    every_step, sparse, ratio = paired(lambda: run(1), lambda: run(every), pairs=4)
     env.close()
-    return {"steps_per_s_every_step": every_step, f"steps_per_s_every_{every}": sparse, "ratio": sparse / every_step}
+    return {"steps_per_s_every_step": every_step, f"steps_per_s_every_{every}": sparse, "ratio": ratio}
 
 
 def bench_parallel(episodes: int) -> dict[str, float]:
@@ -126,9 +136,9 @@ def main(what: str, args: Any) -> int:
     if what != "env":
         raise SystemExit(f"unknown benchmark {what!r}")
     rows: list[tuple[str, dict[str, float]]] = []
-    rows.append(("overhead ManiSkill StackCube (state)", bench_overhead("IVLR-ManiSkill-StackCube-v0", args.steps, wrist=False)))
+    rows.append(("overhead ManiSkill StackCube (state)", bench_overhead("IVLR-ManiSkill-StackCube-v0", args.steps, pairs=16, wrist=False)))
     if not args.skip_libero:
-        rows.append(("overhead LIBERO-Long task 0 (no cameras)", bench_overhead("IVLR-LiberoLong-v0", args.steps, task_id=0)))
+        rows.append(("overhead LIBERO-Long task 0 (no cameras)", bench_overhead("IVLR-LiberoLong-v0", min(args.steps, 60), pairs=8, task_id=0)))
         rows.append(("render on demand LIBERO-Long (1/8 vs 1/1)", bench_render_on_demand(min(args.steps, 80))))
     if not args.skip_parallel:
         rows.append(("parallel eval ManiSkill PickCube (2 vs 1 workers)", bench_parallel(args.episodes)))

@@ -58,10 +58,11 @@ def validate_action(action, dim: int = ACTION_DIM) -> np.ndarray:
                 f"gripper (1). A batched or chunked action must be split before env.step()."
             )
         arr = arr.reshape(dim)
-    if not np.isfinite(arr).all():
-        bad = [i for i in range(dim) if not np.isfinite(arr[i])]
-        raise ValueError(f"action contains non-finite values at indices {bad}: {arr.tolist()}")
-    return np.clip(arr, -1.0, 1.0)
+    values = arr.tolist()
+    if not math.isfinite(math.fsum(values)):  # one pass; NaN/inf anywhere makes the sum non-finite
+        bad = [i for i, v in enumerate(values) if not math.isfinite(v)]
+        raise ValueError(f"action contains non-finite values at indices {bad}: {values}")
+    return np.array([min(1.0, max(-1.0, v)) for v in values], dtype=np.float32)
 
 
 def image_space(height: int, width: int) -> spaces.Box:

@@ -185,12 +185,11 @@ class SuiteEnv(gym.Env):
     def _observation(self) -> dict[str, np.ndarray]:
         if self._render_next:
             self._last_images = self._render()
-            images = self._last_images
-        else:
-            h, w = self.image_size
-            images = {k: np.zeros((h, w, 3), np.uint8) for k in self._image_keys()}
+            obs = {k: self._last_images[k].copy() for k in self._image_keys()}
+        else:  # zeros say "not rendered"; calloc'd fresh arrays cost next to nothing
+            shape = (*self.image_size, 3)
+            obs = {k: np.zeros(shape, np.uint8) for k in self._image_keys()}
         self._images_fresh = self._render_next
-        obs = {k: images[k].copy() for k in self._image_keys()}
         obs["state"] = np.asarray(self._proprio(), dtype=np.float32)
         obs["instruction"] = self._instruction_bytes.copy()
         return obs

@@ -169,9 +169,9 @@ class ManiSkillEnv(SuiteEnv):
 
     def _proprio(self) -> np.ndarray:
         # The backend step already computed tcp pose and qpos (state_dict obs): reuse them.
-        tcp = to_numpy(self._obs_raw["extra"]["tcp_pose"])
-        qpos = to_numpy(self._obs_raw["agent"]["qpos"])
-        return np.concatenate([tcp[:3], quat_to_axis_angle(tcp[[4, 5, 6, 3]]), qpos[-2:]])
+        x, y, z, qw, qx, qy, qz = self._obs_raw["extra"]["tcp_pose"][0].tolist()
+        fingers = self._obs_raw["agent"]["qpos"][0, -2:].tolist()
+        return np.array([x, y, z, *quat_to_axis_angle((qx, qy, qz, qw)), *fingers], dtype=np.float32)
 
     def _render(self) -> dict[str, np.ndarray]:
         data = self._ms._get_obs_sensor_data()
