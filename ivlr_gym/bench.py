@@ -116,19 +116,26 @@ def bench_render_on_demand(steps: int, every: int = 8) -> dict[str, float]:
 
 
 def bench_parallel(episodes: int) -> dict[str, float]:
-    """Episodes/hour of evaluate() on state-only ManiSkill PickCube with 1 and 2 workers."""
+    """Episodes/hour of evaluate() on state-only ManiSkill PickCube with 1 and 2 workers.
+
+    ``total``: wall clock including worker start-up (spawn, imports, env creation);
+    ``steady``: from the ``w``-th to the last finished episode, i.e. once all workers run.
+    """
     import ivlr_gym
     from policies import RandomPolicy
 
     out = {}
     for workers in (1, 2):
-        start = time.perf_counter()
-        ivlr_gym.evaluate(
+        start = time.time()
+        result = ivlr_gym.evaluate(
             RandomPolicy(), "IVLR-ManiSkill-PickCube-v0", episodes=episodes, workers=workers,
             progress=False, env_kwargs={"wrist": False},
         )
-        out[f"episodes_per_hour_{workers}w"] = episodes * 3600 / (time.perf_counter() - start)
-    out["ratio"] = out["episodes_per_hour_2w"] / out["episodes_per_hour_1w"]
+        done = sorted(r.finished_at for r in result.records)
+        out[f"total_eph_{workers}w"] = episodes * 3600 / (done[-1] - start)
+        out[f"steady_eph_{workers}w"] = (episodes - workers) * 3600 / (done[-1] - done[workers - 1])
+    out["total_ratio"] = out["total_eph_2w"] / out["total_eph_1w"]
+    out["ratio"] = out["steady_eph_2w"] / out["steady_eph_1w"]
     return out
 
 
@@ -141,7 +148,7 @@ def main(what: str, args: Any) -> int:
         rows.append(("overhead LIBERO-Long task 0 (no cameras)", bench_overhead("IVLR-LiberoLong-v0", min(args.steps, 60), pairs=8, task_id=0)))
         rows.append(("render on demand LIBERO-Long (1/8 vs 1/1)", bench_render_on_demand(min(args.steps, 80))))
     if not args.skip_parallel:
-        rows.append(("parallel eval ManiSkill PickCube (2 vs 1 workers)", bench_parallel(args.episodes)))
+        rows.append(("parallel eval ManiSkill PickCube, steady state (2 vs 1 workers)", bench_parallel(args.episodes)))
     print("| benchmark | measurements | ratio |")
     print("|---|---|---|")
     for name, res in rows:

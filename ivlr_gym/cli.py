@@ -121,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
     bn.add_argument("what", choices=["env"])
     bn.add_argument("--steps", type=int, default=100, help="steps per timing block")
-    bn.add_argument("--episodes", type=int, default=8, help="episodes for the parallel benchmark")
+    bn.add_argument("--episodes", type=int, default=24, help="episodes for the parallel benchmark")
     bn.add_argument("--skip-libero", action="store_true")
     bn.add_argument("--skip-parallel", action="store_true")
     bn.set_defaults(fn=_cmd_bench)

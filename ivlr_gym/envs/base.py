@@ -186,7 +186,7 @@ class SuiteEnv(gym.Env):
         if self._render_next:
             self._last_images = self._render()
             obs = {k: self._last_images[k].copy() for k in self._image_keys()}
-        else:  # zeros say "not rendered"; calloc'd fresh arrays cost next to nothing
+        else:  # zeros say "not rendered"; fresh arrays, since callers may keep every obs
             shape = (*self.image_size, 3)
             obs = {k: np.zeros(shape, np.uint8) for k in self._image_keys()}
         self._images_fresh = self._render_next

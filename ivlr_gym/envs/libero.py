@@ -92,6 +92,7 @@ class LiberoEnv(SuiteEnv):
         self._sim_task: int | None = None
         self._init_states: np.ndarray | None = None
         self._raw_obs: dict[str, Any] = {}
+        self._goal_reached = False
 
     # ---- task loading -------------------------------------------------------------------
     def _instruction(self, task_id: int) -> str:
@@ -152,11 +153,13 @@ class LiberoEnv(SuiteEnv):
         for robot in sim.env.robots:
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         self._raw_obs = sim.set_init_state(self._init_states[episode.episode])
+        self._goal_reached = bool(sim.check_success())
         for _ in range(self.settle_steps):
-            self._raw_obs, _, _, _ = sim.step(NOOP_ACTION)
+            self._raw_obs, _, self._goal_reached, _ = sim.step(NOOP_ACTION)
 
     def _backend_step(self, action: np.ndarray) -> None:
-        self._raw_obs, _, _, _ = self.backend.step(action.astype(np.float64))
+        # LIBERO's step already evaluates the BDDL goal (its ``done``): keep it, don't re-check.
+        self._raw_obs, _, self._goal_reached, _ = self.backend.step(action.astype(np.float64))
 
     def _proprio(self) -> np.ndarray:
         o = self._raw_obs
@@ -181,7 +184,7 @@ class LiberoEnv(SuiteEnv):
         return np.ascontiguousarray(image, dtype=np.uint8)
 
     def _success(self) -> bool:
-        return bool(self.backend.check_success())
+        return bool(self._goal_reached)
 
     # ---- privileged access ----------------------------------------------------------------
     def goal_predicates(self) -> list[tuple[list[str], bool]]:
@@ -206,7 +209,7 @@ class LiberoEnv(SuiteEnv):
             "gripper_qpos": np.array(o["robot0_gripper_qpos"]),
             "objects": objects,
             "goal": self.goal_predicates(),
-            "success": self._success(),
+            "success": bool(self.backend.check_success()),
             "sim_state": self.backend.get_sim_state(),
         }
 

@@ -169,8 +169,8 @@ class ManiSkillEnv(SuiteEnv):
 
     def _proprio(self) -> np.ndarray:
         # The backend step already computed tcp pose and qpos (state_dict obs): reuse them.
-        x, y, z, qw, qx, qy, qz = self._obs_raw["extra"]["tcp_pose"][0].tolist()
-        fingers = self._obs_raw["agent"]["qpos"][0, -2:].tolist()
+        x, y, z, qw, qx, qy, qz = self._obs_raw["extra"]["tcp_pose"].tolist()[0]
+        fingers = self._obs_raw["agent"]["qpos"].tolist()[0][-2:]
         return np.array([x, y, z, *quat_to_axis_angle((qx, qy, qz, qw)), *fingers], dtype=np.float32)
 
     def _render(self) -> dict[str, np.ndarray]:

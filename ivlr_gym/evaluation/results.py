@@ -29,6 +29,8 @@ class EpisodeRecord:
     trace_seconds: float | None = None
     policy_ms_per_step: float | None = None
     wall_seconds: float = 0.0
+    finished_at: float | None = None
+    """Unix time the episode ended (throughput measurements, debugging shard timing)."""
     error: str | None = None
     video: str | None = None
     storyboard: str | None = None

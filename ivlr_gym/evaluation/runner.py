@@ -124,6 +124,7 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions,
         trace_seconds=trace_seconds,
         policy_ms_per_step=1000.0 * policy_seconds / max(steps, 1),
         wall_seconds=time.perf_counter() - start,
+        finished_at=time.time(),
     )
     if opts.out_dir is not None:
         stem = Path(opts.out_dir) / f"task{spec.task_id:02d}_ep{spec.episode:03d}"
