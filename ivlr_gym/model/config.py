@@ -1,0 +1,120 @@
+"""Configuration of the IVLR model: one dataclass, presets, validation with clear messages."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+VARIANTS = ("full", "text_only", "vision_only", "no_trace")
+"""The paper's Table 3 rows: interleaved trace, captions only, keyframes only, no trace."""
+
+TINY_BACKBONE: dict[str, Any] = dict(
+    hidden_size=128,
+    intermediate_size=256,
+    num_hidden_layers=2,
+    num_attention_heads=4,
+    num_key_value_heads=2,
+    max_position_embeddings=4096,
+    rms_norm_eps=1e-6,
+    rope_theta=10000.0,
+)
+"""Trains on two CPU cores (≈ 1 M backbone parameters)."""
+
+SHOWO2_1P5B_BACKBONE: dict[str, Any] = dict(
+    hidden_size=1536,
+    intermediate_size=8960,
+    num_hidden_layers=28,
+    num_attention_heads=12,
+    num_key_value_heads=2,
+    max_position_embeddings=32768,
+    rms_norm_eps=1e-6,
+    rope_theta=1000000.0,
+    vocab_size=151936,
+)
+"""Qwen2.5-1.5B, the language model of Show-o2 1.5B (real shapes; weights from a local dir)."""
+
+
+@dataclass
+class IVLRConfig:
+    variant: str = "full"
+    backbone: dict[str, Any] = field(default_factory=lambda: dict(TINY_BACKBONE))
+    """Qwen2Config keyword arguments (``vocab_size`` is taken from the tokenizer when absent)."""
+    codec: dict[str, Any] = field(
+        default_factory=lambda: {"type": "ConvAutoencoder", "latent_channels": 4, "base_channels": 32, "num_down": 3}
+    )
+    """``ivlr_gym.model.codec.build_codec`` config of the image codec."""
+    image_size: int = 64
+    """Square resolution the codec sees (observations and keyframes are resized to it)."""
+    patch_size: int = 2
+    """Latent patch side: tokens per image = (image_size / downsample / patch_size)²."""
+    max_caption_tokens: int = 24
+    max_stages: int = 8
+    chunk_size: int = 8
+    """K: actions decoded per [ACT] query; the policy re-decodes every K steps."""
+    action_dim: int = 7
+    state_dim: int = 8
+    flow_hidden: int = 128
+    flow_depth: int = 2
+    flow_heads: int = 4
+    flow_steps: int = 8
+    sampler: str = "euler"
+    time_shift: float | None = None
+    text_weight: float = 0.1
+    flow_weight: float = 0.1
+    action_weight: float = 1.0
+    """Loss scales: the paper's 0.1 for reasoning (VLM) supervision and 1.0 for actions."""
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"IVLRConfig.variant={self.variant!r}; choose one of {VARIANTS}")
+        if self.sampler not in ("euler", "heun"):
+            raise ValueError(f"IVLRConfig.sampler={self.sampler!r}; choose 'euler' or 'heun'")
+        for name in ("image_size", "patch_size", "max_caption_tokens", "max_stages", "chunk_size", "flow_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"IVLRConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def uses_captions(self) -> bool:
+        return self.variant in ("full", "text_only")
+
+    @property
+    def uses_keyframes(self) -> bool:
+        return self.variant in ("full", "vision_only")
+
+    @property
+    def uses_trace(self) -> bool:
+        return self.variant != "no_trace"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "IVLRConfig":
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown IVLRConfig field(s) {unknown}; known: {sorted(known)}")
+        return cls(**data)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": {},
+    "showo2-1.5b": dict(
+        backbone=dict(SHOWO2_1P5B_BACKBONE),
+        codec={"type": "WanVAECodec", "vae": {}},  # diffusers defaults = the Wan2.1 VAE
+        image_size=256,
+        max_caption_tokens=48,
+        flow_hidden=1024,
+        flow_depth=4,
+        flow_heads=16,
+        flow_steps=25,
+        time_shift=3.0,
+    ),
+}
+
+
+def preset(name: str, **overrides: Any) -> IVLRConfig:
+    """``tiny`` (CPU) or ``showo2-1.5b`` (the paper's shapes), with field overrides."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known: {sorted(PRESETS)}")
+    return IVLRConfig(**{**PRESETS[name], **overrides})

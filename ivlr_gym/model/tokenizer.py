@@ -1,0 +1,48 @@
+"""Tokenizers: a word-level one built from the training texts (tiny preset) or a local HF one.
+
+Both come out as ``transformers.PreTrainedTokenizerFast`` with the trace's special tokens, so
+they save and load with the checkpoint the same way.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Iterable
+
+SPECIAL_TOKENS = {
+    "pad_token": "[PAD]",
+    "unk_token": "[UNK]",
+    "bos_token": "[BOS]",
+}
+TRACE_TOKENS = ("[EOC]", "[IMG]", "[EOT]")
+"""End of caption (text-only traces), a keyframe follows, end of trace."""
+
+
+def build_word_tokenizer(texts: Iterable[str], min_frequency: int = 1):
+    """A lower-cased word-level tokenizer over ``texts`` (instructions and captions)."""
+    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tok = Tokenizer(models.WordLevel(unk_token=SPECIAL_TOKENS["unk_token"]))
+    tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
+    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace(), pre_tokenizers.Punctuation()])
+    specials = list(SPECIAL_TOKENS.values()) + list(TRACE_TOKENS)
+    trainer = trainers.WordLevelTrainer(special_tokens=specials, min_frequency=min_frequency)
+    tok.train_from_iterator(list(texts), trainer=trainer)
+    fast = PreTrainedTokenizerFast(tokenizer_object=tok, **SPECIAL_TOKENS)
+    fast.add_special_tokens({"additional_special_tokens": list(TRACE_TOKENS)})
+    return fast
+
+
+def load_tokenizer(path: str | os.PathLike):
+    """A tokenizer saved with the checkpoint or a local HF model directory (e.g. Qwen2.5)."""
+    from transformers import AutoTokenizer
+
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"tokenizer directory {path} does not exist")
+    tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
+    add = {k: v for k, v in SPECIAL_TOKENS.items() if getattr(tok, k, None) is None}
+    missing = [t for t in TRACE_TOKENS if t not in tok.get_vocab()]
+    if add or missing:
+        tok.add_special_tokens({**add, "additional_special_tokens": missing} if missing else add)
+    return tok
