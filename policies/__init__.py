@@ -10,7 +10,7 @@ from typing import Any
 from policies.base import ChunkedPolicy, Policy
 from policies.random_policy import RandomPolicy
 
-_LAZY = {"ManiSkillExpert": "policies.maniskill_expert"}
+_LAZY = {"ManiSkillExpert": "policies.maniskill_expert", "IVLRPolicy": "policies.ivlr"}
 
 
 def __getattr__(name: str) -> Any:
@@ -21,4 +21,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'policies' has no attribute {name!r}")
 
 
-__all__ = ["ChunkedPolicy", "ManiSkillExpert", "Policy", "RandomPolicy"]
+__all__ = ["ChunkedPolicy", "IVLRPolicy", "ManiSkillExpert", "Policy", "RandomPolicy"]

@@ -30,6 +30,7 @@ SHOWO2_1P5B_BACKBONE: dict[str, Any] = dict(
     rms_norm_eps=1e-6,
     rope_theta=1000000.0,
     vocab_size=151936,
+    tie_word_embeddings=True,
 )
 """Qwen2.5-1.5B, the language model of Show-o2 1.5B (real shapes; weights from a local dir)."""
 

@@ -120,6 +120,9 @@ class IVLRModel(nn.Module):
         self.state_in = nn.Linear(config.state_dim, d)
         self.act_query = nn.Parameter(torch.randn(d) * 0.02)
         self.lm_head = nn.Linear(d, vocab, bias=False)
+        self.tied_lm_head = bool(getattr(backbone.config, "tie_word_embeddings", False))
+        if self.tied_lm_head:  # Qwen2.5-1.5B shares its input embedding with the LM head
+            self.lm_head.weight = backbone.get_input_embeddings().weight
         self.flow_head = FlowHead(
             FlowHeadConfig(self.token_dim, d, config.flow_hidden, config.flow_depth, config.flow_heads)
         )
@@ -490,6 +493,27 @@ class IVLRModel(nn.Module):
         return ode_sample(velocity, x0, steps=cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
 
     # ---- persistence --------------------------------------------------------------------
+    @classmethod
+    def from_backbone(cls, path: str | os.PathLike, config: IVLRConfig, codec=None) -> "IVLRModel":
+        """Start from a local Hugging Face Qwen2 directory (e.g. Show-o2's / Qwen2.5-1.5B's LM):
+        its weights and tokenizer; the trace tokens are added and the embeddings resized."""
+        from transformers import Qwen2ForCausalLM
+
+        from ivlr_gym.model.tokenizer import load_tokenizer
+
+        path = Path(path)
+        if not (path / CONFIG_FILE).exists():
+            raise CheckpointError(f"{path} is not a Hugging Face model directory (no {CONFIG_FILE})")
+        tokenizer = load_tokenizer(path)
+        lm = Qwen2ForCausalLM.from_pretrained(str(path), local_files_only=True, attn_implementation="sdpa")
+        lm.resize_token_embeddings(len(tokenizer))
+        backbone_cfg = {k: v for k, v in lm.config.to_dict().items() if k in config.backbone or k in _QWEN_SHAPE_KEYS}
+        config = IVLRConfig.from_dict({**config.to_dict(), "backbone": backbone_cfg})
+        model = cls(config, tokenizer, codec=codec, backbone=lm.model)
+        if not model.tied_lm_head:
+            model.lm_head.weight.data.copy_(lm.lm_head.weight.data)
+        return model
+
     def save_pretrained(self, folder: str | os.PathLike) -> Path:
         """config.json + model.safetensors (codec and action statistics included) + tokenizer."""
         from safetensors.torch import save_file
@@ -506,6 +530,8 @@ class IVLRModel(nn.Module):
         }
         (folder / CONFIG_FILE).write_text(json.dumps(meta, indent=2, default=str))
         state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        if self.tied_lm_head:  # safetensors stores no shared tensors; it is re-tied on load
+            state.pop("lm_head.weight")
         save_file(state, str(folder / WEIGHTS_FILE), metadata={"format": "pt"})
         self.tokenizer.save_pretrained(str(folder))
         return folder
@@ -543,6 +569,8 @@ class IVLRModel(nn.Module):
         except (SafetensorError, OSError, RuntimeError) as exc:
             raise CheckpointError(f"{folder / WEIGHTS_FILE} is not a readable safetensors file: {exc}") from exc
         expected = model.state_dict()
+        if model.tied_lm_head:
+            expected.pop("lm_head.weight")
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
         wrong = [
@@ -563,7 +591,7 @@ class IVLRModel(nn.Module):
                     if part
                 )
             )
-        model.load_state_dict(state)
+        model.load_state_dict(state, strict=not model.tied_lm_head)
         model.eval()
         return model
 
@@ -578,6 +606,12 @@ def truncate_cache(cache, length: int) -> None:
         cache.crop(-extra)
 
 
+_QWEN_SHAPE_KEYS = (
+    "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads", "num_key_value_heads",
+    "max_position_embeddings", "rms_norm_eps", "rope_theta", "vocab_size", "tie_word_embeddings",
+)
+
+
 class CheckpointError(ValueError):
     """A checkpoint folder that cannot be loaded (missing file, corrupt weights, mismatch)."""
 
@@ -586,22 +620,26 @@ def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> 
     """Parameter counts of a configuration without allocating it (meta device)."""
     from transformers import Qwen2Config, Qwen2Model
 
+    from ivlr_gym.model.codec import build_codec
     from ivlr_gym.model.tokenizer import build_word_tokenizer
 
+    tok = build_word_tokenizer(["a"])
+    small_codec = config.codec.get("type") == "ConvAutoencoder"  # tiny, and it reads its buffers
+    codec = build_codec(dict(config.codec)) if small_codec else None
     with torch.device("meta"):
         kwargs = dict(config.backbone)
         if vocab_size is not None:
             kwargs["vocab_size"] = vocab_size
-        tok = build_word_tokenizer(["a"])
         kwargs.setdefault("vocab_size", len(tok))
         backbone = Qwen2Model(Qwen2Config(**kwargs))
-        model = IVLRModel(config, tok, backbone=backbone)
+        model = IVLRModel(config, tok, codec=codec, backbone=backbone)
     parts = {
         "backbone": sum(p.numel() for p in model.backbone.parameters()),
         "codec": sum(p.numel() for p in model.codec.parameters()),
-        "heads": sum(
+        "heads": sum(  # the LM head is not counted again when tied to the input embedding
             p.numel()
-            for m in (model.lm_head, model.flow_head, model.action_head, model.patch_in, model.time_in, model.state_in)
+            for m in (model.flow_head, model.action_head, model.patch_in, model.time_in, model.state_in)
+            + (() if model.tied_lm_head else (model.lm_head,))
             for p in m.parameters()
         ),
     }

@@ -1,0 +1,1 @@
+"""The IVLR model: image codec, tokenizer, transformer backbone, flow-matching and action heads."""

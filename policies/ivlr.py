@@ -1,0 +1,87 @@
+"""IVLRPolicy: the trace generator the env calls at reset and the closed-loop policy after it.
+
+It acts on the trace it finds in the observation (``trace_*`` keys), not on the one it
+generated: a masked or perturbed trace in obs is what the action decoder sees, which is what
+the stress tests measure. The prefix cache (instruction, o_0, trace) is built on the first
+decode of an episode and rebuilt only if the trace in obs changes; every K steps one chunk is
+decoded against it, and the env is asked for images only on those steps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+
+import numpy as np
+import torch
+
+from ivlr_gym.contract import decode_text
+from ivlr_gym.trace import Trace
+from policies.base import ChunkedPolicy
+
+
+class IVLRPolicy(ChunkedPolicy):
+    """Wraps an :class:`ivlr_gym.model.ivlr.IVLRModel` in the harness's policy protocol."""
+
+    uses_images = True
+
+    def __init__(self, model, temperature: float = 0.0, seed: int = 0) -> None:
+        super().__init__(chunk_size=model.config.chunk_size)
+        self.model = model.eval()
+        self.temperature = temperature
+        self.seed = seed
+        self.name = f"IVLR-{model.config.variant}"
+        self._reset_episode(None)
+
+    @classmethod
+    def from_pretrained(cls, folder: str | os.PathLike, variant: str | None = None, **kwargs) -> "IVLRPolicy":
+        from ivlr_gym.model.ivlr import IVLRModel
+
+        return cls(IVLRModel.from_pretrained(folder, variant=variant), **kwargs)
+
+    def _reset_episode(self, seed: int | None) -> None:
+        self._cache = None
+        self._trace_key: str | None = None
+        self._obs0: np.ndarray | None = None
+        self._generator = torch.Generator().manual_seed(self.seed if seed is None else int(seed) % (2**63))
+
+    # ---- trace generator (called by TraceWrapper at reset) ---------------------------------
+    def generate_trace(self, obs: dict[str, np.ndarray]) -> Trace:
+        instruction = _instruction(obs)
+        trace, _ = self.model.generate_trace(
+            instruction, obs["image"], temperature=self.temperature, generator=self._generator
+        )
+        return trace
+
+    # ---- closed loop ------------------------------------------------------------------------
+    def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self._obs0 is None:  # the first decode of an episode sees the reset observation
+            self._obs0 = np.array(obs["image"])
+        key = _trace_fingerprint(obs)
+        if self._cache is None or key != self._trace_key:
+            trace = Trace.from_obs(obs) if self.model.config.uses_trace else Trace([])
+            self._cache = self.model.build_prefix(
+                _instruction(obs),
+                self._obs0,
+                [s.caption for s in trace.stages],
+                [s.keyframe for s in trace.stages],
+            )
+            self._trace_key = key
+        return self.model.decode_actions(self._cache, obs["image"], obs["state"])
+
+
+def _instruction(obs: dict[str, np.ndarray]) -> str:
+    if "instruction" not in obs:
+        raise KeyError("observation has no 'instruction': IVLRPolicy needs an ivlr-gym env")
+    return decode_text(obs["instruction"])
+
+
+def _trace_fingerprint(obs: dict[str, np.ndarray]) -> str | None:
+    """Digest of the trace arrays in obs (None when the env carries no trace)."""
+    keys = ("trace_text", "trace_keyframes", "trace_stage_mask", "trace_keyframe_mask")
+    if not all(k in obs for k in keys):
+        return None
+    digest = hashlib.blake2b(digest_size=16)
+    for k in keys:
+        digest.update(np.ascontiguousarray(obs[k]).tobytes())
+    return digest.hexdigest()

@@ -1,0 +1,199 @@
+"""The IVLR model on the tiny preset: masks, caching, losses, checkpoints, variants, policy."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ivlr_gym import Trace
+from ivlr_gym.model.config import IVLRConfig, preset
+from ivlr_gym.model.ivlr import CheckpointError, IVLRModel, TraceSample, _Segments
+from ivlr_gym.model.tokenizer import build_word_tokenizer
+
+TEXTS = ["put the bowl on the plate", "grasp the bowl", "place the bowl on the plate", "lift the bowl"]
+INSTR = TEXTS[0]
+
+
+def rng_images(n, seed=0, size=64):
+    return list(np.random.default_rng(seed).integers(0, 255, (n, size, size, 3), dtype=np.uint8))
+
+
+def tiny(variant="full", **kw) -> IVLRModel:
+    torch.manual_seed(0)
+    return IVLRModel(preset("tiny", variant=variant, max_stages=3, flow_steps=3, **kw), build_word_tokenizer(TEXTS)).eval()
+
+
+def sample(seed=0, actions=True) -> TraceSample:
+    o0, k1, k2, o = rng_images(4, seed)
+    acts = np.random.default_rng(seed).normal(size=(8, 7)).astype(np.float32) if actions else None
+    return TraceSample(INSTR, o0, ["grasp the bowl", "place the bowl on the plate"], [k1, k2], o, np.zeros(8), acts)
+
+
+def test_attention_is_causal_and_bidirectional_within_blocks():
+    m = tiny()
+    seq = m._prefix(INSTR, m.encode_images(rng_images(1)[0][None])[0])
+    kfs = [m.encode_images(k[None])[0] for k in rng_images(2, 1)]
+    m._add_trace(seq, ["grasp the bowl", "lift the bowl"], kfs, predict=False, noise=False)
+    embeds = torch.cat(seq.embeds).detach()[None]
+    blocks = torch.as_tensor(seq.block)[None]
+    with torch.no_grad():
+        base = m.run(embeds, blocks)
+        text_pos = [i for i, b in enumerate(seq.block) if b < 0]
+        later = text_pos[-1]  # the [EOT] token
+        changed = embeds.clone()
+        changed[0, later] += 1.0
+        out = m.run(changed, blocks)
+        assert torch.equal(out[0, :later], base[0, :later])  # nothing before it moves
+        block1 = [i for i, b in enumerate(seq.block) if b == 1]
+        inside = embeds.clone()
+        inside[0, block1[-1]] += 1.0  # last token of the first keyframe block
+        out = m.run(inside, blocks)
+        assert (out[0, block1[0]] - base[0, block1[0]]).abs().max() > 1e-4  # an earlier block token sees it
+        assert torch.equal(out[0, : block1[0] - 1], base[0, : block1[0] - 1])  # the text before does not
+
+
+@pytest.mark.parametrize("variant", ["full", "text_only", "vision_only", "no_trace"])
+def test_cached_and_uncached_decoding_agree(variant):
+    m = tiny(variant)
+    o0, k1, k2, o = rng_images(4, 2)
+    caps, kfs = ["grasp the bowl", "lift the bowl"], [k1, k2]
+    state = np.linspace(-1, 1, 8)
+    cache = m.build_prefix(INSTR, o0, caps, kfs)
+    cached = m.decode_actions(cache, o, state)
+    again = m.decode_actions(cache, o, state)  # the cache was cropped back
+    full = m.decode_actions_uncached(INSTR, o0, caps, kfs, o, state)
+    np.testing.assert_allclose(cached, full, atol=1e-5)
+    np.testing.assert_array_equal(cached, again)
+    assert cached.shape == (8, 7)
+
+
+def test_overfitting_one_batch_drives_every_loss_down():
+    m = tiny().train()
+    batch = [sample(0), sample(1)]
+    opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=3e-3)
+    first = None
+    for step in range(120):
+        losses = m.compute_losses(batch, generator=torch.Generator().manual_seed(0))
+        if first is None:
+            first = {k: float(v) for k, v in losses.items()}
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+    last = {k: float(v) for k, v in m.compute_losses(batch, generator=torch.Generator().manual_seed(0)).items()}
+    for key in ("text", "flow", "action"):
+        assert last[key] < 0.3 * first[key], (key, first[key], last[key])
+
+
+def test_generate_trace_returns_valid_trace():
+    m = tiny()
+    trace, cache = m.generate_trace(INSTR, rng_images(1)[0], generator=torch.Generator().manual_seed(0))
+    assert isinstance(trace, Trace) and 1 <= len(trace) <= 3
+    assert all(s.keyframe.shape == (64, 64, 3) and s.keyframe.dtype == np.uint8 for s in trace.stages)
+    assert cache.get_seq_length() > 0
+    text_only, _ = tiny("text_only").generate_trace(INSTR, rng_images(1)[0])
+    assert all(s.keyframe is None for s in text_only.stages)
+    vision_only, _ = tiny("vision_only").generate_trace(INSTR, rng_images(1)[0])
+    assert all(s.caption == "" and s.keyframe is not None for s in vision_only.stages)
+    assert len(tiny("no_trace").generate_trace(INSTR, rng_images(1)[0])[0]) == 0
+
+
+@pytest.mark.parametrize(
+    "variant, change",
+    [("text_only", "keyframes"), ("vision_only", "captions"), ("no_trace", "keyframes"), ("no_trace", "captions")],
+)
+def test_variants_ignore_what_they_should(variant, change):
+    m = tiny(variant)
+    o0, k1, k2, o = rng_images(4, 3)
+    caps, kfs = ["grasp the bowl", "lift the bowl"], [k1, k2]
+    a = m.decode_actions_uncached(INSTR, o0, caps, kfs, o, np.zeros(8))
+    if change == "keyframes":
+        kfs = rng_images(2, 9)
+    else:
+        caps = ["place the bowl on the plate", "put the bowl"]
+    b = m.decode_actions_uncached(INSTR, o0, caps, kfs, o, np.zeros(8))
+    np.testing.assert_array_equal(a, b)
+    full = tiny("full")
+    assert not np.allclose(
+        full.decode_actions_uncached(INSTR, o0, ["grasp the bowl", "lift the bowl"], [k1, k2], o, np.zeros(8)),
+        full.decode_actions_uncached(INSTR, o0, caps, kfs, o, np.zeros(8)),
+    )
+
+
+def test_save_load_same_outputs_and_action_stats(tmp_path):
+    m = tiny()
+    m.set_action_stats(np.arange(7) * 0.1, np.full(7, 2.0))
+    m.save_pretrained(tmp_path / "ckpt")
+    loaded = IVLRModel.from_pretrained(tmp_path / "ckpt")
+    o0, k1, o = rng_images(3, 4)
+    args = (INSTR, o0, ["grasp the bowl"], [k1], o, np.ones(8))
+    np.testing.assert_allclose(loaded.decode_actions_uncached(*args), m.decode_actions_uncached(*args), atol=1e-6)
+    assert loaded.action_std.tolist() == [2.0] * 7
+    assert loaded.tokenizer("grasp the bowl").input_ids == m.tokenizer("grasp the bowl").input_ids
+
+
+def test_corrupt_checkpoints_raise_clear_errors(tmp_path):
+    m = tiny()
+    folder = m.save_pretrained(tmp_path / "ok")
+    with pytest.raises(CheckpointError, match="'full' checkpoint, but variant 'text_only'"):
+        IVLRModel.from_pretrained(folder, variant="text_only")
+    (folder / "model.safetensors").write_bytes(b"\x00" * 64)
+    with pytest.raises(CheckpointError, match="model.safetensors is not a readable safetensors"):
+        IVLRModel.from_pretrained(folder)
+    other = tiny(chunk_size=4).save_pretrained(tmp_path / "other")
+    meta = json.loads((other / "config.json").read_text())
+    meta["ivlr"]["chunk_size"] = 8  # config says 8, weights were saved for 4
+    (other / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=r"wrong shapes .*action_head"):
+        IVLRModel.from_pretrained(other)
+    (other / "config.json").write_text("{")
+    with pytest.raises(CheckpointError, match="is not an IVLR config"):
+        IVLRModel.from_pretrained(other)
+    (other / "tokenizer.json").unlink()
+    with pytest.raises(CheckpointError, match="has no tokenizer.json"):
+        IVLRModel.from_pretrained(other)
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="variant='both'"):
+        IVLRConfig(variant="both")
+    with pytest.raises(ValueError, match="chunk_size must be >= 1"):
+        IVLRConfig(chunk_size=0)
+    with pytest.raises(ValueError, match="image_size=60 must be divisible"):
+        IVLRModel(IVLRConfig(image_size=60), build_word_tokenizer(TEXTS))
+
+
+def test_backbone_from_a_local_hf_directory(tmp_path):
+    from transformers import Qwen2Config, Qwen2ForCausalLM
+
+    tok = build_word_tokenizer(TEXTS)
+    lm = Qwen2ForCausalLM(Qwen2Config(vocab_size=len(tok), hidden_size=64, intermediate_size=128, num_hidden_layers=1,
+                                      num_attention_heads=4, num_key_value_heads=2))
+    lm.save_pretrained(tmp_path / "qwen")
+    tok.save_pretrained(tmp_path / "qwen")
+    m = IVLRModel.from_backbone(tmp_path / "qwen", preset("tiny"))
+    assert m.hidden == 64
+    torch.testing.assert_close(m.backbone.layers[0].mlp.up_proj.weight, lm.model.layers[0].mlp.up_proj.weight)
+    n = lm.lm_head.weight.shape[0]  # loading through the Qwen2 class may add its own eos token
+    torch.testing.assert_close(m.lm_head.weight[:n], lm.lm_head.weight)
+    assert len(m.tokenizer) >= n and m.img_id != m.tokenizer.unk_token_id
+    with pytest.raises(CheckpointError, match="not a Hugging Face model directory"):
+        IVLRModel.from_backbone(tmp_path / "missing", preset("tiny"))
+
+
+def test_policy_acts_on_the_trace_in_obs_and_renders_on_decode_steps():
+    from conftest import FakeSuiteEnv
+    from policies import IVLRPolicy
+    from wrappers import TraceWrapper
+
+    policy = IVLRPolicy(tiny(chunk_size=4))
+    env = TraceWrapper(FakeSuiteEnv(success_at=99, max_episode_steps=50), policy, max_stages=3, keyframe_size=32)
+    policy.reset(seed=0)
+    obs, info = env.reset(seed=0)
+    assert Trace.from_obs(obs).stages[0].caption == info["trace"].stages[0].caption
+    first = policy.act(obs)
+    assert not policy.needs_images()  # 3 actions of the chunk are still queued
+    policy.reset(seed=0)
+    masked = dict(obs)
+    masked["trace_keyframe_mask"] = np.zeros_like(obs["trace_keyframe_mask"])
+    assert not np.allclose(policy.act(masked), first)  # a masked trace in obs changes the actions
