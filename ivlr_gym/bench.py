@@ -139,7 +139,75 @@ def bench_parallel(episodes: int) -> dict[str, float]:
     return out
 
 
+def _bench_model_inputs(stages: int, size: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    images = lambda n: list(rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8))  # noqa: E731
+    captions = [f"stage {i} grasp the red cube and place it" for i in range(stages)]
+    return images(1)[0], captions, images(stages), images(1)[0], rng.normal(size=8)
+
+
+def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
+    """Tiny preset on this CPU: cached vs uncached decoding, 8 vs 2 cached stages, trace
+    generation time, actions/s; parameter counts of both presets (1.5B on the meta device)."""
+    import torch
+
+    from ivlr_gym.model.config import preset
+    from ivlr_gym.model.ivlr import IVLRModel, count_parameters_meta
+    from ivlr_gym.model.tokenizer import build_word_tokenizer
+
+    torch.manual_seed(0)
+    instruction = "pick up the red cube and stack it on top of the green cube"
+    tok = build_word_tokenizer([instruction, "stage grasp the red cube and place it 0 1 2 3 4 5 6 7"])
+    model = IVLRModel(preset("tiny"), tok).eval()
+    size = model.config.image_size
+    rows = []
+
+    def per_chunk(fn) -> Callable[[], float]:
+        def run() -> float:
+            start = time.perf_counter()
+            for _ in range(repeats):
+                fn()
+            return (time.perf_counter() - start) / repeats
+        return run
+
+    o0, caps, kfs, obs, state = _bench_model_inputs(8, size)
+    cache8 = model.build_prefix(instruction, o0, caps, kfs)
+    cached = per_chunk(lambda: model.decode_actions(cache8, obs, state))
+    uncached = per_chunk(lambda: model.decode_actions_uncached(instruction, o0, caps, kfs, obs, state))
+    t_cached, t_full, ratio = paired(cached, uncached, pairs=6)
+    rows.append(("cached vs full-context decoding, 8 stages (speed-up)",
+                 {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_full, "ratio": ratio}))
+    o0, caps2, kfs2, obs, state = _bench_model_inputs(2, size)
+    cache2 = model.build_prefix(instruction, o0, caps2, kfs2)
+    two = per_chunk(lambda: model.decode_actions(cache2, obs, state))
+    t2, t8, ratio = paired(two, cached, pairs=6)
+    rows.append(("cached decode time, 8 vs 2 stages in the cache",
+                 {"ms_2_stages": 1e3 * t2, "ms_8_stages": 1e3 * t8, "ratio": ratio}))
+    start = time.perf_counter()
+    trace, _ = model.generate_trace(instruction, o0, generator=torch.Generator().manual_seed(0), max_stages=8)
+    gen_s = time.perf_counter() - start
+    rows.append(("trace generation, tiny preset (8 stages max)",
+                 {"seconds": gen_s, "stages": float(len(trace)), "flow_steps": float(model.config.flow_steps), "ratio": float("nan")}))
+    rows.append(("closed-loop actions/s, tiny preset (K = 8 per decode)",
+                 {"decode_ms": 1e3 * t8, "ratio": model.config.chunk_size / t8}))
+    for name in ("tiny", "showo2-1.5b"):
+        counts = count_parameters_meta(preset(name), vocab_size=len(tok) if name == "tiny" else None)
+        rows.append((f"parameters, {name} preset (millions)", {k: v / 1e6 for k, v in counts.items() if k != "total"} | {"ratio": counts["total"] / 1e6}))
+    return rows
+
+
+def _print_rows(rows: list[tuple[str, dict[str, float]]]) -> None:
+    print("| benchmark | measurements | ratio |")
+    print("|---|---|---|")
+    for name, res in rows:
+        detail = ", ".join(f"{k}={v:.2f}" for k, v in res.items() if k != "ratio")
+        print(f"| {name} | {detail} | {res['ratio']:.3f} |")
+
+
 def main(what: str, args: Any) -> int:
+    if what == "model":
+        _print_rows(bench_model())
+        return 0
     if what != "env":
         raise SystemExit(f"unknown benchmark {what!r}")
     rows: list[tuple[str, dict[str, float]]] = []
@@ -149,9 +217,5 @@ def main(what: str, args: Any) -> int:
         rows.append(("render on demand LIBERO-Long (1/8 vs 1/1)", bench_render_on_demand(min(args.steps, 80))))
     if not args.skip_parallel:
         rows.append(("parallel eval ManiSkill PickCube, steady state (2 vs 1 workers)", bench_parallel(args.episodes)))
-    print("| benchmark | measurements | ratio |")
-    print("|---|---|---|")
-    for name, res in rows:
-        detail = ", ".join(f"{k}={v:.2f}" for k, v in res.items() if k != "ratio")
-        print(f"| {name} | {detail} | {res['ratio']:.3f} |")
+    _print_rows(rows)
     return 0
