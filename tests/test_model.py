@@ -197,3 +197,15 @@ def test_policy_acts_on_the_trace_in_obs_and_renders_on_decode_steps():
     masked = dict(obs)
     masked["trace_keyframe_mask"] = np.zeros_like(obs["trace_keyframe_mask"])
     assert not np.allclose(policy.act(masked), first)  # a masked trace in obs changes the actions
+
+
+def test_model_with_the_wan_vae_codec():
+    from ivlr_gym.model.codec import WanVAECodec
+
+    torch.manual_seed(0)
+    codec = WanVAECodec.from_config(WanVAECodec.tiny_config())
+    m = IVLRModel(preset("tiny", max_stages=1, flow_steps=2, codec=codec.config_dict()), build_word_tokenizer(TEXTS), codec=codec).eval()
+    trace, _ = m.generate_trace(INSTR, rng_images(1)[0])
+    assert all(s.keyframe is None or s.keyframe.shape == (64, 64, 3) for s in trace.stages)
+    losses = m.compute_losses([sample(0)])
+    assert all(torch.isfinite(v) for v in losses.values())
