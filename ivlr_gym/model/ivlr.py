@@ -315,9 +315,8 @@ class IVLRModel(nn.Module):
         if cfg.uses_trace:
             seqs = []
             for s in samples:
-                o0 = self.encode_images(s.obs0[None])[0]
-                kfs = [self.encode_images(k[None])[0] for k in s.keyframes] if cfg.uses_keyframes else [None] * len(s.captions)
-                seq = self._prefix(s.instruction, o0)
+                seq = self._prefix(s.instruction, self.encode_images(s.obs0[None])[0])
+                kfs = self._keyframe_tokens(s.keyframes, len(s.captions))
                 self._add_trace(seq, s.captions, kfs, predict=True, noise=True, generator=generator)
                 seqs.append(seq)
             hidden = self._run_segments(seqs)
@@ -351,13 +350,22 @@ class IVLRModel(nn.Module):
         losses["total"] = cfg.text_weight * losses["text"] + cfg.flow_weight * losses["flow"] + cfg.action_weight * losses["action"]
         return losses
 
+    def _keyframe_tokens(self, keyframes: Sequence[np.ndarray | None], n: int) -> list[torch.Tensor | None]:
+        """Latent tokens per stage (None where a keyframe is absent or the variant has none)."""
+        if not self.config.uses_keyframes:
+            return [None] * n
+        return [None if k is None else self.encode_images(np.asarray(k)[None])[0] for k in keyframes]
+
+    def _context(self, instruction, obs0, captions, keyframes) -> _Segments:
+        """Instruction, o_0 and the clean trace: the prefix every decode conditions on."""
+        o0 = self.encode_images(np.asarray(obs0)[None])[0] if self.config.uses_trace else None
+        seq = self._prefix(instruction, o0)
+        self._add_trace(seq, captions, self._keyframe_tokens(keyframes, len(captions)), predict=False, noise=False)
+        return seq
+
     def _action_sequence(self, instruction, obs0, captions, keyframes, obs, state) -> _Segments:
         """The full (uncached) context of one decode: prefix + clean trace + execution segment."""
-        cfg = self.config
-        o0 = self.encode_images(np.asarray(obs0)[None])[0] if cfg.uses_trace else None
-        seq = self._prefix(instruction, o0)
-        kfs = [None if k is None else self.encode_images(np.asarray(k)[None])[0] for k in keyframes] if cfg.uses_keyframes else [None] * len(captions)
-        self._add_trace(seq, captions, kfs, predict=False, noise=False)
+        seq = self._context(instruction, obs0, captions, keyframes)
         self._add_execution(seq, self.encode_images(np.asarray(obs)[None])[0], state)
         return seq
 
@@ -370,11 +378,7 @@ class IVLRModel(nn.Module):
     @torch.no_grad()
     def build_prefix(self, instruction: str, obs0: np.ndarray, captions: Sequence[str], keyframes: Sequence[np.ndarray | None]):
         """Run instruction, o_0 and the trace once into a KV cache (the cached context z)."""
-        cfg = self.config
-        o0 = self.encode_images(np.asarray(obs0)[None])[0] if cfg.uses_trace else None
-        seq = self._prefix(instruction, o0)
-        kfs = [None if k is None else self.encode_images(np.asarray(k)[None])[0] for k in keyframes] if cfg.uses_keyframes else [None] * len(captions)
-        self._add_trace(seq, captions, kfs, predict=False, noise=False)
+        seq = self._context(instruction, obs0, captions, keyframes)
         cache = self.new_cache()
         self.run(torch.cat(seq.embeds)[None], torch.as_tensor(seq.block)[None], cache=cache)
         return cache
