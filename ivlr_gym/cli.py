@@ -90,6 +90,73 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args.what, args)
 
 
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from ivlr_gym.data.collect import collect_maniskill
+
+    report = collect_maniskill(
+        args.env, args.n, args.out, seed=args.seed, image_size=args.image_size,
+        wrist=not args.no_wrist, progress=not args.no_progress,
+    )  # fmt: skip
+    print(report.summary())
+    return 0
+
+
+def _cmd_traces_build(args: argparse.Namespace) -> int:
+    from ivlr_gym.data.pseudotrace import build_traces
+
+    report = build_traces(
+        args.file, out_jsonl=args.out, captioner=args.captioner, min_interval=args.min_interval,
+        camera=args.camera, view_transform=args.view_transform,
+    )  # fmt: skip
+    print(report.summary())
+    return 0
+
+
+def _cmd_traces_show(args: argparse.Namespace) -> int:
+    from ivlr_gym.data.pseudotrace import default_traces_path, load_traces
+
+    jsonl = args.traces or default_traces_path(args.file)
+    (demo, trace), = load_traces(jsonl, args.file, ids=[args.demo])
+    trace.storyboard(args.out)
+    print(f"{demo.demo_id}: {len(trace)} stages → {args.out}")
+    for i, stage in enumerate(trace.stages):
+        print(f"  {i + 1}. [{stage.keyframe_index}] {stage.caption}")
+    return 0
+
+
+def _add_data_commands(sub: Any) -> None:
+    """``collect`` and ``traces build|show`` (alias ``annotate`` = ``traces build``)."""
+    co = sub.add_parser("collect", help="record successful expert demos of a ManiSkill env (resumable)")
+    co.add_argument("--env", default=DEFAULT_ENV, help=f"harness env id (default {DEFAULT_ENV})")
+    co.add_argument("-n", type=int, required=True, help="number of demos the file should hold")
+    co.add_argument("--out", required=True, help="LIBERO-layout .hdf5 file (appended to)")
+    co.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds")
+    co.add_argument("--image-size", type=int, default=128)
+    co.add_argument("--no-wrist", action="store_true", help="third-person camera only")
+    co.add_argument("--no-progress", action="store_true")
+    co.set_defaults(fn=_cmd_collect)
+
+    def build_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("file", help="demo .hdf5")
+        p.add_argument("--out", default=None, help="output .jsonl (default traces.jsonl beside the file)")
+        p.add_argument("--captioner", default="privileged", help="captioner name (default privileged)")
+        p.add_argument("--min-interval", type=int, default=None, help="UVD minimum stage length (frames)")
+        p.add_argument("--camera", default=None, help="obs key of the frames (default third-person)")
+        p.add_argument("--view-transform", default="none", choices=["none", "hflip", "vflip", "rot180"])
+        p.set_defaults(fn=_cmd_traces_build)
+
+    tr = sub.add_parser("traces", help="build or show pseudo-traces of a demo file")
+    trs = tr.add_subparsers(dest="traces_command", required=True)
+    build_args(trs.add_parser("build", help="UVD + captions + filters → traces.jsonl"))
+    build_args(sub.add_parser("annotate", help="same as `traces build`"))
+    sh = trs.add_parser("show", help="render one demo's trace storyboard PNG")
+    sh.add_argument("file", help="demo .hdf5")
+    sh.add_argument("--demo", required=True, help="demo id, e.g. demo_0")
+    sh.add_argument("--out", required=True, help="PNG path")
+    sh.add_argument("--traces", default=None, help="traces .jsonl (default traces.jsonl beside the file)")
+    sh.set_defaults(fn=_cmd_traces_show)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ivlr-gym", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -125,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     bn.add_argument("--skip-libero", action="store_true")
     bn.add_argument("--skip-parallel", action="store_true")
     bn.set_defaults(fn=_cmd_bench)
+    _add_data_commands(sub)
     return parser
 
 

@@ -52,6 +52,12 @@ class ChunkedPolicy:
         self.chunk_size = int(chunk_size)
         self._queues: dict[int, deque[np.ndarray]] = {}
 
+    def __deepcopy__(self, memo: dict) -> "ChunkedPolicy":
+        """Shared, not copied: gymnasium deep-copies ``env.spec`` kwargs (where a policy passed
+        as ``trace_generator`` lives) on every ``env.spec`` access and re-make; copying a model
+        there would cost memory and split per-episode state (RNG, caches) between copies."""
+        return self
+
     # ---- subclass hooks -------------------------------------------------------------------
     def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         raise NotImplementedError

@@ -54,3 +54,16 @@ class ImageChecker(RandomPolicy):
     def predict_chunk(self, obs):
         self.saw.append(bool(np.asarray(obs["image"]).any()))
         return super().predict_chunk(obs)
+
+
+class FlakyPolicy(CountingPolicy):
+    """Fails every episode while ``fail`` is set (a transient bug), then behaves."""
+
+    def __init__(self, fail: bool):
+        super().__init__()
+        self.fail = fail
+
+    def predict_chunk(self, obs):
+        if self.fail:
+            raise RuntimeError("transient failure")
+        return super().predict_chunk(obs)

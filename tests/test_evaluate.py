@@ -119,3 +119,24 @@ def test_cli_eval_prints_table(tmp_path, capsys):
             "--env-kwarg", "wrist=false", "--env-kwarg", "step_budget=5"]
     assert main(args) == 0
     assert "| ManiSkill-PickCube | 0: PickCube | 1 | 0.0 |" in capsys.readouterr().out
+
+
+def test_failed_episodes_are_rerun_on_resume(pick_env, tmp_path):
+    from policy_helpers import FlakyPolicy
+
+    ivlr_gym.evaluate(FlakyPolicy(True), pick_env, episodes=2, out_dir=tmp_path, progress=False, on_error="record")
+    again = FlakyPolicy(False)
+    result = ivlr_gym.evaluate(again, pick_env, episodes=2, out_dir=tmp_path, progress=False)
+    assert again.resets == 2 and all(r.error is None for r in result.records)
+    merged = merge_results([tmp_path])
+    assert len(merged.records) == 2 and all(r.error is None for r in merged.records)
+
+
+def test_worker_that_cannot_build_the_env_stops_the_run():
+    from conftest import ListTraceGenerator
+    from wrappers import TraceWrapper
+
+    env = TraceWrapper(gym.make(ENV, **FAST), ListTraceGenerator())  # a spec gymnasium cannot rebuild
+    with pytest.raises(EvaluationError, match="could not build the env"):
+        ivlr_gym.evaluate(CountingPolicy(), env, episodes=2, workers=2, progress=False)
+    env.close()

@@ -175,11 +175,14 @@ class EvalResult:
 
 
 def merge_results(folders: Iterable[str | os.PathLike], out: str | os.PathLike | None = None) -> EvalResult:
-    """Join the episode files of several shards (one record per episode key; first wins)."""
+    """Join the episode files of several shards: one record per episode key, a finished
+    episode over an errored one, otherwise the later record (a rerun's)."""
     seen: dict[tuple, EpisodeRecord] = {}
     for folder in folders:
         for rec in read_records(folder):
-            seen.setdefault(rec.key, rec)
+            old = seen.get(rec.key)
+            if old is None or old.error is not None or rec.error is None:
+                seen[rec.key] = rec
     result = EvalResult(list(seen.values()))
     if out is not None:
         out = Path(out)

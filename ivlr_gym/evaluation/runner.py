@@ -236,7 +236,8 @@ def evaluate(
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         _check_config(out, {"env_id": env_id, "policy": policy_name(policy), "seed": seed})
-        done = {r.key: r for r in read_records(out)}
+        # episodes that errored or whose worker died are run again; the newest record wins
+        done = {r.key: r for r in read_records(out) if r.error is None}
     todo = [s for s in specs if (env_id, s.task_id, s.episode) not in done]
     writer = _Writer(opts.out_dir)
     records = [done[(env_id, s.task_id, s.episode)] for s in specs if (env_id, s.task_id, s.episode) in done]
@@ -265,7 +266,11 @@ def evaluate(
         elif todo:
             if env.spec is None:
                 raise ValueError("workers > 1 needs an env made with gym.make (it rebuilds env.spec)")
-            _run_parallel(env_id, env.spec, policy, todo, workers, opts, base, finish)
+            from wrappers.trace import find_trace_wrapper
+
+            wrapper = find_trace_wrapper(env)
+            rebind = wrapper is not None and wrapper.trace_generator is policy
+            _run_parallel(env_id, env.spec, policy, rebind, todo, workers, opts, base, finish)
     finally:
         bar.close()
     return EvalResult(records, policy_name(policy))
@@ -276,81 +281,123 @@ def _describe(exc: BaseException) -> str:
 
 
 # ---- worker processes ----------------------------------------------------------------------
-def _worker_main(env_id, env_spec, policy, opts, tasks, results) -> None:
+def _worker_main(env_id, env_spec, policy, rebind, opts, tasks, results) -> None:
     """One simulator per process: rebuild the env from its full spec (kwargs, TimeLimit and
-    wrappers included), then run the episodes sent on ``tasks``."""
-    import ivlr_gym  # noqa: F401  (registers the ids in the fresh interpreter)
+    wrappers included), then run the episodes sent on ``tasks``. With ``rebind`` the policy
+    is the env's trace generator, so the unpickled copy in the spec is replaced by it."""
+    try:
+        import ivlr_gym  # noqa: F401  (registers the ids in the fresh interpreter)
+        from wrappers.trace import find_trace_wrapper
 
-    env = prepare_env(gym.make(env_spec), policy)
+        env = gym.make(env_spec)
+        if rebind:
+            find_trace_wrapper(env).trace_generator = policy
+        env = prepare_env(env, policy)
+    except Exception as exc:  # the same failure would repeat in every worker: stop the run
+        results.put(("fatal", (_describe(exc), traceback.format_exc())))
+        return
     while True:
         spec = tasks.get()
         if spec is None:
             break
         try:
             rec = run_episode(env, policy, spec, opts, env_id)
-            results.put(("ok", asdict(rec)))
+            results.put(("ok", (asdict(spec), asdict(rec))))
         except Exception as exc:
             results.put(("error", (asdict(spec), _describe(exc), traceback.format_exc())))
     env.close()
 
 
-def _run_parallel(env_id, env_spec, policy, todo, workers, opts, base, finish) -> None:
+@dataclass
+class _Slot:
+    proc: Any
+    tasks: Any
+    spec: EpisodeSpec | None = None
+
+
+def _run_parallel(env_id, env_spec, policy, rebind, todo, workers, opts, base, finish) -> None:
+    """Hand episodes to ``workers`` processes; a process that dies costs only its episode.
+
+    Before a dead worker's episode is recorded as failed the result queue is drained, so a
+    result sent just before dying still counts; results for episodes no worker holds any
+    more are ignored rather than trusted.
+    """
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
     pending = list(reversed(todo))
-    slots: dict[int, dict[str, Any]] = {}
+    slots: dict[int, _Slot] = {}
 
     def start(wid: int) -> None:
         tasks = ctx.Queue()
         proc = ctx.Process(
-            target=_worker_main, args=(env_id, env_spec, policy, opts, tasks, results), daemon=True
+            target=_worker_main, args=(env_id, env_spec, policy, rebind, opts, tasks, results), daemon=True
         )
         proc.start()
-        slots[wid] = {"proc": proc, "tasks": tasks, "spec": None}
+        slots[wid] = _Slot(proc, tasks)
         feed(wid)
 
     def feed(wid: int) -> None:
         slot = slots[wid]
-        slot["spec"] = pending.pop() if pending else None
-        slot["tasks"].put(slot["spec"])
+        slot.spec = pending.pop() if pending else None
+        slot.tasks.put(slot.spec)
 
-    def slot_of(spec_dict: dict[str, Any]) -> int:
+    def holder(spec_dict: dict[str, Any]) -> int | None:
         for wid, slot in slots.items():
-            if slot["spec"] is not None and asdict(slot["spec"]) == spec_dict:
+            if slot.spec is not None and asdict(slot.spec) == spec_dict:
                 return wid
-        raise RuntimeError(f"result for an episode no worker holds: {spec_dict}")
+        return None
+
+    def handle(kind: str, payload: Any) -> None:
+        if kind == "fatal":
+            message, tb = payload
+            raise EvaluationError(
+                f"a worker could not build the env from env.spec ({message}). Make the env with "
+                f"gym.make(id, ...) (a hand-applied TraceWrapper cannot be rebuilt: pass "
+                f"trace_generator= to gym.make, or let evaluate() attach the policy's).\n{tb}"
+            )
+        spec_dict = payload[0]
+        wid = holder(spec_dict)
+        if wid is None:  # already recorded (its worker was declared dead): ignore
+            return
+        if kind == "ok":
+            finish(EpisodeRecord.from_dict(payload[1]))
+        elif opts.on_error == "raise":
+            raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{payload[2]}")
+        else:
+            finish(_failed_record(env_id, base.suite, base.task_names, EpisodeSpec(**spec_dict), payload[1]))
+        feed(wid)
+
+    def drain() -> None:
+        while True:
+            try:
+                handle(*results.get_nowait())
+            except queue_mod.Empty:
+                return
 
     for wid in range(min(workers, len(todo))):
         start(wid)
     try:
-        while any(s["spec"] is not None for s in slots.values()):
+        while any(s.spec is not None for s in slots.values()):
             try:
-                kind, payload = results.get(timeout=0.5)
+                handle(*results.get(timeout=0.5))
             except queue_mod.Empty:
-                for wid, slot in list(slots.items()):
-                    if slot["spec"] is not None and not slot["proc"].is_alive():
-                        spec = slot["spec"]
-                        err = f"worker process died (exit code {slot['proc'].exitcode})"
-                        finish(_failed_record(env_id, base.suite, base.task_names, spec, err))
-                        slot["spec"] = None
-                        if pending:
-                            start(wid)
-                continue
-            if kind == "ok":
-                wid = slot_of({k: payload[k] for k in ("task_id", "episode", "seed")})
-                finish(EpisodeRecord.from_dict(payload))
-            else:
-                spec_dict, message, tb = payload
-                wid = slot_of(spec_dict)
-                if opts.on_error == "raise":
-                    raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{tb}")
-                finish(_failed_record(env_id, base.suite, base.task_names, EpisodeSpec(**spec_dict), message))
-            feed(wid)
+                pass
+            for wid, slot in list(slots.items()):
+                if slot.spec is not None and not slot.proc.is_alive():
+                    time.sleep(0.1)  # let a result the worker sent before dying arrive
+                    drain()
+                    if slot.spec is None or slot.proc is not slots[wid].proc:
+                        continue
+                    err = f"worker process died (exit code {slot.proc.exitcode})"
+                    finish(_failed_record(env_id, base.suite, base.task_names, slot.spec, err))
+                    slot.spec = None
+                    if pending:
+                        start(wid)
     finally:
         for slot in slots.values():
-            if slot["proc"].is_alive():
-                slot["tasks"].put(None)
+            if slot.proc.is_alive():
+                slot.tasks.put(None)
         for slot in slots.values():
-            slot["proc"].join(timeout=10)
-            if slot["proc"].is_alive():
-                slot["proc"].terminate()
+            slot.proc.join(timeout=10)
+            if slot.proc.is_alive():
+                slot.proc.terminate()

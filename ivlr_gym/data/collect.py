@@ -1,0 +1,342 @@
+"""Offline demonstrations for the ManiSkill3 tasks: roll out the scripted expert, keep successes.
+
+Why the expert and not ManiSkill's joint-space motion-planning trajectories: the harness acts
+through a normalised 7-D end-effector action, and a demo is only useful for training if its
+actions are the ones a policy would send. :class:`policies.maniskill_expert.ManiSkillExpert`
+plans with ManiSkill's own ``solve`` functions (mplib) and tracks the plan closed-loop *through
+the harness action*, so the recorded actions replay in the harness env from the episode seed.
+
+What a demo holds (LIBERO/robomimic layout, see :mod:`ivlr_gym.data.demo`), with L = T + 1
+observation steps (the initial observation plus one after every action — UVD needs the final
+frame as the goal):
+
+* ``obs/agentview_rgb`` (L, H, W, 3) third-person camera (harness ``obs["image"]``),
+  ``obs/eye_in_hand_rgb`` wrist camera when the env has one,
+  ``obs/ee_states`` (L, 6) TCP position + axis-angle, ``obs/gripper_states`` (L, 2) fingers;
+* ``actions`` (T, 7) harness actions;
+* ``privileged/...`` (L, ...) ``objects/<actor>/pos``, ``objects/<actor>/quat_wxyz``,
+  ``tcp_pos``, ``tcp_quat_wxyz``, ``qpos`` and ``evaluate/<key>`` for every entry of the
+  task's ``evaluate()``.
+
+Demo ids are ``demo_<k>`` for seed index k (episode seed ``episode_seed(seed, 0, k)``, stored
+in the metadata), so a re-run of :func:`collect_maniskill` only plays the indices that are
+missing from the file. Failed episodes are not stored; being deterministic, a re-run retries
+(and fails) them again, bounded by ``max_attempts``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.envs.base import episode_seed
+
+COLLECTOR = "ManiSkillExpert"
+
+
+@dataclass
+class CollectReport:
+    """What one :func:`collect_maniskill` call did."""
+
+    env_id: str
+    out_path: str
+    written: list[str] = field(default_factory=list)
+    """Demo ids added by this call."""
+    skipped: list[str] = field(default_factory=list)
+    """Demo ids already in the file (resumed)."""
+    failed_seeds: list[int] = field(default_factory=list)
+    """Episode seeds whose rollout did not succeed (not stored)."""
+    attempts: int = 0
+    seconds: float = 0.0
+    steps: int = 0
+
+    @property
+    def success_rate(self) -> float:
+        """Successful rollouts / rollouts played by this call (NaN if none was played)."""
+        return len(self.written) / self.attempts if self.attempts else float("nan")
+
+    @property
+    def demos_per_hour(self) -> float:
+        """Stored demos per hour of wall time of this call (images, planning and writing included)."""
+        return 3600.0 * len(self.written) / self.seconds if self.seconds > 0 else float("nan")
+
+    def summary(self) -> str:
+        return (
+            f"{self.env_id}: wrote {len(self.written)} demos ({len(self.skipped)} already present), "
+            f"{self.attempts} rollouts, success rate {self.success_rate:.2f}, "
+            f"{self.demos_per_hour:.0f} demos/hour, {self.steps} steps in {self.seconds:.1f} s "
+            f"→ {self.out_path}"
+        )
+
+
+def demo_id_for(index: int) -> str:
+    """The demo id of seed index ``index``."""
+    return f"demo_{int(index)}"
+
+
+def _stack(steps: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Per-step nested dicts → flat ``a/b`` keys of stacked arrays."""
+    flat: dict[str, list[np.ndarray]] = {}
+
+    def walk(d: dict[str, Any], prefix: str, i: int) -> None:
+        for key, value in d.items():
+            name = f"{prefix}{key}"
+            if isinstance(value, dict):
+                walk(value, name + "/", i)
+            elif isinstance(value, (bool, int, float, np.ndarray, np.generic)):
+                flat.setdefault(name, []).append(np.asarray(value))
+
+    for i, step in enumerate(steps):
+        walk(step, "", i)
+    out = {}
+    for key, values in flat.items():
+        if len(values) != len(steps):
+            continue  # an entry that is not present at every step cannot be stacked
+        arr = np.stack(values)
+        if arr.dtype == np.float64:
+            arr = arr.astype(np.float32)
+        out[key] = arr
+    return out
+
+
+def privileged_step(env: Any) -> dict[str, Any]:
+    """The privileged state of the harness env now, as nested arrays (no Python-only values)."""
+    state = dict(getattr(env, "unwrapped", env).privileged_state())
+    state.pop("success", None)  # evaluate/success holds it
+    return state
+
+
+def rollout(env: Any, expert: Any, seed: int, images: bool = True) -> tuple[Demo, bool]:
+    """Play one expert episode from ``seed``; return the recorded demo (id ``"rollout"``) and success."""
+    inner = env.unwrapped
+    obs, info = env.reset(seed=int(seed))
+    expert.reset(int(seed))
+    inner.request_images(images)
+    frames: dict[str, list[np.ndarray]] = {"agentview_rgb": [], "eye_in_hand_rgb": []}
+    states, actions, priv = [], [], []
+
+    def record(o: dict[str, np.ndarray]) -> None:
+        if images:
+            frames["agentview_rgb"].append(o["image"])
+            if "wrist_image" in o:
+                frames["eye_in_hand_rgb"].append(o["wrist_image"])
+        states.append(np.asarray(o["state"], np.float32))
+        priv.append(privileged_step(env))
+
+    record(obs)
+    success = False
+    while True:
+        action = np.asarray(expert.act(obs), np.float32)
+        actions.append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        record(obs)
+        success = bool(info.get("success", False))
+        if terminated or truncated:
+            break
+    state = np.stack(states)
+    obs_out = {k: np.stack(v) for k, v in frames.items() if v}
+    obs_out["ee_states"] = state[:, :6]
+    obs_out["gripper_states"] = state[:, 6:8]
+    demo = Demo(
+        demo_id="rollout",
+        actions=np.stack(actions),
+        obs=obs_out,
+        instruction=inner.instruction,
+        success=success,
+        dones=np.zeros(len(actions), np.uint8),
+        rewards=np.zeros(len(actions), np.float32),
+        privileged=_stack(priv),
+    )
+    demo.rewards[-1] = float(success)
+    demo.dones[-1] = int(success)
+    return demo, success
+
+
+def _make_env(env_id: str, image_size: int, wrist: bool) -> Any:
+    import gymnasium as gym
+
+    import ivlr_gym  # noqa: F401  (registers the IVLR ids)
+
+    if not env_id.startswith("IVLR-ManiSkill-"):
+        raise ValueError(
+            f"collect_maniskill needs a harness ManiSkill env id like "
+            f"'IVLR-ManiSkill-StackCube-v0', got {env_id!r}; list them with `ivlr-gym list-envs`"
+        )
+    return gym.make(env_id, image_size=image_size, wrist=wrist)
+
+
+def _existing(out_path: Path, env_id: str, seed: int) -> set[str]:
+    if not out_path.exists():
+        return set()
+    ids = demo_ids(out_path)
+    if not ids:
+        return set()
+    first = read_demos(out_path, keys=["ee_states"], ids=ids[:1])[0]
+    if first.env_id != env_id:
+        raise DemoFormatError(
+            f"{out_path} holds demos of {first.env_id!r}, not {env_id!r}; collect each env into "
+            "its own file (--out)"
+        )
+    base = first.metadata.get("base_seed")
+    if base is not None and int(base) != int(seed):
+        raise DemoFormatError(
+            f"{out_path} was collected with --seed {base}, not {seed}; demo ids would mean other "
+            f"episodes. Re-run with --seed {base} or write to a new file"
+        )
+    return set(ids)
+
+
+def collect_maniskill(
+    env_id: str,
+    n: int,
+    out_path: str | Path,
+    seed: int = 0,
+    image_size: int = 128,
+    wrist: bool = True,
+    progress: bool = True,
+    max_attempts: int | None = None,
+) -> CollectReport:
+    """Collect ``n`` successful expert demos of ``env_id`` into ``out_path`` (resumable).
+
+    Seed indices k = 0, 1, ... are tried in order; ``demo_<k>`` already in the file are
+    skipped, failures are skipped too, until the file holds ``n`` demos of this collection or
+    ``max_attempts`` (default ``2 n + 10``) rollouts were played by this call.
+
+    Raises:
+        ValueError: ``env_id`` is not a harness ManiSkill id.
+        DemoFormatError: ``out_path`` holds another env's demos or another ``seed``'s.
+    """
+    from tqdm.auto import tqdm
+
+    from policies.maniskill_expert import ManiSkillExpert
+
+    out_path = Path(out_path)
+    present = _existing(out_path, env_id, seed)
+    report = CollectReport(env_id=env_id, out_path=str(out_path))
+    have = len(present)
+    if have >= n:
+        report.skipped = sorted(present)
+        return report
+    limit = max_attempts if max_attempts is not None else 2 * n + 10
+    t0 = time.perf_counter()
+    env = _make_env(env_id, image_size, wrist)
+    expert = ManiSkillExpert()
+    expert.bind(env)
+    bar = tqdm(total=n, initial=have, disable=not progress, desc=f"collect {env_id}")
+    try:
+        k = 0
+        while have < n and report.attempts < limit:
+            demo_id = demo_id_for(k)
+            if demo_id in present:
+                report.skipped.append(demo_id)
+                k += 1
+                continue
+            s = episode_seed(seed, 0, k)
+            demo, ok = rollout(env, expert, s)
+            report.attempts += 1
+            report.steps += demo.num_steps
+            if ok:
+                demo.demo_id = demo_id
+                demo.env_id = env_id
+                demo.metadata = {
+                    "episode_seed": s,
+                    "seed_index": k,
+                    "base_seed": int(seed),
+                    "collector": COLLECTOR,
+                    "image_size": int(image_size),
+                    "wrist": bool(wrist),
+                    "backend_id": env.unwrapped.backend_id,
+                }
+                write_demos(out_path, [demo])
+                report.written.append(demo_id)
+                have += 1
+                bar.update(1)
+            else:
+                report.failed_seeds.append(s)
+            bar.set_postfix(rollouts=report.attempts, failed=len(report.failed_seeds))
+            k += 1
+    finally:
+        bar.close()
+        expert.close()
+        env.close()
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+@dataclass
+class ReplayResult:
+    """Outcome of replaying a stored demo's actions from its seed."""
+
+    success: bool
+    steps: int
+    max_object_deviation: float
+    """Largest distance (m) between a replayed and the recorded object position, any step."""
+    max_tcp_deviation: float
+
+    @property
+    def deterministic(self) -> bool:
+        return self.max_object_deviation < 1e-4 and self.max_tcp_deviation < 1e-4
+
+
+def replay_check(demo: Demo, env_id: str | None = None, env: Any = None) -> ReplayResult:
+    """Reset the harness env with the demo's seed, replay its actions, compare the states.
+
+    ``env`` (a harness ManiSkill env) is reused when given; otherwise one is made for
+    ``env_id`` (default ``demo.env_id``) without cameras being rendered.
+    """
+    seed = demo.metadata.get("episode_seed")
+    if seed is None:
+        raise DemoFormatError(
+            f"demo {demo.demo_id!r} has no 'episode_seed' in its metadata; only demos written by "
+            "collect_maniskill can be replayed from a seed"
+        )
+    own = env is None
+    if own:
+        env = _make_env(
+            env_id or demo.env_id,
+            int(demo.metadata.get("image_size", 64)),
+            bool(demo.metadata.get("wrist", True)),  # panda_wristcam vs panda: other dynamics
+        )
+    try:
+        env.reset(seed=int(seed))
+        env.unwrapped.request_images(False)
+        objects = sorted(
+            k[len("objects/"):-len("/pos")] for k in demo.privileged if k.startswith("objects/") and k.endswith("/pos")
+        )
+        dev_obj = dev_tcp = 0.0
+        success, steps = False, 0
+
+        def compare(i: int) -> None:
+            nonlocal dev_obj, dev_tcp
+            if i >= len(demo.privileged.get("tcp_pos", ())):
+                return
+            state = privileged_step(env)
+            dev_tcp = max(dev_tcp, float(np.linalg.norm(state["tcp_pos"] - demo.privileged["tcp_pos"][i])))
+            for name in objects:
+                now = state["objects"].get(name)
+                if now is not None:
+                    ref = demo.privileged[f"objects/{name}/pos"][i]
+                    dev_obj = max(dev_obj, float(np.linalg.norm(now["pos"] - ref)))
+
+        compare(0)
+        for i, action in enumerate(demo.actions):
+            _, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            compare(i + 1)
+            success = bool(info.get("success", False))
+            if terminated or truncated:
+                break
+        return ReplayResult(success, steps, dev_obj, dev_tcp)
+    finally:
+        if own:
+            env.close()
+
+
+def replay_demo(demo: Demo, env_id: str | None = None, env: Any = None) -> bool:
+    """Whether replaying ``demo``'s actions from its stored seed succeeds (see :func:`replay_check`)."""
+    return replay_check(demo, env_id, env).success

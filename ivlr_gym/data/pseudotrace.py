@@ -1,0 +1,226 @@
+"""Pseudo-traces (paper §3.4, Appendix A): demos → UVD stages → captions → filters → traces.jsonl.
+
+For every demo of an HDF5 file:
+
+1. camera-view normalisation of its third-person frames (:data:`VIEW_TRANSFORMS`; e.g. the
+   180° rotation LIBERO's agentview needs), recorded as metadata;
+2. UVD boundaries on those frames (:func:`ivlr_gym.data.uvd.segment_frames`); the keyframe of
+   each stage is its segment's last frame;
+3. one record per segment from the captioner (default: privileged state);
+4. :func:`ivlr_gym.data.filters.apply_filters` against the scene's objects and the instruction;
+5. one JSON line in ``traces.jsonl`` beside the HDF5.
+
+Why JSON lines and keyframe *indices* rather than images: the frames are already in the HDF5;
+storing indices keeps the annotation file small, diffable and re-linkable to the demo, and
+:func:`load_traces` cuts the keyframes out again (after the same view transform).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ivlr_gym.data.captioners import Captioner, make_captioner
+from ivlr_gym.data.demo import Demo, read_demos
+from ivlr_gym.data.embedders import Embedder
+from ivlr_gym.data.filters import FilterConfig, apply_filters
+from ivlr_gym.data.uvd import UVDConfig, segment_frames, segments
+from ivlr_gym.errors import TraceFormatError
+from ivlr_gym.trace import Trace
+
+TRACES_FILE = "traces.jsonl"
+
+VIEW_TRANSFORMS = ("none", "hflip", "vflip", "rot180")
+"""Camera-view normalisations applied before segmentation and captioning."""
+
+
+def normalize_view(frames: np.ndarray, transform: str) -> np.ndarray:
+    """Apply a :data:`VIEW_TRANSFORMS` entry to uint8 (L, H, W, 3) frames."""
+    if transform == "none":
+        return frames
+    if transform == "hflip":
+        return np.ascontiguousarray(frames[:, :, ::-1])
+    if transform == "vflip":
+        return np.ascontiguousarray(frames[:, ::-1])
+    if transform == "rot180":
+        return np.ascontiguousarray(frames[:, ::-1, ::-1])
+    raise ValueError(f"unknown view transform {transform!r}; use one of {VIEW_TRANSFORMS}")
+
+
+def default_traces_path(h5_path: str | Path) -> Path:
+    """``traces.jsonl`` beside the HDF5 file."""
+    return Path(h5_path).with_name(TRACES_FILE)
+
+
+@dataclass
+class TraceBuildReport:
+    """What :func:`build_traces` did."""
+
+    out_path: str
+    demos: int = 0
+    stages_raw: int = 0
+    stages_kept: int = 0
+    rejections: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        rej = ", ".join(f"{k}={v}" for k, v in sorted(self.rejections.items())) or "none"
+        return (
+            f"{self.demos} demos, kept {self.stages_kept}/{self.stages_raw} stages "
+            f"(rejected: {rej}) in {self.seconds:.1f} s → {self.out_path}"
+        )
+
+
+def trace_line(
+    demo: Demo,
+    captioner: Captioner,
+    embedder: Embedder | None = None,
+    uvd: UVDConfig | None = None,
+    camera: str | None = None,
+    view_transform: str = "none",
+    filter_config: FilterConfig | None = None,
+) -> dict[str, Any]:
+    """The ``traces.jsonl`` entry (a dict) for one demo."""
+    uvd = uvd or UVDConfig()
+    frames = normalize_view(demo.frames(camera), view_transform)
+    boundaries = segment_frames(frames, embedder, uvd)
+    segs = segments(boundaries)
+    raw = captioner.caption(demo, segs, frames)
+    kept, report = apply_filters(raw, captioner.scene_objects(demo), demo.instruction, filter_config)
+    camera_key = camera or next((k for k in demo.obs if demo.obs[k] is demo.frames()), None)
+    return {
+        "demo_id": demo.demo_id,
+        "env_id": demo.env_id,
+        "instruction": demo.instruction,
+        "annotator": captioner.name,
+        "stages": kept,
+        "boundaries": [int(b) for b in boundaries],
+        "keyframe_indices": [r["keyframe_index"] for r in kept],
+        "raw": [r if isinstance(r, dict) else str(r) for r in raw],
+        "filter": {
+            "summary": report.summary(),
+            "total": report.total,
+            "kept": report.kept,
+            "counts": {k: v for k, v in report.counts.items() if v},
+            "rejected": [{"stage_id": s, "reason": r} for s, r in report.rejected],
+            "details": list(report.details),
+        },
+        "preprocessing": {
+            "camera": camera_key,
+            "view_transform": view_transform,
+            "frame_shape": list(frames.shape[1:]),
+        },
+        "uvd": {**asdict(uvd), "embedder": type(embedder).__name__ if embedder else "PooledColorEmbedder"},
+    }
+
+
+def build_traces(
+    h5_path: str | Path,
+    out_jsonl: str | Path | None = None,
+    embedder: Embedder | None = None,
+    captioner: Captioner | str | None = None,
+    min_interval: int | None = None,
+    uvd: UVDConfig | None = None,
+    camera: str | None = None,
+    view_transform: str = "none",
+    ids: Sequence[str] | None = None,
+    filter_config: FilterConfig | None = None,
+) -> TraceBuildReport:
+    """Annotate every demo of ``h5_path`` and write ``traces.jsonl`` (overwritten).
+
+    Args:
+        out_jsonl: default ``traces.jsonl`` beside the HDF5.
+        embedder: UVD embedder (default the weight-free :class:`PooledColorEmbedder`).
+        captioner: a :class:`Captioner`, a name of :data:`ivlr_gym.data.captioners.CAPTIONERS`,
+            or None (privileged state).
+        min_interval: UVD's minimum stage length in frames (default :class:`UVDConfig`'s).
+        uvd: full UVD settings (``min_interval`` overrides its field when given).
+        camera: obs key of the frames to segment (default the third-person camera).
+        view_transform: a :data:`VIEW_TRANSFORMS` entry applied before UVD and captioning.
+    """
+    if view_transform not in VIEW_TRANSFORMS:
+        raise ValueError(f"unknown view transform {view_transform!r}; use one of {VIEW_TRANSFORMS}")
+    t0 = time.perf_counter()
+    cap = make_captioner(captioner)
+    cfg = uvd or UVDConfig()
+    if min_interval is not None:
+        cfg = UVDConfig(**{**asdict(cfg), "min_interval": int(min_interval)})
+    out = Path(out_jsonl) if out_jsonl is not None else default_traces_path(h5_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    report = TraceBuildReport(out_path=str(out))
+    tmp = out.with_suffix(out.suffix + ".partial")
+    with tmp.open("w") as f:
+        for demo in read_demos(h5_path, ids=ids):
+            line = trace_line(demo, cap, embedder, cfg, camera, view_transform, filter_config)
+            line["source"] = str(Path(h5_path).name)
+            f.write(json.dumps(line) + "\n")
+            report.demos += 1
+            report.stages_raw += line["filter"]["total"]
+            report.stages_kept += line["filter"]["kept"]
+            for reason, n in line["filter"]["counts"].items():
+                report.rejections[reason] = report.rejections.get(reason, 0) + n
+    tmp.replace(out)
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def read_trace_lines(jsonl: str | Path) -> list[dict[str, Any]]:
+    """The parsed lines of a ``traces.jsonl``."""
+    path = Path(jsonl)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist; build it with `ivlr-gym traces build FILE.hdf5`")
+    lines = []
+    for n, text in enumerate(path.read_text().splitlines(), 1):
+        if not text.strip():
+            continue
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError as exc:
+            raise TraceFormatError(f"{path}:{n} is not JSON ({exc}); rebuild the file") from exc
+    return lines
+
+
+def load_traces(
+    jsonl: str | Path, h5_path: str | Path, ids: Sequence[str] | None = None
+) -> list[tuple[Demo, Trace]]:
+    """(Demo, Trace) pairs; each stage's keyframe is cut from the demo's (normalised) frames."""
+    lines = read_trace_lines(jsonl)
+    if ids is not None:
+        wanted = set(ids)
+        lines = [line for line in lines if line["demo_id"] in wanted]
+        missing = wanted - {line["demo_id"] for line in lines}
+        if missing:
+            raise TraceFormatError(f"{jsonl} has no trace for demo(s) {sorted(missing)}")
+    demos = {d.demo_id: d for d in read_demos(h5_path, ids=[line["demo_id"] for line in lines])}
+    out = []
+    for line in lines:
+        demo = demos[line["demo_id"]]
+        pre = line.get("preprocessing", {})
+        frames = normalize_view(demo.frames(pre.get("camera")), pre.get("view_transform", "none"))
+        keyframes = []
+        for rec in line["stages"]:
+            k = rec["keyframe_index"]
+            if k is not None and not 0 <= k < len(frames):
+                raise TraceFormatError(
+                    f"{jsonl}: demo {demo.demo_id!r} stage {rec['stage_id']} keyframe_index {k} is "
+                    f"outside its {len(frames)} frames; the traces were built from another file"
+                )
+            keyframes.append(None if k is None else np.array(frames[k]))
+        trace = Trace.from_records(
+            line["stages"],
+            keyframes=keyframes,
+            instruction=line.get("instruction", demo.instruction),
+            metadata={
+                "demo_id": demo.demo_id,
+                "annotator": line.get("annotator"),
+                "filter": line.get("filter", {}).get("summary"),
+                "preprocessing": pre,
+            },
+        )
+        out.append((demo, trace))
+    return out

@@ -1,0 +1,99 @@
+"""PrivilegedStateCaptioner on synthetic privileged-state sequences (no simulator)."""
+
+import numpy as np
+import pytest
+
+from ivlr_gym.data.captioners import PrivilegedStateCaptioner, backend_task, make_captioner, readable
+from ivlr_gym.data.demo import Demo
+from ivlr_gym.data.filters import apply_filters
+from ivlr_gym.trace import validate_record
+
+INSTRUCTION = "pick up the red cube and stack it on top of the green cube"
+
+
+def _lerp(a, b, n):
+    return np.linspace(np.asarray(a, float), np.asarray(b, float), n)
+
+
+def stack_demo(flags: bool = True) -> Demo:
+    """Reach (0-19), grasp at 25, carry above B (30-59), lower, release at 80, retreat (85-89)."""
+    a0, b = np.array([0.1, 0.0, 0.02]), np.array([-0.05, 0.05, 0.02])
+    tcp = np.concatenate([
+        _lerp([0.1, 0.0, 0.2], a0, 20), np.repeat(a0[None], 10, 0),
+        _lerp(a0, b + [0, 0, 0.12], 30), _lerp(b + [0, 0, 0.12], b + [0, 0, 0.04], 20),
+        _lerp(b + [0, 0, 0.04], b + [0, 0, 0.2], 10),
+    ])
+    length = len(tcp)
+    held = np.zeros(length, bool)
+    held[25:80] = True
+    cube_a = np.where(held[:, None], tcp, np.nan)
+    cube_a[:25] = a0
+    cube_a[80:] = b + [0, 0, 0.04]
+    fingers = np.where(held[:, None], 0.02, 0.04) * np.ones((length, 2))
+    priv = {
+        "tcp_pos": tcp,
+        "objects/cubeA/pos": cube_a,
+        "objects/cubeB/pos": np.repeat(b[None], length, 0),
+        "objects/table-workspace/pos": np.zeros((length, 3)),
+    }
+    if flags:
+        priv["evaluate/is_cubeA_grasped"] = held
+    return Demo(
+        "demo_0", np.zeros((length - 1, 7)), obs={"gripper_states": fingers},
+        instruction=INSTRUCTION, env_id="IVLR-ManiSkill-StackCube-v0", privileged=priv,
+    )
+
+
+SEGMENTS = [(0, 19), (20, 29), (30, 59), (60, 84), (85, 89)]
+
+
+@pytest.mark.parametrize("flags", [True, False], ids=["grasp-flag", "finger-fallback"])
+def test_captions_follow_grasp_carry_release(flags):
+    demo = stack_demo(flags)
+    cap = PrivilegedStateCaptioner()
+    assert cap.scene_objects(demo) == ["red cube", "green cube"]
+    events = cap.grasp_events(demo)
+    assert [(t, e) for t, e, _ in events] == [(25, "grasp"), (80, "release")]
+    records = cap.caption(demo, SEGMENTS)
+    for r in records:
+        validate_record(r)
+    captions = [r["caption"] for r in records]
+    assert captions[0] == "move the gripper to the red cube"
+    assert captions[1] == "grasp the red cube" and records[1]["gripper_action"] == "close"
+    assert captions[2] == "move the red cube above the green cube" and records[2]["gripper_action"] == "hold"
+    assert captions[3] == "place the red cube on top of the green cube"
+    assert records[3]["spatial_relation"] == "red cube on top of green cube"
+    assert records[3]["gripper_action"] == "open"
+    assert [r["keyframe_index"] for r in records] == [19, 29, 59, 84, 89]
+    assert captions[4] == "move the gripper away from the red cube"
+    assert all(set(r["objects"]) <= {"red cube", "green cube"} for r in records)
+    kept, report = apply_filters(records, cap.scene_objects(demo), INSTRUCTION)
+    assert report.kept == len(records), report.details
+
+
+def test_pick_and_place_in_one_segment_and_push():
+    demo = stack_demo()
+    cap = PrivilegedStateCaptioner()
+    (whole,) = cap.caption(demo, [(0, 89)])
+    assert whole["caption"] == "pick up the red cube and place it on top of the green cube"
+    assert whole["gripper_action"] == "close, open"
+    # an object that moves without being grasped is pushed
+    priv = dict(demo.privileged)
+    priv.pop("evaluate/is_cubeA_grasped")
+    length = len(priv["tcp_pos"])
+    priv["objects/cubeA/pos"] = _lerp([0.1, 0.0, 0.02], [-0.05, 0.0, 0.02], length)
+    pushed = Demo("d", demo.actions, obs={"gripper_states": np.full((length, 2), 0.04)},
+                  instruction=INSTRUCTION, env_id=demo.env_id, privileged=priv)
+    (rec,) = cap.caption(pushed, [(0, length - 1)])
+    assert rec["caption"].startswith("push the red cube") and rec["caption"].endswith("next to the green cube")
+
+
+def test_names_and_errors():
+    assert backend_task("IVLR-ManiSkill-StackPyramid-v0") == "StackPyramid-v1"
+    assert readable("cubeC", "IVLR-ManiSkill-StackPyramid-v0") == "blue cube"
+    assert readable("box_with_hole_0", "Unknown-v1") == "box with hole"
+    bare = Demo("d", np.zeros((3, 7)), instruction=INSTRUCTION)
+    with pytest.raises(ValueError, match="privileged object poses"):
+        PrivilegedStateCaptioner().caption(bare, [(0, 3)])
+    with pytest.raises(ValueError, match="unknown captioner"):
+        make_captioner("nope")
