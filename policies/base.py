@@ -13,6 +13,7 @@ convention) and stable-baselines3's ``predict``, so
 
 from __future__ import annotations
 
+import inspect
 from collections import deque
 from typing import Any, Protocol, runtime_checkable
 
@@ -51,6 +52,7 @@ class ChunkedPolicy:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         self.chunk_size = int(chunk_size)
         self._queues: dict[int, deque[np.ndarray]] = {}
+        self._slot_aware = "slot" in inspect.signature(self.predict_chunk).parameters
 
     def __deepcopy__(self, memo: dict) -> "ChunkedPolicy":
         """Shared, not copied: gymnasium deep-copies ``env.spec`` kwargs (where a policy passed
@@ -60,10 +62,14 @@ class ChunkedPolicy:
 
     # ---- subclass hooks -------------------------------------------------------------------
     def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(K, 7) actions for ``obs``; policies with per-env caches take ``slot`` too."""
         raise NotImplementedError
 
     def _reset_episode(self, seed: int | None) -> None:
         """Drop per-episode caches (traces, plans)."""
+
+    def _reset_slot(self, slot: int) -> None:
+        """One env of a batch (SB3 VecEnv) starts a new episode: drop that slot's caches."""
 
     # ---- protocol -------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -79,7 +85,8 @@ class ChunkedPolicy:
     def _act(self, obs: dict[str, np.ndarray], slot: int) -> np.ndarray:
         queue = self._queues.setdefault(slot, deque())
         if not queue:
-            chunk = np.asarray(self.predict_chunk(obs), dtype=np.float32).reshape(-1, ACTION_DIM)
+            chunk = self.predict_chunk(obs, slot) if self._slot_aware else self.predict_chunk(obs)
+            chunk = np.asarray(chunk, dtype=np.float32).reshape(-1, ACTION_DIM)
             if len(chunk) == 0:
                 raise RuntimeError(f"{type(self).__name__}.predict_chunk returned an empty chunk")
             queue.extend(chunk[: self.chunk_size])
@@ -97,6 +104,7 @@ class ChunkedPolicy:
         if not batched:
             if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
                 self._queues.pop(0, None)
+                self._reset_slot(0)
             return self._act(observation, slot=0), state
         n = len(observation["state"])
         starts = np.zeros(n, bool) if episode_start is None else np.asarray(episode_start, bool)
@@ -104,5 +112,6 @@ class ChunkedPolicy:
         for i in range(n):
             if starts[i]:
                 self._queues.pop(i, None)
+                self._reset_slot(i)
             actions.append(self._act({k: v[i] for k, v in observation.items()}, slot=i))
         return np.stack(actions), state

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -31,6 +32,8 @@ class IVLRPolicy(ChunkedPolicy):
         self.temperature = temperature
         self.seed = seed
         self.name = f"IVLR-{model.config.variant}"
+        self.keyframe_size = (model.config.image_size, model.config.image_size)
+        self.max_stages = model.config.max_stages
         self._reset_episode(None)
 
     @classmethod
@@ -40,10 +43,11 @@ class IVLRPolicy(ChunkedPolicy):
         return cls(IVLRModel.from_pretrained(folder, variant=variant), **kwargs)
 
     def _reset_episode(self, seed: int | None) -> None:
-        self._cache = None
-        self._trace_key: str | None = None
-        self._obs0: np.ndarray | None = None
+        self._contexts: dict[int, _Context] = {}
         self._generator = torch.Generator().manual_seed(self.seed if seed is None else int(seed) % (2**63))
+
+    def _reset_slot(self, slot: int) -> None:
+        self._contexts.pop(slot, None)
 
     # ---- trace generator (called by TraceWrapper at reset) ---------------------------------
     def generate_trace(self, obs: dict[str, np.ndarray]) -> Trace:
@@ -54,20 +58,30 @@ class IVLRPolicy(ChunkedPolicy):
         return trace
 
     # ---- closed loop ------------------------------------------------------------------------
-    def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        if self._obs0 is None:  # the first decode of an episode sees the reset observation
-            self._obs0 = np.array(obs["image"])
+    def predict_chunk(self, obs: dict[str, np.ndarray], slot: int = 0) -> np.ndarray:
+        ctx = self._contexts.get(slot)
+        if ctx is None:  # the first decode of an episode sees the reset observation o_0
+            ctx = self._contexts[slot] = _Context(obs0=np.array(obs["image"]))
         key = _trace_fingerprint(obs)
-        if self._cache is None or key != self._trace_key:
+        if ctx.cache is None or key != ctx.trace_key:
             trace = Trace.from_obs(obs) if self.model.config.uses_trace else Trace([])
-            self._cache = self.model.build_prefix(
+            ctx.cache = self.model.build_prefix(
                 _instruction(obs),
-                self._obs0,
+                ctx.obs0,
                 [s.caption for s in trace.stages],
                 [s.keyframe for s in trace.stages],
             )
-            self._trace_key = key
-        return self.model.decode_actions(self._cache, obs["image"], obs["state"])
+            ctx.trace_key = key
+        return self.model.decode_actions(ctx.cache, obs["image"], obs["state"])
+
+
+@dataclass
+class _Context:
+    """Per env slot: o_0 of the episode and the prefix cache built from the trace in obs."""
+
+    obs0: np.ndarray
+    cache: object = None
+    trace_key: str | None = None
 
 
 def _instruction(obs: dict[str, np.ndarray]) -> str:

@@ -24,7 +24,7 @@ def test_heun_beats_euler_on_a_curved_field():
 def test_time_shift_keeps_ends_and_moves_mass_to_noise():
     t = torch.linspace(0, 1, 11)
     shifted = shift_time(t, 3.0)
-    assert shifted[0] == 0 and shifted[-1] == 1 and torch.all(shifted[1:-1] > t[1:-1])
+    assert shifted[0] == 0 and shifted[-1] == 1 and torch.all(shifted[1:-1] < t[1:-1])  # τ=0 is noise
     assert torch.equal(shift_time(t, None), t)
 
 

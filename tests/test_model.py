@@ -209,3 +209,28 @@ def test_model_with_the_wan_vae_codec():
     assert all(s.keyframe is None or s.keyframe.shape == (64, 64, 3) for s in trace.stages)
     losses = m.compute_losses([sample(0)])
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_sb3_predict_keeps_a_context_per_env_and_resets_it():
+    from policies import IVLRPolicy
+
+    policy = IVLRPolicy(tiny(chunk_size=2))
+    o = rng_images(3, 5, size=32)
+    from ivlr_gym.contract import encode_text
+
+    from ivlr_gym import Stage
+
+    trace = Trace([Stage("grasp the bowl", o[0])]).to_obs(3, (32, 32))
+
+    def batch(images):
+        n = len(images)
+        return {"image": np.stack(images), "state": np.zeros((n, 8), np.float32),
+                "instruction": np.stack([encode_text(INSTR, 256)] * n),
+                **{k: np.stack([v] * n) for k, v in trace.items()}}
+
+    policy.predict(batch([o[0], o[1]]), episode_start=np.array([True, True]))
+    first = {slot: ctx.obs0.copy() for slot, ctx in policy._contexts.items()}
+    assert set(first) == {0, 1} and not np.array_equal(first[0], first[1])
+    policy.predict(batch([o[2], o[2]]), episode_start=np.array([False, True]))
+    np.testing.assert_array_equal(policy._contexts[0].obs0, first[0])  # env 0 keeps its o_0
+    np.testing.assert_array_equal(policy._contexts[1].obs0, o[2])  # env 1 started over

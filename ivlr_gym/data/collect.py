@@ -111,10 +111,23 @@ def privileged_step(env: Any) -> dict[str, Any]:
     return state
 
 
+def fresh_reset(env: Any, seed: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Reset the harness env to ``seed`` on a newly built physics scene.
+
+    Why: PhysX keeps contact/solver caches across ManiSkill's ordinary resets, so the same
+    seed and actions diverge by ~0.5 mm depending on which episodes ran before — enough to
+    turn a just-successful stack into a failure on replay. Rebuilding the scene
+    (``reconfigure=True``) before every recorded and every replayed episode makes a replay
+    independent of the env's history.
+    """
+    env.unwrapped.backend.reset(seed=int(seed), options={"reconfigure": True})
+    return env.reset(seed=int(seed))
+
+
 def rollout(env: Any, expert: Any, seed: int, images: bool = True) -> tuple[Demo, bool]:
     """Play one expert episode from ``seed``; return the recorded demo (id ``"rollout"``) and success."""
     inner = env.unwrapped
-    obs, info = env.reset(seed=int(seed))
+    obs, info = fresh_reset(env, seed)
     expert.reset(int(seed))
     inner.request_images(images)
     frames: dict[str, list[np.ndarray]] = {"agentview_rgb": [], "eye_in_hand_rgb": []}
@@ -303,7 +316,7 @@ def replay_check(demo: Demo, env_id: str | None = None, env: Any = None) -> Repl
             bool(demo.metadata.get("wrist", True)),  # panda_wristcam vs panda: other dynamics
         )
     try:
-        env.reset(seed=int(seed))
+        fresh_reset(env, int(seed))
         env.unwrapped.request_images(False)
         objects = sorted(
             k[len("objects/"):-len("/pos")] for k in demo.privileged if k.startswith("objects/") and k.endswith("/pos")

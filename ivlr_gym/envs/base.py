@@ -187,6 +187,7 @@ class SuiteEnv(gym.Env):
             self._last_images = self._render()
             obs = {k: self._last_images[k].copy() for k in self._image_keys()}
         else:  # zeros say "not rendered"; fresh arrays, since callers may keep every obs
+            self._last_images = {}  # render() must not hand out a frame of an earlier step
             shape = (*self.image_size, 3)
             obs = {k: np.zeros(shape, np.uint8) for k in self._image_keys()}
         self._images_fresh = self._render_next

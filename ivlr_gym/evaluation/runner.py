@@ -85,7 +85,8 @@ def prepare_env(env: gym.Env, policy: Any) -> gym.Env:
     from wrappers.trace import TraceWrapper, find_trace_wrapper
 
     if find_trace_wrapper(env) is None and hasattr(policy, "generate_trace"):
-        env = TraceWrapper(env, policy)
+        opts = {k: getattr(policy, k) for k in ("max_stages", "keyframe_size") if hasattr(policy, k)}
+        env = TraceWrapper(env, policy, **opts)  # the trace in obs at the policy's own resolution
     if hasattr(policy, "bind"):
         policy.bind(env)
     return env

@@ -87,10 +87,14 @@ class FlowHead(nn.Module):
 
 
 def shift_time(t: torch.Tensor, shift: float | None) -> torch.Tensor:
-    """Show-o2/SD3 time shift: spends more of the schedule at high noise when shift > 1."""
+    """Show-o2/SD3 time shift: spends more of the schedule at high noise when shift > 1.
+
+    SD3 shifts the noise level σ = 1 − τ as σ' = sσ / (1 + (s − 1)σ); in this module's
+    convention (τ = 0 is noise) that is τ' = τ / (τ + s(1 − τ)).
+    """
     if shift is None or shift == 1.0:
         return t
-    return shift * t / (1 + (shift - 1) * t)
+    return t / (t + shift * (1 - t))
 
 
 def noisy_latents(x1: torch.Tensor, generator: torch.Generator | None = None):

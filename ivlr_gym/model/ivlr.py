@@ -451,13 +451,18 @@ class IVLRModel(nn.Module):
         self._feed_token(cache, self.eot_id)
         return Trace(stages, instruction=instruction, metadata={"variant": cfg.variant}), cache
 
-    def _allowed_tokens(self, first: bool) -> list[int] | None:
-        """Vocabulary open to caption decoding: never pad/bos/unk; the stage end per variant."""
-        banned = {self.pad_id, self.bos_id, self.tokenizer.unk_token_id}
-        banned.add(self.eoc_id if self.config.uses_keyframes else self.img_id)
-        if not first:
-            banned.add(self.eot_id)
-        return [i for i in range(self.lm_head.out_features) if i not in banned]
+    def _allowed_tokens(self, first: bool) -> list[int]:
+        """Vocabulary open to caption decoding: never pad/bos/unk; the stage end per variant.
+        [EOT] only opens a stage (ending the trace), never inside a caption. Cached: the
+        list spans the whole vocabulary (152 k entries for Qwen2.5)."""
+        cached = self.__dict__.setdefault("_allowed_cache", {})
+        if first not in cached:
+            banned = {self.pad_id, self.bos_id, self.tokenizer.unk_token_id}
+            banned.add(self.eoc_id if self.config.uses_keyframes else self.img_id)
+            if not first:
+                banned.add(self.eot_id)
+            cached[first] = [i for i in range(self.lm_head.out_features) if i not in banned]
+        return cached[first]
 
     @staticmethod
     def _pick(logits: torch.Tensor, allowed: list[int] | None, temperature: float, generator) -> int:
