@@ -1,7 +1,10 @@
 """SimplerEnv-WidowX: the four Bridge digital twins of ManiSkill3, with the Bridge protocol.
 
-Protocol: 24 episodes per task, 60 control steps (eggplant 120) at 5 Hz, success and grasp
-(``is_src_obj_grasped`` ever true) both reported. The tasks need ManiSkill's downloaded
+Protocol: 24 episodes per task (episode i is the twin's official setup ``episode_id`` i),
+60 control steps (eggplant 120) at 5 Hz, success and grasp (``is_src_obj_grasped`` ever true)
+both reported. Like every suite here an episode ends at the first success; SimplerEnv's own
+scripts run the full budget and score the final step — a policy that succeeds and then knocks
+the object off counts as a success here. The tasks need ManiSkill's downloaded
 assets (``bridge_v2_real2sim`` scenes and the ``widowx250s`` robot). Without them
 ``gym.make`` raises :class:`MissingAssetsError` naming the command that fetches them —
 before ManiSkill would prompt on stdin — and removes the empty folder a failed download
@@ -124,6 +127,12 @@ class SimplerWidowXEnv(ManiSkillEnv):
 
     def _instruction(self, task_id: int) -> str:
         return self._task_instruction
+
+    def _reset_backend(self, episode) -> None:
+        # Bridge twins enumerate their official setups by episode_id (object positions ×
+        # orientations); without it ManiSkill draws random ones and 24 trials repeat some.
+        self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed, options={"episode_id": episode.episode})
+        self.has_grasp_metric = True
 
     def _backend_step(self, action: np.ndarray) -> None:
         _, _, _, _, self._info_raw = self._ms.step(harness_to_bridge_action(action))
