@@ -4,6 +4,8 @@ CI-sized: 2 StackCube demos at 64x64 without the wrist camera, collected once pe
 
 import json
 
+import gymnasium as gym
+
 import numpy as np
 import pytest
 
@@ -11,8 +13,8 @@ from ivlr_gym.cli import main as cli_main
 from ivlr_gym.data.captioners import PrivilegedStateCaptioner
 from ivlr_gym.data.collect import collect_maniskill, replay_check, replay_demo
 from ivlr_gym.data.demo import read_demos
-from ivlr_gym.data.pseudotrace import build_traces, default_traces_path, load_traces
-from ivlr_gym.data.uvd import segment_demo
+from ivlr_gym.data.pseudotrace import DEFAULT_MIN_INTERVAL, build_traces, default_traces_path, load_traces
+from ivlr_gym.data.uvd import UVDConfig, segment_demo, segments
 from ivlr_gym.envs.base import episode_seed
 from ivlr_gym.trace import validate_record
 
@@ -51,27 +53,27 @@ def test_collect_reads_back_and_resumes(demo_file):
 
 def test_replay_reproduces_success(demo_file):
     first, second = read_demos(demo_file)
-    assert replay_demo(first)
-    result = replay_check(second)
-    assert result.success
-    # the harness env is deterministic given the seed only up to contact-solver history:
-    # a fresh env replays exactly, a reused one within about a millimetre
-    assert result.max_object_deviation < 5e-3, result
+    assert replay_demo(first)  # a new env
+    env = gym.make(ENV, image_size=64, wrist=False)
+    try:  # a reused env, episodes in another order: the scene is rebuilt, so replays are exact
+        for demo in (second, first):
+            result = replay_check(demo, env=env)
+            assert result.success and result.deterministic, result
+    finally:
+        env.close()
 
 
 def test_uvd_boundary_near_grasp_and_captions(demo_file):
     cap = PrivilegedStateCaptioner()
     for demo in read_demos(demo_file):
-        boundaries = segment_demo(demo)
+        boundaries = segment_demo(demo, config=UVDConfig(min_interval=DEFAULT_MIN_INTERVAL))
         assert len(boundaries) >= 2, boundaries
         grasped = demo.privileged["evaluate/is_cubeA_grasped"].astype(bool)
         events = [int(np.argmax(grasped)), int(len(grasped) - np.argmax(grasped[::-1]))]  # grasp, release
         inner = boundaries[:-1]
         gap = min(abs(b - e) for b in inner for e in events)
-        assert gap <= 10, (boundaries, events)
+        assert gap <= 6, (boundaries, events)
         assert [e for _, e, _ in cap.grasp_events(demo)][:1] == ["grasp"]
-        from ivlr_gym.data.uvd import segments
-
         records = cap.caption(demo, segments(boundaries))
         for r in records:
             validate_record(r)

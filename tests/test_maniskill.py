@@ -96,3 +96,22 @@ def test_rotation_action_turns_hand_about_commanded_axis(stackcube_env):
         stackcube_env.step(np.array([0, 0, 0, 0, 0, 0.5, -1], np.float32))
     turn = (tcp_rot() * before.inv()).as_rotvec()
     assert turn[2] > 0.04 and np.abs(turn[:2]).max() < 0.3 * turn[2]  # PD lag: ~40 % of 0.2 rad
+
+
+def test_episode_depends_on_its_seed_alone(stackcube_env):
+    """Same seed + actions → same trajectory, whatever ran before (PhysX caches are rebuilt)."""
+    base = stackcube_env.unwrapped
+    actions = np.random.default_rng(3).uniform(-0.5, 0.5, (25, 7)).astype(np.float32)
+
+    def rollout(seed):
+        stackcube_env.reset(seed=seed)
+        base.request_images(False)
+        for a in actions:
+            stackcube_env.step(a)
+        return base.privileged_state()["objects"]["cubeA"]["pos"], base.privileged_state()["tcp_pos"]
+
+    first = rollout(11)
+    rollout(12)
+    again = rollout(11)
+    np.testing.assert_array_equal(first[0], again[0])
+    np.testing.assert_array_equal(first[1], again[1])

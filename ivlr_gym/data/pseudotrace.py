@@ -35,6 +35,11 @@ from ivlr_gym.trace import Trace
 
 TRACES_FILE = "traces.jsonl"
 
+DEFAULT_MIN_INTERVAL = 12
+"""UVD minimum stage length (frames) used here. UVD's own 18 was tuned on longer videos; the
+ManiSkill expert demos are ~90–130 frames at 20 Hz with a ~18–25-frame lift stage, and at 18
+UVD merges the grasp into the lift in some demos (boundary 61 dropped for one 79 frames on)."""
+
 VIEW_TRANSFORMS = ("none", "hflip", "vflip", "rot180")
 """Camera-view normalisations applied before segmentation and captioning."""
 
@@ -86,7 +91,7 @@ def trace_line(
     filter_config: FilterConfig | None = None,
 ) -> dict[str, Any]:
     """The ``traces.jsonl`` entry (a dict) for one demo."""
-    uvd = uvd or UVDConfig()
+    uvd = uvd or UVDConfig(min_interval=DEFAULT_MIN_INTERVAL)
     frames = normalize_view(demo.frames(camera), view_transform)
     boundaries = segment_frames(frames, embedder, uvd)
     segs = segments(boundaries)
@@ -138,7 +143,7 @@ def build_traces(
         embedder: UVD embedder (default the weight-free :class:`PooledColorEmbedder`).
         captioner: a :class:`Captioner`, a name of :data:`ivlr_gym.data.captioners.CAPTIONERS`,
             or None (privileged state).
-        min_interval: UVD's minimum stage length in frames (default :class:`UVDConfig`'s).
+        min_interval: UVD's minimum stage length in frames (default :data:`DEFAULT_MIN_INTERVAL`).
         uvd: full UVD settings (``min_interval`` overrides its field when given).
         camera: obs key of the frames to segment (default the third-person camera).
         view_transform: a :data:`VIEW_TRANSFORMS` entry applied before UVD and captioning.
@@ -147,7 +152,7 @@ def build_traces(
         raise ValueError(f"unknown view transform {view_transform!r}; use one of {VIEW_TRANSFORMS}")
     t0 = time.perf_counter()
     cap = make_captioner(captioner)
-    cfg = uvd or UVDConfig()
+    cfg = uvd or UVDConfig(min_interval=DEFAULT_MIN_INTERVAL)
     if min_interval is not None:
         cfg = UVDConfig(**{**asdict(cfg), "min_interval": int(min_interval)})
     out = Path(out_jsonl) if out_jsonl is not None else default_traces_path(h5_path)

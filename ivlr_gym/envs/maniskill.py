@@ -13,6 +13,9 @@ Success is the task's own ``evaluate()["success"]``; ``info["grasp"]`` is whethe
 grasp flag (``is_grasped``, ``is_cubeA_grasped``, ...) was ever true in the episode — only on
 tasks whose ``evaluate()`` has one (StackPyramid, LiftPegUpright, PegInsertionSide... do not).
 
+Determinism: every reset rebuilds the scene (``reconfigure``) so an episode depends only on
+its seed; see ``ManiSkillEnv._reset_options``.
+
 Rendering: the env is made with ``obs_mode="state_dict"`` so physics steps never render;
 camera frames are captured only when the observation is requested
 (``SuiteEnv.request_images``). ``base_camera`` → ``image``, ``hand_camera`` → ``wrist_image``
@@ -108,9 +111,11 @@ class ManiSkillEnv(SuiteEnv):
         wrist: bool = True,
         step_budget: int | None = None,
         render_mode: str | None = "rgb_array",
+        deterministic_reset: bool = True,
         **backend_kwargs: Any,
     ) -> None:
         self.backend_id = task
+        self.deterministic_reset = deterministic_reset
         self.suite = f"ManiSkill-{task.split('-v')[0]}"
         self.has_wrist = wrist
         budget = step_budget or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
@@ -161,8 +166,14 @@ class ManiSkillEnv(SuiteEnv):
 
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:
-        self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed)
+        self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed, options=self._reset_options())
         self.has_grasp_metric = bool(grasp_keys(self._info_raw))
+
+    def _reset_options(self, **extra: Any) -> dict[str, Any]:
+        """PhysX keeps contact/solver caches across plain resets, so the same seed and actions
+        drift by ~0.5 mm depending on earlier episodes; rebuilding the scene (≈ 0.16 s here)
+        makes an episode depend on its seed alone. ``deterministic_reset=False`` skips it."""
+        return {"reconfigure": True, **extra} if self.deterministic_reset else dict(extra)
 
     def _backend_step(self, action: np.ndarray) -> None:
         self._obs_raw, _, _, _, self._info_raw = self._ms.step(harness_to_backend_action(action))

@@ -131,7 +131,9 @@ class SimplerWidowXEnv(ManiSkillEnv):
     def _reset_backend(self, episode) -> None:
         # Bridge twins enumerate their official setups by episode_id (object positions ×
         # orientations); without it ManiSkill draws random ones and 24 trials repeat some.
-        self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed, options={"episode_id": episode.episode})
+        self._obs_raw, self._info_raw = self._ms.reset(
+            seed=episode.seed, options=self._reset_options(episode_id=episode.episode)
+        )
         self.has_grasp_metric = True
 
     def _backend_step(self, action: np.ndarray) -> None:
