@@ -234,3 +234,15 @@ def test_sb3_predict_keeps_a_context_per_env_and_resets_it():
     policy.predict(batch([o[2], o[2]]), episode_start=np.array([False, True]))
     np.testing.assert_array_equal(policy._contexts[0].obs0, first[0])  # env 0 keeps its o_0
     np.testing.assert_array_equal(policy._contexts[1].obs0, o[2])  # env 1 started over
+
+
+def test_inputs_follow_the_model_dtype():
+    """Every tensor the model makes follows its parameters (bf16 here; the same path moves
+    inputs to the model's device on a GPU)."""
+    m = tiny().to(torch.bfloat16)
+    o0, k, o = rng_images(3)
+    cache = m.build_prefix(INSTR, o0, ["grasp the bowl"], [k])
+    assert m.decode_actions(cache, o, np.zeros(8)).shape == (8, 7)
+    trace, _ = m.generate_trace(INSTR, o0)
+    assert all(s.keyframe.dtype == np.uint8 for s in trace.stages)
+    assert all(torch.isfinite(v) for v in m.compute_losses([sample(0)]).values())

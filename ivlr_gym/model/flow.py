@@ -79,7 +79,7 @@ class FlowHead(nn.Module):
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x_t (B, L, token_dim), t (B,), cond (B, L, cond_dim) → velocity (B, L, token_dim)."""
-        temb = self.t_in(timestep_embedding(t, self.config.hidden))
+        temb = self.t_in(timestep_embedding(t, self.config.hidden).to(x_t.dtype))
         x = self.x_in(x_t) + self.c_in(cond)
         for block in self.blocks:
             x = block(x, temb)
@@ -99,8 +99,9 @@ def shift_time(t: torch.Tensor, shift: float | None) -> torch.Tensor:
 
 def noisy_latents(x1: torch.Tensor, generator: torch.Generator | None = None):
     """Sample (x0, τ, x_τ) for the flow loss; τ is logit-normal as in SD3 (mid-noise weighted)."""
-    x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
-    tau = torch.sigmoid(torch.randn(x1.shape[0], generator=generator, device=x1.device))
+    # drawn on the CPU (where the generator lives), then moved: reproducible on any device
+    x0 = torch.randn(x1.shape, generator=generator).to(x1)
+    tau = torch.sigmoid(torch.randn(x1.shape[0], generator=generator)).to(x1)
     x_tau = (1 - tau)[:, None, None] * x0 + tau[:, None, None] * x1
     return x0, tau, x_tau
 
@@ -127,11 +128,11 @@ def ode_sample(
     batch = x0.shape[0]
     for i in range(steps):
         t0, t1 = float(grid[i]), float(grid[i + 1])
-        v0 = velocity(x, torch.full((batch,), t0))
+        v0 = velocity(x, torch.full((batch,), t0, device=x.device))
         if method == "euler":
             x = x + (t1 - t0) * v0
         else:
             x_pred = x + (t1 - t0) * v0
-            v1 = velocity(x_pred, torch.full((batch,), t1))
+            v1 = velocity(x_pred, torch.full((batch,), t1, device=x.device))
             x = x + (t1 - t0) * 0.5 * (v0 + v1)
     return x

@@ -141,6 +141,14 @@ class IVLRModel(nn.Module):
     def hidden(self) -> int:
         return self.backbone.config.hidden_size
 
+    @property
+    def device(self) -> torch.device:
+        return self.act_query.device
+
+    @property
+    def _codec_dtype(self) -> torch.dtype:
+        return next(self.codec.parameters()).dtype
+
     def set_action_stats(self, mean: Sequence[float], std: Sequence[float]) -> None:
         """μ/σ of the training actions; predictions are de-normalised with them."""
         std_t = torch.as_tensor(np.asarray(std, dtype=np.float32)).clamp_min(1e-6)
@@ -152,22 +160,23 @@ class IVLRModel(nn.Module):
 
     def _embed_ids(self, ids: Sequence[int]) -> torch.Tensor:
         table = self.backbone.get_input_embeddings()
-        return table(torch.as_tensor(list(ids), dtype=torch.long))
+        return table(torch.as_tensor(list(ids), dtype=torch.long, device=table.weight.device))
 
     def _time_token(self, tau: float | torch.Tensor) -> torch.Tensor:
         tau_t = torch.as_tensor([float(tau)]) if not torch.is_tensor(tau) else tau.reshape(1)
-        return self.time_in(timestep_embedding(tau_t, self.hidden))
+        emb = timestep_embedding(tau_t.to(self.device), self.hidden)
+        return self.time_in(emb.to(self.act_query.dtype))
 
     @torch.no_grad()
     def encode_images(self, images: np.ndarray) -> torch.Tensor:
         """uint8 (B, H, W, 3) → latent tokens (B, n_img, token_dim) at ``image_size``."""
         from ivlr_gym.model.codec import images_to_tensor
 
-        x = images_to_tensor(np.asarray(images))
+        x = images_to_tensor(np.asarray(images)).to(self.device, self._codec_dtype)
         size = self.config.image_size
         if x.shape[-2:] != (size, size):
             x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
-        return self.patchify(self.codec.encode(x))
+        return self.patchify(self.codec.encode(x)).to(self.act_query.dtype)
 
     def patchify(self, latents: torch.Tensor) -> torch.Tensor:
         b, c, h, w = latents.shape
@@ -185,7 +194,7 @@ class IVLRModel(nn.Module):
     def decode_tokens(self, tokens: torch.Tensor) -> np.ndarray:
         from ivlr_gym.model.codec import tensor_to_images
 
-        return tensor_to_images(self.codec.decode(self.unpatchify(tokens)))
+        return tensor_to_images(self.codec.decode(self.unpatchify(tokens).to(self._codec_dtype)).float().cpu())
 
     # ---- sequence construction ----------------------------------------------------------
     def _add_text(self, seq: _Segments, ids: Sequence[int], predict: bool) -> None:
@@ -249,7 +258,7 @@ class IVLRModel(nn.Module):
     def _add_execution(self, seq: _Segments, obs_tokens: torch.Tensor, state: np.ndarray) -> None:
         self._add_image(seq, obs_tokens)
         state_t = torch.as_tensor(np.asarray(state, dtype=np.float32)).reshape(1, -1)
-        seq.embeds.append(self.state_in(state_t))
+        seq.embeds.append(self.state_in(state_t.to(self.device, self.act_query.dtype)))
         seq.embeds.append(self.act_query[None])
         seq.block.extend([-1, -1])
         seq.target.extend([-100, -100])
@@ -257,7 +266,9 @@ class IVLRModel(nn.Module):
 
     # ---- backbone ----------------------------------------------------------------------
     @staticmethod
-    def attention_bias(blocks: torch.Tensor, past: int = 0, valid: torch.Tensor | None = None) -> torch.Tensor:
+    def attention_bias(
+        blocks: torch.Tensor, past: int = 0, valid: torch.Tensor | None = None, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         """Additive mask (B, 1, n, past + n): causal + bidirectional within each image block.
 
         ``blocks`` (B, n) holds the block id of each new position (−1 outside blocks); every
@@ -269,19 +280,20 @@ class IVLRModel(nn.Module):
         same = (blocks[:, :, None] == blocks[:, None, :]) & (blocks[:, :, None] >= 0)
         allowed = (k <= q)[None] | same
         if valid is not None:
-            allowed = allowed & valid[:, None, :]
+            allowed = allowed & valid[:, None, :].cpu()
         allowed = torch.cat([torch.ones(b, n, past, dtype=torch.bool), allowed], dim=-1)
-        bias = torch.zeros(b, 1, n, past + n)
-        return bias.masked_fill(~allowed[:, None], torch.finfo(torch.float32).min)
+        bias = torch.zeros(b, 1, n, past + n, dtype=dtype)
+        return bias.masked_fill(~allowed[:, None], torch.finfo(dtype).min)
 
     def run(self, embeds: torch.Tensor, blocks: torch.Tensor, cache=None, valid: torch.Tensor | None = None):
         """Backbone over new positions (B, n, d) after ``cache`` (appended to in place)."""
         past = cache.get_seq_length() if cache is not None else 0
         n = embeds.shape[1]
-        positions = (torch.arange(n) + past)[None].expand(embeds.shape[0], n)
+        positions = (torch.arange(n, device=embeds.device) + past)[None].expand(embeds.shape[0], n)
+        bias = self.attention_bias(blocks.cpu(), past, valid, embeds.dtype).to(embeds.device)
         out = self.backbone(
             inputs_embeds=embeds,
-            attention_mask=self.attention_bias(blocks, past, valid),
+            attention_mask=bias,
             position_ids=positions,
             cache=cache,
             use_cache=cache is not None,
@@ -292,7 +304,7 @@ class IVLRModel(nn.Module):
         """Right-pad a batch of sequences and run them (no cache) → hidden (B, L, d), lengths."""
         lengths = [len(s) for s in seqs]
         width = max(lengths)
-        embeds = torch.zeros(len(seqs), width, self.hidden)
+        embeds = torch.zeros(len(seqs), width, self.hidden, device=self.device, dtype=self.act_query.dtype)
         blocks = torch.full((len(seqs), width), -1, dtype=torch.long)
         valid = torch.zeros(len(seqs), width, dtype=torch.bool)
         for i, s in enumerate(seqs):
@@ -311,7 +323,7 @@ class IVLRModel(nn.Module):
         """L_text, L_flow (reasoning samples) and L_action (action samples) and their total."""
         cfg = self.config
         losses: dict[str, torch.Tensor] = {}
-        zero = torch.zeros(())
+        zero = torch.zeros((), device=self.device)
         if cfg.uses_trace:
             seqs = []
             for s in samples:
@@ -323,6 +335,7 @@ class IVLRModel(nn.Module):
             targets = torch.full(hidden.shape[:2], -100, dtype=torch.long)
             for i, s in enumerate(seqs):
                 targets[i, : len(s)] = torch.as_tensor(s.target)
+            targets = targets.to(self.device)
             logits = self.lm_head(hidden)
             losses["text"] = nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), ignore_index=-100)
             flows = [(i, f) for i, s in enumerate(seqs) for f in s.flow]
@@ -343,7 +356,7 @@ class IVLRModel(nn.Module):
             h = torch.stack([hidden[i, s.act_pos] for i, s in enumerate(seqs)])
             pred = self.action_head(h).reshape(len(seqs), cfg.chunk_size, cfg.action_dim)
             target = torch.stack([torch.as_tensor(np.asarray(s.actions, dtype=np.float32)) for s in act_samples])
-            target = (target - self.action_mean) / self.action_std
+            target = (target.to(self.device) - self.action_mean) / self.action_std
             losses["action"] = torch.mean(torch.abs(pred - target))
         else:
             losses["action"] = zero
@@ -373,7 +386,7 @@ class IVLRModel(nn.Module):
     def _actions_from_hidden(self, h: torch.Tensor) -> np.ndarray:
         cfg = self.config
         chunk = self.action_head(h).reshape(cfg.chunk_size, cfg.action_dim)
-        return (chunk * self.action_std + self.action_mean).numpy()
+        return (chunk * self.action_std + self.action_mean).float().cpu().numpy()
 
     @torch.no_grad()
     def build_prefix(self, instruction: str, obs0: np.ndarray, captions: Sequence[str], keyframes: Sequence[np.ndarray | None]):
@@ -497,7 +510,7 @@ class IVLRModel(nn.Module):
             truncate_cache(cache, past)
             return self.flow_head(x, tau, hidden)
 
-        x0 = torch.randn((1, self.n_img, self.token_dim), generator=generator)
+        x0 = torch.randn((1, self.n_img, self.token_dim), generator=generator).to(self.device, self.act_query.dtype)
         cfg = self.config
         return ode_sample(velocity, x0, steps=cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
 
