@@ -118,9 +118,12 @@ def fresh_reset(env: Any, seed: int) -> tuple[dict[str, np.ndarray], dict[str, A
     seed and actions diverge by ~0.5 mm depending on which episodes ran before — enough to
     turn a just-successful stack into a failure on replay. Rebuilding the scene
     (``reconfigure=True``) before every recorded and every replayed episode makes a replay
-    independent of the env's history.
+    independent of the env's history. The adapter does that on every reset unless it was made
+    with ``deterministic_reset=False``; only then is the scene rebuilt here.
     """
-    env.unwrapped.backend.reset(seed=int(seed), options={"reconfigure": True})
+    base = env.unwrapped
+    if not getattr(base, "deterministic_reset", True):
+        base.backend.reset(seed=int(seed), options={"reconfigure": True})
     return env.reset(seed=int(seed))
 
 
