@@ -7,7 +7,10 @@ The pipeline, one module per step:
 * :mod:`ivlr_gym.data.embedders` — frame embedders for UVD (a weight-free default and a
   torchvision encoder loaded from a local file);
 * :mod:`ivlr_gym.data.uvd` — the Universal Visual Decomposer: stage boundaries and keyframes;
-* :mod:`ivlr_gym.data.filters` — Appendix A's rejection rules for VLM stage records.
+* :mod:`ivlr_gym.data.filters` — Appendix A's rejection rules for VLM stage records;
+* :mod:`ivlr_gym.data.collect` — ManiSkill demos from the scripted expert, with a replay check;
+* :mod:`ivlr_gym.data.captioners` — stage records from the simulator's privileged state;
+* :mod:`ivlr_gym.data.pseudotrace` — demo → UVD → captions → filters → ``traces.jsonl``.
 
 Importing this package is cheap: h5py, scipy and torch are imported inside the functions that
 need them, so ``import ivlr_gym.data`` costs numpy only. Names are re-exported lazily.
@@ -37,6 +40,16 @@ _EXPORTS = {
     "FilterReport": "filters",
     "apply_filters": "filters",
     "parse_records": "filters",
+    "CollectReport": "collect",
+    "collect_maniskill": "collect",
+    "replay_demo": "collect",
+    "replay_check": "collect",
+    "Captioner": "captioners",
+    "PrivilegedStateCaptioner": "captioners",
+    "make_captioner": "captioners",
+    "TraceBuildReport": "pseudotrace",
+    "build_traces": "pseudotrace",
+    "load_traces": "pseudotrace",
 }
 
 __all__ = sorted(_EXPORTS)
