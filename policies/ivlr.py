@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,13 +35,16 @@ class IVLRPolicy(ChunkedPolicy):
         self.name = f"IVLR-{model.config.variant}"
         self.keyframe_size = (model.config.image_size, model.config.image_size)
         self.max_stages = model.config.max_stages
+        self.checkpoint: str | None = None
         self._reset_episode(None)
 
     @classmethod
     def from_pretrained(cls, folder: str | os.PathLike, variant: str | None = None, **kwargs) -> "IVLRPolicy":
         from ivlr_gym.model.ivlr import IVLRModel
 
-        return cls(IVLRModel.from_pretrained(folder, variant=variant), **kwargs)
+        policy = cls(IVLRModel.from_pretrained(folder, variant=variant), **kwargs)
+        policy.checkpoint = str(Path(folder).resolve())  # recorded by evaluate() in config.json
+        return policy
 
     def _reset_episode(self, seed: int | None) -> None:
         self._contexts: dict[int, _Context] = {}

@@ -140,3 +140,13 @@ def test_worker_that_cannot_build_the_env_stops_the_run():
     with pytest.raises(EvaluationError, match="could not build the env"):
         ivlr_gym.evaluate(CountingPolicy(), env, episodes=2, workers=2, progress=False)
     env.close()
+
+
+def test_out_dir_of_another_env_configuration_is_refused(tmp_path):
+    env_a = gym.make(ENV, wrist=False, step_budget=5)
+    ivlr_gym.evaluate(CountingPolicy(), env_a, episodes=1, out_dir=tmp_path, progress=False)
+    env_a.close()
+    env_b = gym.make(ENV, wrist=False, step_budget=6)
+    with pytest.raises(ValueError, match="env_kwargs"):
+        ivlr_gym.evaluate(CountingPolicy(), env_b, episodes=1, out_dir=tmp_path, progress=False)
+    env_b.close()

@@ -174,6 +174,23 @@ class _Writer:
             os.fsync(fh.fileno())
 
 
+def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int) -> dict[str, Any]:
+    """What must match for two runs to share an out_dir: env id and its plain make kwargs,
+    policy name and checkpoint (when the policy has one), base seed."""
+    kwargs = {}
+    if env.spec is not None:
+        for k, v in env.spec.kwargs.items():
+            if k not in ("kind", "key") and isinstance(v, (str, int, float, bool, type(None), list, tuple)):
+                kwargs[k] = list(v) if isinstance(v, tuple) else v
+    return {
+        "env_id": env_id,
+        "env_kwargs": kwargs,
+        "policy": policy_name(policy),
+        "checkpoint": getattr(policy, "checkpoint", None),
+        "seed": seed,
+    }
+
+
 def _check_config(out_dir: Path, config: dict[str, Any]) -> None:
     path = out_dir / "config.json"
     if path.exists():
@@ -236,7 +253,7 @@ def evaluate(
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        _check_config(out, {"env_id": env_id, "policy": policy_name(policy), "seed": seed})
+        _check_config(out, evaluation_identity(env, env_id, policy, seed))
         # episodes that errored or whose worker died are run again; the newest record wins
         done = {r.key: r for r in read_records(out) if r.error is None}
     todo = [s for s in specs if (env_id, s.task_id, s.episode) not in done]
