@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -212,13 +212,6 @@ class Trace:
             kf = np.array(obs["trace_keyframes"][i]) if obs["trace_keyframe_mask"][i] else None
             stages.append(Stage(caption=decode_text(obs["trace_text"][i]), keyframe=kf))
         return cls(stages, instruction=instruction)
-
-    def with_keyframe_size(self, size: tuple[int, int]) -> "Trace":
-        stages = [
-            replace(s, keyframe=None if s.keyframe is None else resize_image(s.keyframe, size))
-            for s in self.stages
-        ]
-        return Trace(stages, self.instruction, dict(self.metadata))
 
     # ---- storyboard ---------------------------------------------------------------------
     def storyboard(self, path: str | os.PathLike | None = None, tile: int = 160) -> np.ndarray:

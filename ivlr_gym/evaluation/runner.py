@@ -256,9 +256,15 @@ def evaluate(
         _check_config(out, evaluation_identity(env, env_id, policy, seed))
         # episodes that errored or whose worker died are run again; the newest record wins
         done = {r.key: r for r in read_records(out) if r.error is None}
-    todo = [s for s in specs if (env_id, s.task_id, s.episode) not in done]
+    records: list[EpisodeRecord] = []
+    todo: list[EpisodeSpec] = []
+    for s in specs:
+        rec = done.get((env_id, s.task_id, s.episode))
+        if rec is not None:
+            records.append(rec)
+        else:
+            todo.append(s)
     writer = _Writer(opts.out_dir)
-    records = [done[(env_id, s.task_id, s.episode)] for s in specs if (env_id, s.task_id, s.episode) in done]
 
     from tqdm.auto import tqdm
 
