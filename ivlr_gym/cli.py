@@ -106,7 +106,7 @@ def _cmd_traces_build(args: argparse.Namespace) -> int:
 
     report = build_traces(
         args.file, out_jsonl=args.out, captioner=args.captioner, min_interval=args.min_interval,
-        camera=args.camera, view_transform=args.view_transform,
+        camera=args.camera, view_transform=args.view_transform, vlm_path=args.vlm_path,
     )  # fmt: skip
     print(report.summary())
     return 0
@@ -139,7 +139,8 @@ def _add_data_commands(sub: Any) -> None:
     def build_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("file", help="demo .hdf5")
         p.add_argument("--out", default=None, help="output .jsonl (default traces.jsonl beside the file)")
-        p.add_argument("--captioner", default="privileged", help="captioner name (default privileged)")
+        p.add_argument("--captioner", default=None, help="privileged (default) or vlm (needs --vlm-path)")
+        p.add_argument("--vlm-path", default=None, help="local model folder of --captioner vlm (e.g. Qwen2.5-VL)")
         p.add_argument("--min-interval", type=int, default=None, help="UVD minimum stage length (frames)")
         p.add_argument("--camera", default=None, help="obs key of the frames (default third-person)")
         p.add_argument("--view-transform", default="none", choices=["none", "hflip", "vflip", "rot180"])

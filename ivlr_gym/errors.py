@@ -28,3 +28,8 @@ class TraceGeneratorError(IVLRError, RuntimeError):
 
 class TraceFormatError(IVLRError, ValueError):
     """A trace record (JSON, obs arrays) does not follow the schema."""
+
+
+class MissingModelError(MissingAssetsError):
+    """Model weights (e.g. a VLM annotator) are not in the local folder; the message says how to
+    fetch them on a machine with internet."""

@@ -10,6 +10,7 @@ The pipeline, one module per step:
 * :mod:`ivlr_gym.data.filters` — Appendix A's rejection rules for VLM stage records;
 * :mod:`ivlr_gym.data.collect` — ManiSkill demos from the scripted expert, with a replay check;
 * :mod:`ivlr_gym.data.captioners` — stage records from the simulator's privileged state;
+* :mod:`ivlr_gym.data.vlm_captioner` — stage records from a local vision-language model;
 * :mod:`ivlr_gym.data.pseudotrace` — demo → UVD → captions → filters → ``traces.jsonl``.
 
 Importing this package is cheap: h5py, scipy and torch are imported inside the functions that
@@ -47,6 +48,8 @@ _EXPORTS = {
     "Captioner": "captioners",
     "PrivilegedStateCaptioner": "captioners",
     "make_captioner": "captioners",
+    "VLMCaptioner": "vlm_captioner",
+    "VLMCaptionerConfig": "vlm_captioner",
     "TraceBuildReport": "pseudotrace",
     "build_traces": "pseudotrace",
     "load_traces": "pseudotrace",

@@ -6,7 +6,8 @@ A captioner turns a demo and its segments into records
 parses. :class:`PrivilegedStateCaptioner` is the default for simulated demos: it reads the
 per-step privileged state that :mod:`ivlr_gym.data.collect` records, so its captions are
 correct by construction (up to the thresholds below) and serve as the oracle a VLM annotator
-is compared against.
+is compared against. The VLM annotator itself is :class:`ivlr_gym.data.vlm_captioner.VLMCaptioner`
+(``make_captioner("vlm", model_path=DIR)``, ``--captioner vlm --vlm-path DIR``).
 
 How a segment is described (frames ``first..last`` inclusive):
 
@@ -342,16 +343,39 @@ class PrivilegedStateCaptioner:
         }
 
 
-CAPTIONERS = {"privileged": PrivilegedStateCaptioner}
-"""Captioner names for the CLI (``--captioner``)."""
+def _vlm_captioner(model_path: str | None = None, **config: Any) -> Captioner:
+    """The VLM annotator (:mod:`ivlr_gym.data.vlm_captioner`, imported only when asked for)."""
+    if not model_path:
+        raise ValueError(
+            "captioner 'vlm' needs a local model folder: make_captioner('vlm', model_path=DIR), "
+            "make_captioner('vlm:DIR') or `ivlr-gym traces build FILE --captioner vlm --vlm-path DIR`"
+        )
+    from ivlr_gym.data.vlm_captioner import VLMCaptioner
+
+    return VLMCaptioner(model_path, **config)
 
 
-def make_captioner(name_or_obj: str | Captioner | None) -> Captioner:
-    """A captioner from a name in :data:`CAPTIONERS`, an instance, or None (the default)."""
+CAPTIONERS: dict[str, Any] = {"privileged": PrivilegedStateCaptioner, "vlm": _vlm_captioner}
+"""Captioner names for the CLI (``--captioner``) → factory taking the captioner's options."""
+
+
+def make_captioner(name_or_obj: str | Captioner | None, **options: Any) -> Captioner:
+    """A captioner from a name in :data:`CAPTIONERS`, an instance, or None (the default).
+
+    ``options`` go to the factory (``make_captioner("vlm", model_path=DIR)``); a name may carry
+    the model folder after a colon: ``"vlm:/models/Qwen2.5-VL-7B-Instruct"``.
+    """
     if name_or_obj is None:
-        return PrivilegedStateCaptioner()
-    if isinstance(name_or_obj, str):
-        if name_or_obj not in CAPTIONERS:
-            raise ValueError(f"unknown captioner {name_or_obj!r}; known: {sorted(CAPTIONERS)}")
-        return CAPTIONERS[name_or_obj]()
-    return name_or_obj
+        name_or_obj = "privileged"
+    if not isinstance(name_or_obj, str):
+        if options:
+            raise TypeError(f"captioner options {sorted(options)} only apply to a captioner name")
+        return name_or_obj
+    name, _, arg = name_or_obj.partition(":")
+    if name not in CAPTIONERS:
+        raise ValueError(f"unknown captioner {name_or_obj!r}; known: {sorted(CAPTIONERS)}")
+    if arg:
+        if options.get("model_path"):
+            raise ValueError(f"captioner {name_or_obj!r} names a model folder and model_path is given too")
+        options["model_path"] = arg
+    return CAPTIONERS[name](**options)

@@ -135,23 +135,32 @@ def build_traces(
     view_transform: str = "none",
     ids: Sequence[str] | None = None,
     filter_config: FilterConfig | None = None,
+    vlm_path: str | Path | None = None,
 ) -> TraceBuildReport:
     """Annotate every demo of ``h5_path`` and write ``traces.jsonl`` (overwritten).
 
     Args:
         out_jsonl: default ``traces.jsonl`` beside the HDF5.
         embedder: UVD embedder (default the weight-free :class:`PooledColorEmbedder`).
-        captioner: a :class:`Captioner`, a name of :data:`ivlr_gym.data.captioners.CAPTIONERS`,
-            or None (privileged state).
+        captioner: a :class:`Captioner`, a name of :data:`ivlr_gym.data.captioners.CAPTIONERS`
+            (``"vlm:DIR"`` names the model folder too), or None (privileged state; the VLM when
+            ``vlm_path`` is given).
         min_interval: UVD's minimum stage length in frames (default :data:`DEFAULT_MIN_INTERVAL`).
         uvd: full UVD settings (``min_interval`` overrides its field when given).
         camera: obs key of the frames to segment (default the third-person camera).
         view_transform: a :data:`VIEW_TRANSFORMS` entry applied before UVD and captioning.
+        vlm_path: local model folder of the ``"vlm"`` captioner
+            (:class:`ivlr_gym.data.vlm_captioner.VLMCaptioner`).
     """
     if view_transform not in VIEW_TRANSFORMS:
         raise ValueError(f"unknown view transform {view_transform!r}; use one of {VIEW_TRANSFORMS}")
     t0 = time.perf_counter()
-    cap = make_captioner(captioner)
+    if vlm_path is not None:
+        if captioner not in (None, "vlm"):
+            raise ValueError(f"vlm_path (--vlm-path) goes with captioner 'vlm', not {captioner!r}")
+        cap = make_captioner("vlm", model_path=str(vlm_path))
+    else:
+        cap = make_captioner(captioner)
     cfg = uvd or UVDConfig(min_interval=DEFAULT_MIN_INTERVAL)
     if min_interval is not None:
         cfg = UVDConfig(**{**asdict(cfg), "min_interval": int(min_interval)})
