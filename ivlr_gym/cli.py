@@ -10,6 +10,7 @@ from typing import Any, Sequence
 POLICIES = {
     "random": "policies.random_policy:RandomPolicy",
     "maniskill-expert": "policies.maniskill_expert:ManiSkillExpert",
+    "libero-expert": "policies.libero_expert:LiberoExpert",
 }
 """Short names for ``--policy``; anything else is read as ``module:Class``."""
 

@@ -10,7 +10,11 @@ from typing import Any
 from policies.base import ChunkedPolicy, Policy
 from policies.random_policy import RandomPolicy
 
-_LAZY = {"ManiSkillExpert": "policies.maniskill_expert", "IVLRPolicy": "policies.ivlr"}
+_LAZY = {
+    "ManiSkillExpert": "policies.maniskill_expert",
+    "LiberoExpert": "policies.libero_expert",
+    "IVLRPolicy": "policies.ivlr",
+}
 
 
 def __getattr__(name: str) -> Any:
@@ -21,4 +25,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'policies' has no attribute {name!r}")
 
 
-__all__ = ["ChunkedPolicy", "IVLRPolicy", "ManiSkillExpert", "Policy", "RandomPolicy"]
+__all__ = ["ChunkedPolicy", "IVLRPolicy", "LiberoExpert", "ManiSkillExpert", "Policy", "RandomPolicy"]

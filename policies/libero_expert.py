@@ -1,0 +1,477 @@
+"""Privileged scripted expert for LIBERO's pick-and-place family (no demonstrations needed).
+
+Why: the LIBERO datasets cannot be downloaded everywhere, yet demonstrations are what the
+pseudo-trace pipeline and training start from. This expert reads object geometry and poses
+from MuJoCo and the goal from the task's BDDL file, and solves ``In``/``On`` goals with a
+fixed sequence of primitives, so any machine can make LIBERO demos (and an upper-bound row in
+evaluation tables).
+
+How a place goal ``(On|In obj target)`` is solved, closed loop every step:
+
+1. **grasp choice** from the object's collision vertices (:func:`object_cloud`): the top slice
+   of the object is projected on horizontal directions; if it is narrower than the opened
+   fingers along some direction, the fingers close along that direction at the slice's centre
+   (cans, boxes, bottles, books); otherwise (bowls, mugs) the fingers straddle the rim on the
+   side nearest the robot, avoiding a protruding handle;
+2. **approach** above the grasp at a safe height, yawing the hand, **descend**, **close**;
+3. **lift** until the object clears everything near the path, **check** the object came
+   along (otherwise re-plan from its new pose, up to ``attempts`` times);
+4. **carry** so that the object's body origin (which LIBERO's predicates test) is above the
+   target (object body, or site region centre), turning the hand so a flat object fits a
+   narrow region (a book into a caddy slot); **descend** until the object is just above the
+   target surface, **open**, **retreat**.
+
+Goals are taken in the order the BDDL lists them; goals already true are skipped. Actions are
+LIBERO's OSC_POSE deltas (Δxyz/0.05 m, Δ axis-angle/0.5 rad, gripper −1 open / +1 close): the
+controller's goal is ``current + delta`` and ``R_delta @ R_current`` in the world frame, so the
+commanded rotation is the axis-angle of ``R_target @ R_current⁻¹``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import gymnasium as gym
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ivlr_gym.contract import GRIPPER_CLOSE, GRIPPER_OPEN
+from policies.base import ChunkedPolicy
+
+POS_SCALE = 0.05
+"""Metres per unit of normalised Δposition (robosuite OSC_POSE ``output_max``)."""
+ROT_SCALE = 0.5
+"""Radians per unit of normalised Δ axis-angle."""
+DOWN = Rotation.from_euler("x", np.pi)
+"""Hand pointing down with the fingers closing along world y: yaw 0."""
+
+PLACE_PREDICATES = ("on", "in")
+SUPPORTED = PLACE_PREDICATES
+"""BDDL goal predicates the expert solves (others make the episode a failure it reports)."""
+
+
+@dataclass(frozen=True)
+class PlaceGoal:
+    """``(predicate obj target)``: put ``obj`` on/in ``target`` (an object or a site region)."""
+
+    predicate: str
+    obj: str
+    target: str
+
+
+@dataclass
+class Grasp:
+    """Where the grip site goes and how the fingers close (world frame)."""
+
+    pos: np.ndarray
+    yaw: float
+    kind: str  # "centre" or "rim"
+
+
+def parse_goals(predicates: list[list[str]]) -> tuple[list[PlaceGoal], list[list[str]]]:
+    """BDDL goal predicates → the place goals in BDDL order, and the ones not supported."""
+    goals, unsupported = [], []
+    for p in predicates:
+        head = p[0].lower()
+        if head in PLACE_PREDICATES and len(p) == 3:
+            goals.append(PlaceGoal(head, p[1], p[2]))
+        else:
+            unsupported.append(list(p))
+    return goals, unsupported
+
+
+# ---- geometry ---------------------------------------------------------------------------------
+def _subtree(model: Any, root: int) -> set[int]:
+    out = {root}
+    for b in range(root + 1, model.nbody):
+        if int(model.body_parentid[b]) in out:
+            out.add(b)
+    return out
+
+
+def object_cloud(sim: Any, body: int) -> np.ndarray:
+    """World-frame vertices (N, 3) of the collision geoms of ``body`` and its children."""
+    import mujoco
+
+    m, d = sim.model._model, sim.data._data
+    bodies = _subtree(m, body)
+    pts = []
+    box = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+    ring = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    for g in np.flatnonzero(np.isin(m.geom_bodyid, list(bodies))):
+        if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0:
+            continue  # visual only
+        t, s = m.geom_type[g], m.geom_size[g]
+        if t == mujoco.mjtGeom.mjGEOM_MESH:
+            mid = m.geom_dataid[g]
+            v = m.mesh_vert[m.mesh_vertadr[mid] : m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+        elif t == mujoco.mjtGeom.mjGEOM_BOX:
+            v = box * s
+        elif t in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+            v = np.array([[s[0] * np.cos(a), s[0] * np.sin(a), z * s[1]] for a in ring for z in (-1, 1)])
+        elif t in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID):
+            v = box * (s if t == mujoco.mjtGeom.mjGEOM_ELLIPSOID else s[0])
+        else:
+            continue
+        pts.append(v @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
+    return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def _widths(xy: np.ndarray, step_deg: float = 5.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Angles θ in [0, π), the extent of ``xy`` along (cos θ, sin θ), and the extent's midpoint."""
+    th = np.deg2rad(np.arange(0.0, 180.0, step_deg))
+    u = np.stack([np.cos(th), np.sin(th)], 1)
+    proj = xy @ u.T
+    return th, proj.max(0) - proj.min(0), (proj.max(0) + proj.min(0)) / 2
+
+
+def wrap_yaw(yaw: float, near: float = 0.0) -> float:
+    """The yaw equivalent to ``yaw`` (fingers are symmetric: period π) closest to ``near``,
+    kept within ±π/2 + 0.3 of the default so the wrist stays inside its joint range."""
+    yaw = near + (yaw - near + np.pi / 2) % np.pi - np.pi / 2
+    if yaw > np.pi / 2 + 0.3:
+        yaw -= np.pi
+    elif yaw < -np.pi / 2 - 0.3:
+        yaw += np.pi
+    return float(yaw)
+
+
+def grasp_candidates(
+    cloud: np.ndarray,
+    max_width: float = 0.068,
+    robot_xy: np.ndarray | None = None,
+    current_yaw: float = 0.0,
+    table_z: float | None = None,
+) -> list[Grasp]:
+    """Top-down grasps for an object given its vertices, most preferred first (see the module
+    docstring); the caller drops those whose hand would hit a neighbour."""
+    top, bottom = cloud[:, 2].max(), cloud[:, 2].min()
+    height = top - bottom
+    floor = (table_z if table_z is not None else bottom) + 0.012  # fingertips above the table
+    depth = min(0.03, 0.55 * height)
+    slice_ = cloud[cloud[:, 2] >= top - max(depth, 0.01)]
+    th, w, mid = _widths(slice_[:, :2])
+    if w.min() <= max_width:
+        out: list[tuple[float, Grasp]] = []
+        z = max(top - depth, floor)
+        for i in np.flatnonzero(w <= max_width):
+            u = np.array([np.cos(th[i]), np.sin(th[i])])
+            v = np.array([-u[1], u[0]])
+            pv = slice_[:, :2] @ v
+            half = max((pv.max() - pv.min()) / 2 - 0.015, 0.0)  # room to slide along the long side
+            for s in np.unique(np.clip([0.0, -0.01, 0.01, -0.02, 0.02, -0.03, 0.03], -half, half)):
+                xy = u * mid[i] + v * ((pv.max() + pv.min()) / 2 + s)
+                cost = (w[i] - w.min()) * 20 + abs(s) * 10
+                out.append((cost, Grasp(np.array([xy[0], xy[1], z]), wrap_yaw(th[i] - np.pi / 2, current_yaw), "centre")))
+        return [g for _, g in sorted(out, key=lambda t: t[0])]
+    # Wide and hollow: straddle the rim. The rim is the top few millimetres of the object.
+    rim = cloud[cloud[:, 2] >= top - 0.012]
+    body = cloud[(cloud[:, 2] >= bottom + 0.25 * height) & (cloud[:, 2] <= top - 0.25 * height)]
+    centre = (rim[:, :2].max(0) + rim[:, :2].min(0)) / 2
+    phis = np.deg2rad(np.arange(0, 360, 10.0))
+    dirs = np.stack([np.cos(phis), np.sin(phis)], 1)
+    reach = np.array([(rim[:, :2] - centre) @ d for d in dirs]).max(1)
+    side = np.array([((body if len(body) else rim)[:, :2] - centre) @ d for d in dirs]).max(1)
+    handle = side > np.median(side) + 0.015  # something sticks out here (a mug's handle)
+    blocked = np.array([any(handle[(k + j) % len(phis)] for j in range(-4, 5)) for k in range(len(phis))])
+    toward = (robot_xy - centre) if robot_xy is not None else np.array([-1.0, 0.0])
+    toward = toward / (np.linalg.norm(toward) + 1e-9)
+    z = max(top - 0.02, floor)
+    order = np.argsort(-(dirs @ toward))
+    return [
+        Grasp(
+            np.array([*(centre + dirs[k] * max(reach[k] - 0.008, 0.0)), z]),
+            wrap_yaw(phis[k] - np.pi / 2, current_yaw),
+            "rim",
+        )
+        for k in order
+        if not blocked[k]
+    ]
+
+
+def hand_penetration(hand_local: np.ndarray, grasp: Grasp, obstacles: list[np.ndarray], margin: float = 0.008) -> float:
+    """How deep (m) the open hand at ``grasp`` would sink into the obstacles' bounding boxes."""
+    pts = (Rotation.from_euler("z", grasp.yaw) * DOWN).apply(hand_local) + grasp.pos
+    worst = 0.0
+    for c in obstacles:
+        lo, hi = c.min(0) - margin, c.max(0) + margin
+        inside = np.all((pts[:, :2] >= lo[:2]) & (pts[:, :2] <= hi[:2]), axis=1) & (pts[:, 2] <= hi[2])
+        if inside.any():
+            worst = max(worst, float((hi[2] - pts[inside, 2]).max()))
+    return worst
+
+
+# ---- the expert -------------------------------------------------------------------------------
+class LiberoExpert(ChunkedPolicy):
+    """Solves LIBERO ``In``/``On`` goals from privileged state; see the module docstring.
+
+    Usage: ``expert.bind(env)`` once (``evaluate`` does it), then ``expert.reset()`` and
+    ``env.step(expert.act(obs))`` each step. The script starts on the first ``act`` of an episode.
+
+    Args:
+        speed: cap on the normalised Δposition in free motion (1 = 5 cm per step).
+        fine_speed: cap while descending to a grasp or a release.
+        pos_tol: metres within which a waypoint counts as reached.
+        attempts: grasp attempts per object before giving up.
+        clearance: metres the carried object's bottom keeps above obstacles near the path.
+    """
+
+    uses_images = False
+
+    def __init__(
+        self,
+        speed: float = 1.0,
+        fine_speed: float = 0.4,
+        pos_tol: float = 0.008,
+        attempts: int = 3,
+        clearance: float = 0.05,
+    ) -> None:
+        super().__init__(chunk_size=1)
+        self.speed, self.fine_speed, self.pos_tol = speed, fine_speed, pos_tol
+        self.attempts, self.clearance = attempts, clearance
+        self._env = None
+        self._script: Iterator[np.ndarray] | None = None
+        self._episode = None
+        self.log: list[str] = []
+        """What the script did this episode (primitives, retries), for debugging and reports."""
+
+    def __getstate__(self) -> dict[str, Any]:  # generators don't pickle (spawned eval workers)
+        return {**self.__dict__, "_script": None, "_env": None, "_episode": None}
+
+    # ---- binding --------------------------------------------------------------------------
+    def bind(self, env: gym.Env) -> None:
+        """Attach to an ivlr_gym LIBERO env (possibly wrapped)."""
+        from ivlr_gym.envs.libero import LiberoEnv
+
+        inner = getattr(env, "unwrapped", env)
+        if not isinstance(inner, LiberoEnv):
+            raise ValueError(f"LiberoExpert needs an ivlr_gym LIBERO env, got {type(inner).__name__}")
+        self._env = inner
+
+    def _reset_episode(self, seed: int | None) -> None:
+        self._hand: np.ndarray | None = None
+        self._tried: list[Grasp] = []
+        self._script = None
+        self._episode = None
+        self.log = []
+
+    def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self._env is None:
+            raise RuntimeError("call LiberoExpert.bind(env) before acting")
+        if self._script is None or self._episode is not self._env.episode:
+            self._reset_episode(None)
+            self._episode = self._env.episode
+            self._script = self._run()
+        return next(self._script, self._hold(GRIPPER_OPEN))[None]
+
+    # ---- simulator access ---------------------------------------------------------------------
+    @property
+    def _inner(self) -> Any:
+        return self._env.backend.env
+
+    def _eef(self) -> tuple[np.ndarray, Rotation]:
+        o = self._env._raw_obs
+        return np.array(o["robot0_eef_pos"]), Rotation.from_quat(o["robot0_eef_quat"])
+
+    def _yaw(self) -> float:
+        _, r = self._eef()
+        return float((r * DOWN.inv()).as_euler("zyx")[0])
+
+    def _body_pos(self, name: str) -> np.ndarray:
+        inner = self._inner
+        return np.array(inner.sim.data.body_xpos[inner.obj_body_id[name]])
+
+    def _cloud(self, name: str) -> np.ndarray:
+        inner = self._inner
+        return object_cloud(inner.sim, inner.obj_body_id[name])
+
+    def _goal_true(self, goal: PlaceGoal) -> bool:
+        return bool(self._inner._eval_predicate([goal.predicate, goal.obj, goal.target]))
+
+    def _table_z(self) -> float:
+        """Height of the surface the objects rest on (lowest object bottom)."""
+        inner = self._inner
+        return min(float(self._cloud(n)[:, 2].min()) for n in inner.objects_dict if len(self._cloud(n)))
+
+    def _robot_xy(self) -> np.ndarray:
+        inner = self._inner
+        return np.array(inner.sim.data.body_xpos[inner.sim.model.body_name2id("robot0_base")][:2])
+
+    def _target(self, goal: PlaceGoal) -> tuple[np.ndarray, float, np.ndarray | None]:
+        """Where the object's origin goes (xy and the support height) and, for a narrow site
+        region, the region's horizontal axes (to align a flat object with it)."""
+        inner = self._inner
+        if goal.target in inner.object_sites_dict:
+            site = inner.sim.model.site_name2id(goal.target)
+            centre = np.array(inner.sim.data.site_xpos[site])
+            size = np.array(inner.sim.model.site_size[site])
+            axes = np.array(inner.sim.data.site_xmat[site]).reshape(3, 3)
+            if goal.predicate == "in":
+                # The region belongs to a container: drop the object from just above its rim.
+                owner = next((n for n in inner.objects_dict if goal.target.startswith(n + "_")), None)
+                owner = owner or next((n for n in inner.fixtures_dict if goal.target.startswith(n + "_")), None)
+                rim = float(self._cloud(owner)[:, 2].max()) if owner else centre[2] + size[2]
+                surface = max(rim, centre[2] - size[2])
+            else:
+                surface = centre[2] + size[2]
+            narrow = axes if size[0] > 1.5 * size[1] or size[1] > 1.5 * size[0] else None
+            if narrow is not None:
+                narrow = narrow[:, int(np.argmin(size[:2]))]
+            return centre[:2], float(surface), narrow
+        cloud = self._cloud(goal.target)
+        return self._body_pos(goal.target)[:2], float(cloud[:, 2].max()), None
+
+    # ---- primitives -----------------------------------------------------------------------
+    def _action(self, pos: np.ndarray, yaw: float, grip: float, speed: float) -> np.ndarray:
+        p, r = self._eef()
+        dp = np.clip((pos - p) / POS_SCALE, -speed, speed)
+        target = Rotation.from_euler("z", yaw) * DOWN
+        rot = (target * r.inv()).as_rotvec()
+        dr = np.clip(rot / ROT_SCALE, -1.0, 1.0)
+        return np.concatenate([dp, dr, [grip]]).astype(np.float32)
+
+    def _hold(self, grip: float) -> np.ndarray:
+        return np.array([0, 0, 0, 0, 0, 0, grip], np.float32)
+
+    def _move(
+        self, pos: np.ndarray, yaw: float, grip: float, speed: float | None = None, tol: float | None = None,
+        max_steps: int = 80,
+    ) -> Iterator[np.ndarray]:
+        """Servo the grip site to ``pos`` with hand yaw ``yaw`` until within ``tol``."""
+        speed = self.speed if speed is None else speed
+        tol = self.pos_tol if tol is None else tol
+        for _ in range(max_steps):
+            p, _ = self._eef()
+            if np.linalg.norm(pos - p) < tol and abs(wrap_yaw(self._yaw() - yaw, 0.0)) < 0.08:
+                return
+            yield self._action(pos, yaw, grip, speed)
+
+    def _gripper(self, grip: float, steps: int = 12) -> Iterator[np.ndarray]:
+        """Hold still while the fingers open or close."""
+        p, _ = self._eef()
+        yaw = self._yaw()
+        for _ in range(steps):
+            yield self._action(p, yaw, grip, self.fine_speed)
+
+    def _run(self) -> Iterator[np.ndarray]:
+        goals, unsupported = parse_goals([list(g) for g in self._inner.parsed_problem["goal_state"]])
+        if unsupported:
+            self.log.append(f"unsupported goal predicates {unsupported}: not attempted")
+        for goal in goals:
+            if self._goal_true(goal):
+                self.log.append(f"{goal}: already true")
+                continue
+            self._tried = []
+            for attempt in range(self.attempts):
+                done = yield from self._place(goal)
+                if done:
+                    break
+                self.log.append(f"{goal}: attempt {attempt + 1} failed")
+        while True:
+            yield self._hold(GRIPPER_OPEN)
+
+    def _place(self, goal: PlaceGoal) -> Iterator[np.ndarray]:
+        """One attempt at ``goal``; returns whether it holds afterwards."""
+        cloud = self._cloud(goal.obj)
+        table = self._table_z()
+        grasp = self._choose_grasp(goal, cloud, table)
+        if grasp is None:
+            self.log.append(f"{goal.obj}: no grasp left to try")
+            return False
+        self.log.append(f"{goal.obj}: {grasp.kind} grasp at {np.round(grasp.pos, 3).tolist()} yaw {grasp.yaw:.2f}")
+        obj_top = float(cloud[:, 2].max())
+        p, _ = self._eef()
+        safe = max(obj_top + 0.08, grasp.pos[2] + 0.08)
+        above = np.array([grasp.pos[0], grasp.pos[1], safe])
+        if p[2] < safe - 0.02:
+            yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_OPEN, tol=0.03)
+        yield from self._move(above, grasp.yaw, GRIPPER_OPEN, tol=0.015)
+        yield from self._move(grasp.pos, grasp.yaw, GRIPPER_OPEN, speed=self.fine_speed, tol=0.006)
+        yield from self._gripper(GRIPPER_CLOSE)
+        # lift until the object clears the target and anything near the path
+        obj0 = self._body_pos(goal.obj)
+        xy_t, surface, narrow = self._target(goal)
+        bottom_off = float(cloud[:, 2].min()) - grasp.pos[2]  # object bottom relative to the grip site
+        lift_z = max(self._obstacle_top(goal, obj0[:2], xy_t), surface) + self.clearance - bottom_off
+        p, _ = self._eef()
+        yield from self._move(np.array([p[0], p[1], lift_z]), grasp.yaw, GRIPPER_CLOSE, speed=0.6, tol=0.02)
+        if self._body_pos(goal.obj)[2] - obj0[2] < 0.02:
+            self.log.append(f"{goal.obj}: not lifted")
+            yield from self._gripper(GRIPPER_OPEN, 8)
+            return False
+        # carry: the object's origin over the target, keeping the grasp offset
+        p, _ = self._eef()
+        offset = self._body_pos(goal.obj) - p
+        yaw = grasp.yaw
+        if narrow is not None:  # the fingers close along the object's thin axis: align it
+            yaw = wrap_yaw(np.arctan2(narrow[1], narrow[0]) - np.pi / 2, grasp.yaw)
+            rot = Rotation.from_euler("z", yaw - grasp.yaw)
+            offset = rot.apply(offset)
+        carry = np.array([xy_t[0] - offset[0], xy_t[1] - offset[1], lift_z])
+        yield from self._move(carry, yaw, GRIPPER_CLOSE, tol=0.01, max_steps=100)
+        if self._body_pos(goal.obj)[2] - obj0[2] < 0.02:
+            self.log.append(f"{goal.obj}: dropped while carrying")
+            return False
+        # re-centre with the offset as it is now (the object may have turned in the hand)
+        p, _ = self._eef()
+        offset = self._body_pos(goal.obj) - p
+        carry = np.array([xy_t[0] - offset[0], xy_t[1] - offset[1], lift_z])
+        yield from self._move(carry, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.005, max_steps=30)
+        bottom = float(self._cloud(goal.obj)[:, 2].min())
+        release = carry.copy()
+        release[2] -= max(bottom - (surface + 0.01), 0.0)
+        yield from self._move(release, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.006, max_steps=60)
+        yield from self._gripper(GRIPPER_OPEN, 10)
+        p, _ = self._eef()
+        yield from self._move(p + np.array([0, 0, 0.08]), yaw, GRIPPER_OPEN, tol=0.02, max_steps=30)
+        for _ in range(10):  # let the object settle before judging
+            if self._goal_true(goal):
+                return True
+            yield self._hold(GRIPPER_OPEN)
+        return self._goal_true(goal)
+
+    def _hand_local(self) -> np.ndarray:
+        """The open hand's collision vertices in the grip-site frame (taken at the episode start,
+        when the fingers are open)."""
+        if self._hand is None:
+            inner = self._inner
+            root = inner.sim.model.body_name2id(inner.robots[0].gripper.root_body)
+            p, r = self._eef()
+            self._hand = r.inv().apply(object_cloud(inner.sim, root) - p)
+        return self._hand
+
+    def _choose_grasp(self, goal: PlaceGoal, cloud: np.ndarray, table: float) -> Grasp | None:
+        """The most preferred grasp whose hand clears the neighbours and that was not tried yet."""
+        inner = self._inner
+        obstacles = [self._cloud(n) for n in list(inner.objects_dict) + list(inner.fixtures_dict) if n != goal.obj]
+        obstacles = [c for c in obstacles if len(c)]
+        cands = grasp_candidates(cloud, robot_xy=self._robot_xy(), current_yaw=self._yaw(), table_z=table)
+        cands = [
+            g for g in cands
+            if not any(np.linalg.norm(g.pos - t.pos) < 0.01 and abs(wrap_yaw(g.yaw - t.yaw)) < 0.2 for t in self._tried)
+        ]
+        if not cands:
+            return None
+        depth = [hand_penetration(self._hand_local(), g, obstacles) for g in cands]
+        best = next((g for g, d in zip(cands, depth) if d <= 0.0), cands[int(np.argmin(depth))])
+        self._tried.append(best)
+        return best
+
+    def _obstacle_top(self, goal: PlaceGoal, start: np.ndarray, end: np.ndarray, margin: float = 0.12) -> float:
+        """Highest top of objects/fixtures (other than the carried one) near the carry path."""
+        inner = self._inner
+        top = -np.inf
+        seg = end - start
+        for name in list(inner.objects_dict) + list(inner.fixtures_dict):
+            if name == goal.obj:
+                continue
+            c = self._cloud(name)
+            if not len(c):
+                continue
+            xy = c[:, :2]
+            t = np.clip(((xy - start) @ seg) / (seg @ seg + 1e-9), 0, 1)
+            d = np.linalg.norm(xy - (start + t[:, None] * seg), axis=1)
+            if d.min() < margin:
+                top = max(top, float(c[:, 2].max()))
+        return top if np.isfinite(top) else float(self._cloud(goal.obj)[:, 2].max())
