@@ -92,16 +92,35 @@ def _subtree(model: Any, root: int) -> set[int]:
 
 def object_cloud(sim: Any, body: int) -> np.ndarray:
     """World-frame vertices (N, 3) of the collision geoms of ``body`` and its children."""
+    parts = geom_clouds(sim, body)
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
+def _collision_geoms(sim: Any, body: int) -> list[int]:
+    """Collision geoms (not visual-only) of ``body`` and its children, with vertices we can bound."""
+    import mujoco
+
+    m = sim.model._model
+    kinds = {
+        mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER,
+        mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+    }  # fmt: skip
+    geoms = np.flatnonzero(np.isin(m.geom_bodyid, list(_subtree(m, body))))
+    return [
+        int(g) for g in geoms
+        if (m.geom_contype[g] != 0 or m.geom_conaffinity[g] != 0) and m.geom_type[g] in kinds
+    ]
+
+
+def geom_clouds(sim: Any, body: int) -> list[np.ndarray]:
+    """World-frame vertices of each collision geom of ``body`` and its children (one array each)."""
     import mujoco
 
     m, d = sim.model._model, sim.data._data
-    bodies = _subtree(m, body)
     pts = []
     box = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
     ring = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-    for g in np.flatnonzero(np.isin(m.geom_bodyid, list(bodies))):
-        if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0:
-            continue  # visual only
+    for g in _collision_geoms(sim, body):
         t, s = m.geom_type[g], m.geom_size[g]
         if t == mujoco.mjtGeom.mjGEOM_MESH:
             mid = m.geom_dataid[g]
@@ -110,12 +129,10 @@ def object_cloud(sim: Any, body: int) -> np.ndarray:
             v = box * s
         elif t in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
             v = np.array([[s[0] * np.cos(a), s[0] * np.sin(a), z * s[1]] for a in ring for z in (-1, 1)])
-        elif t in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID):
+        else:  # sphere, ellipsoid
             v = box * (s if t == mujoco.mjtGeom.mjGEOM_ELLIPSOID else s[0])
-        else:
-            continue
         pts.append(v @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
-    return np.concatenate(pts) if pts else np.zeros((0, 3))
+    return pts
 
 
 def _widths(xy: np.ndarray, step_deg: float = 5.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -190,15 +207,39 @@ def grasp_candidates(
     ]
 
 
-def hand_penetration(hand_local: np.ndarray, grasp: Grasp, obstacles: list[np.ndarray], margin: float = 0.008) -> float:
-    """How deep (m) the open hand at ``grasp`` would sink into the obstacles' bounding boxes."""
+@dataclass(frozen=True)
+class Box:
+    """An oriented box (world frame): a collision geom's vertices bounded in the geom's own axes."""
+
+    centre: np.ndarray
+    axes: np.ndarray  # (3, 3), columns are the box axes
+    half: np.ndarray
+
+
+def geom_boxes(sim: Any, body: int) -> list[Box]:
+    """One oriented bounding box per collision geom of ``body`` and its children. Boxes in the
+    geoms' own frames stay tight for the rotated panels of cabinets and drawers."""
+    d = sim.data._data
+    out = []
+    for g, pts in zip(_collision_geoms(sim, body), geom_clouds(sim, body)):
+        axes = d.geom_xmat[g].reshape(3, 3)
+        local = (pts - d.geom_xpos[g]) @ axes
+        lo, hi = local.min(0), local.max(0)
+        out.append(Box(d.geom_xpos[g] + axes @ ((lo + hi) / 2), axes.copy(), (hi - lo) / 2))
+    return out
+
+
+def hand_penetration(hand_local: np.ndarray, grasp: Grasp, obstacles: list[Box], margin: float = 0.006) -> float:
+    """How deep (m) the open hand at ``grasp`` would sink into the obstacle boxes (the largest
+    distance a hand vertex would have to move to leave the box it is in; 0 when clear)."""
     pts = (Rotation.from_euler("z", grasp.yaw) * DOWN).apply(hand_local) + grasp.pos
     worst = 0.0
-    for c in obstacles:
-        lo, hi = c.min(0) - margin, c.max(0) + margin
-        inside = np.all((pts[:, :2] >= lo[:2]) & (pts[:, :2] <= hi[:2]), axis=1) & (pts[:, 2] <= hi[2])
+    for b in obstacles:
+        local = np.abs((pts - b.centre) @ b.axes)
+        room = b.half + margin - local
+        inside = np.all(room > 0, axis=1)
         if inside.any():
-            worst = max(worst, float((hi[2] - pts[inside, 2]).max()))
+            worst = max(worst, float(room[inside].min(1).max()))
     return worst
 
 
@@ -211,6 +252,9 @@ class LiberoExpert(ChunkedPolicy):
 
     Args:
         speed: cap on the normalised Δposition in free motion (1 = 5 cm per step).
+        gain: proportional gain on the position error. The OSC covers only about a quarter of a
+            commanded step per control step, so commanding a multiple of the error converges
+            in fewer steps without overshooting.
         fine_speed: cap while descending to a grasp or a release.
         pos_tol: metres within which a waypoint counts as reached.
         attempts: grasp attempts per object before giving up.
@@ -222,13 +266,14 @@ class LiberoExpert(ChunkedPolicy):
     def __init__(
         self,
         speed: float = 1.0,
-        fine_speed: float = 0.4,
+        gain: float = 2.5,
+        fine_speed: float = 0.5,
         pos_tol: float = 0.008,
         attempts: int = 3,
         clearance: float = 0.05,
     ) -> None:
         super().__init__(chunk_size=1)
-        self.speed, self.fine_speed, self.pos_tol = speed, fine_speed, pos_tol
+        self.speed, self.gain, self.fine_speed, self.pos_tol = speed, gain, fine_speed, pos_tol
         self.attempts, self.clearance = attempts, clearance
         self._env = None
         self._script: Iterator[np.ndarray] | None = None
@@ -254,6 +299,7 @@ class LiberoExpert(ChunkedPolicy):
         self._tried: list[Grasp] = []
         self._script = None
         self._episode = None
+        self._steps = 0
         self.log = []
 
     def predict_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -263,7 +309,11 @@ class LiberoExpert(ChunkedPolicy):
             self._reset_episode(None)
             self._episode = self._env.episode
             self._script = self._run()
+        self._steps += 1
         return next(self._script, self._hold(GRIPPER_OPEN))[None]
+
+    def _note(self, text: str) -> None:
+        self.log.append(f"[{self._steps}] {text}")
 
     # ---- simulator access ---------------------------------------------------------------------
     @property
@@ -325,7 +375,7 @@ class LiberoExpert(ChunkedPolicy):
     # ---- primitives -----------------------------------------------------------------------
     def _action(self, pos: np.ndarray, yaw: float, grip: float, speed: float) -> np.ndarray:
         p, r = self._eef()
-        dp = np.clip((pos - p) / POS_SCALE, -speed, speed)
+        dp = np.clip(self.gain * (pos - p) / POS_SCALE, -speed, speed)
         target = Rotation.from_euler("z", yaw) * DOWN
         rot = (target * r.inv()).as_rotvec()
         dr = np.clip(rot / ROT_SCALE, -1.0, 1.0)
@@ -347,6 +397,13 @@ class LiberoExpert(ChunkedPolicy):
                 return
             yield self._action(pos, yaw, grip, speed)
 
+    def _descend(self, pos: np.ndarray, yaw: float, grip: float, tol: float = 0.006) -> Iterator[np.ndarray]:
+        """Fast to a few centimetres above ``pos``, then slowly the rest of the way."""
+        p, _ = self._eef()
+        if p[2] > pos[2] + 0.05:
+            yield from self._move(pos + np.array([0, 0, 0.035]), yaw, grip, tol=0.015)
+        yield from self._move(pos, yaw, grip, speed=self.fine_speed, tol=tol, max_steps=40)
+
     def _gripper(self, grip: float, steps: int = 12) -> Iterator[np.ndarray]:
         """Hold still while the fingers open or close."""
         p, _ = self._eef()
@@ -357,17 +414,17 @@ class LiberoExpert(ChunkedPolicy):
     def _run(self) -> Iterator[np.ndarray]:
         goals, unsupported = parse_goals([list(g) for g in self._inner.parsed_problem["goal_state"]])
         if unsupported:
-            self.log.append(f"unsupported goal predicates {unsupported}: not attempted")
+            self._note(f"unsupported goal predicates {unsupported}: not attempted")
         for goal in goals:
             if self._goal_true(goal):
-                self.log.append(f"{goal}: already true")
+                self._note(f"{goal}: already true")
                 continue
             self._tried = []
             for attempt in range(self.attempts):
                 done = yield from self._place(goal)
                 if done:
                     break
-                self.log.append(f"{goal}: attempt {attempt + 1} failed")
+                self._note(f"{goal}: attempt {attempt + 1} failed")
         while True:
             yield self._hold(GRIPPER_OPEN)
 
@@ -377,9 +434,9 @@ class LiberoExpert(ChunkedPolicy):
         table = self._table_z()
         grasp = self._choose_grasp(goal, cloud, table)
         if grasp is None:
-            self.log.append(f"{goal.obj}: no grasp left to try")
+            self._note(f"{goal.obj}: no grasp left to try")
             return False
-        self.log.append(f"{goal.obj}: {grasp.kind} grasp at {np.round(grasp.pos, 3).tolist()} yaw {grasp.yaw:.2f}")
+        self._note(f"{goal.obj}: {grasp.kind} grasp at {np.round(grasp.pos, 3).tolist()} yaw {grasp.yaw:.2f}")
         obj_top = float(cloud[:, 2].max())
         p, _ = self._eef()
         safe = max(obj_top + 0.08, grasp.pos[2] + 0.08)
@@ -387,7 +444,8 @@ class LiberoExpert(ChunkedPolicy):
         if p[2] < safe - 0.02:
             yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_OPEN, tol=0.03)
         yield from self._move(above, grasp.yaw, GRIPPER_OPEN, tol=0.015)
-        yield from self._move(grasp.pos, grasp.yaw, GRIPPER_OPEN, speed=self.fine_speed, tol=0.006)
+        yield from self._descend(grasp.pos, grasp.yaw, GRIPPER_OPEN)
+        self._note("at grasp")
         yield from self._gripper(GRIPPER_CLOSE)
         # lift until the object clears the target and anything near the path
         obj0 = self._body_pos(goal.obj)
@@ -395,11 +453,13 @@ class LiberoExpert(ChunkedPolicy):
         bottom_off = float(cloud[:, 2].min()) - grasp.pos[2]  # object bottom relative to the grip site
         lift_z = max(self._obstacle_top(goal, obj0[:2], xy_t), surface) + self.clearance - bottom_off
         p, _ = self._eef()
-        yield from self._move(np.array([p[0], p[1], lift_z]), grasp.yaw, GRIPPER_CLOSE, speed=0.6, tol=0.02)
+        yield from self._move(p + np.array([0, 0, 0.03]), grasp.yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
+        yield from self._move(np.array([p[0], p[1], lift_z]), grasp.yaw, GRIPPER_CLOSE, tol=0.02)
         if self._body_pos(goal.obj)[2] - obj0[2] < 0.02:
-            self.log.append(f"{goal.obj}: not lifted")
+            self._note(f"{goal.obj}: not lifted")
             yield from self._gripper(GRIPPER_OPEN, 8)
             return False
+        self._note("lifted")
         # carry: the object's origin over the target, keeping the grasp offset
         p, _ = self._eef()
         offset = self._body_pos(goal.obj) - p
@@ -411,17 +471,19 @@ class LiberoExpert(ChunkedPolicy):
         carry = np.array([xy_t[0] - offset[0], xy_t[1] - offset[1], lift_z])
         yield from self._move(carry, yaw, GRIPPER_CLOSE, tol=0.01, max_steps=100)
         if self._body_pos(goal.obj)[2] - obj0[2] < 0.02:
-            self.log.append(f"{goal.obj}: dropped while carrying")
+            self._note(f"{goal.obj}: dropped while carrying")
             return False
         # re-centre with the offset as it is now (the object may have turned in the hand)
         p, _ = self._eef()
         offset = self._body_pos(goal.obj) - p
         carry = np.array([xy_t[0] - offset[0], xy_t[1] - offset[1], lift_z])
         yield from self._move(carry, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.005, max_steps=30)
+        self._note("over target")
         bottom = float(self._cloud(goal.obj)[:, 2].min())
         release = carry.copy()
         release[2] -= max(bottom - (surface + 0.01), 0.0)
-        yield from self._move(release, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.006, max_steps=60)
+        yield from self._descend(release, yaw, GRIPPER_CLOSE)
+        self._note("releasing")
         yield from self._gripper(GRIPPER_OPEN, 10)
         p, _ = self._eef()
         yield from self._move(p + np.array([0, 0, 0.08]), yaw, GRIPPER_OPEN, tol=0.02, max_steps=30)
@@ -444,8 +506,12 @@ class LiberoExpert(ChunkedPolicy):
     def _choose_grasp(self, goal: PlaceGoal, cloud: np.ndarray, table: float) -> Grasp | None:
         """The most preferred grasp whose hand clears the neighbours and that was not tried yet."""
         inner = self._inner
-        obstacles = [self._cloud(n) for n in list(inner.objects_dict) + list(inner.fixtures_dict) if n != goal.obj]
-        obstacles = [c for c in obstacles if len(c)]
+        obstacles = [
+            part
+            for n in list(inner.objects_dict) + list(inner.fixtures_dict)
+            if n != goal.obj
+            for part in geom_boxes(inner.sim, inner.obj_body_id[n])
+        ]
         cands = grasp_candidates(cloud, robot_xy=self._robot_xy(), current_yaw=self._yaw(), table_z=table)
         cands = [
             g for g in cands
