@@ -96,8 +96,8 @@ def object_cloud(sim: Any, body: int) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 
-def _collision_geoms(sim: Any, body: int) -> list[int]:
-    """Collision geoms (not visual-only) of ``body`` and its children, with vertices we can bound."""
+def _collision_geoms(sim: Any, body: int, children: bool = True) -> list[int]:
+    """Collision geoms (not visual-only) of ``body`` (and its children), with vertices we can bound."""
     import mujoco
 
     m = sim.model._model
@@ -105,22 +105,22 @@ def _collision_geoms(sim: Any, body: int) -> list[int]:
         mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER,
         mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID,
     }  # fmt: skip
-    geoms = np.flatnonzero(np.isin(m.geom_bodyid, list(_subtree(m, body))))
+    geoms = np.flatnonzero(np.isin(m.geom_bodyid, list(_subtree(m, body) if children else {body})))
     return [
         int(g) for g in geoms
         if (m.geom_contype[g] != 0 or m.geom_conaffinity[g] != 0) and m.geom_type[g] in kinds
     ]
 
 
-def geom_clouds(sim: Any, body: int) -> list[np.ndarray]:
-    """World-frame vertices of each collision geom of ``body`` and its children (one array each)."""
+def geom_clouds(sim: Any, body: int, children: bool = True) -> list[np.ndarray]:
+    """World-frame vertices of each collision geom of ``body`` (and its children), one array each."""
     import mujoco
 
     m, d = sim.model._model, sim.data._data
     pts = []
     box = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
     ring = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-    for g in _collision_geoms(sim, body):
+    for g in _collision_geoms(sim, body, children):
         t, s = m.geom_type[g], m.geom_size[g]
         if t == mujoco.mjtGeom.mjGEOM_MESH:
             mid = m.geom_dataid[g]
@@ -229,10 +229,14 @@ def geom_boxes(sim: Any, body: int) -> list[Box]:
     return out
 
 
-def hand_penetration(hand_local: np.ndarray, grasp: Grasp, obstacles: list[Box], margin: float = 0.006) -> float:
+def hand_penetration(
+    hand: tuple[np.ndarray, np.ndarray], grasp: Grasp, obstacles: list[Box], margin: float = 0.006
+) -> float:
     """How deep (m) the open hand at ``grasp`` would sink into the obstacle boxes (the largest
-    distance a hand vertex would have to move to leave the box it is in; 0 when clear)."""
-    pts = (Rotation.from_euler("z", grasp.yaw) * DOWN).apply(hand_local) + grasp.pos
+    distance a vertex would have to move to leave the box it is in; 0 when clear). ``hand`` is
+    (vertices in the grip-site frame, forearm vertices as world offsets from the grip site)."""
+    local, arm = hand
+    pts = np.concatenate([(Rotation.from_euler("z", grasp.yaw) * DOWN).apply(local), arm]) + grasp.pos
     worst = 0.0
     for b in obstacles:
         local = np.abs((pts - b.centre) @ b.axes)
@@ -295,8 +299,9 @@ class LiberoExpert(ChunkedPolicy):
         self._env = inner
 
     def _reset_episode(self, seed: int | None) -> None:
-        self._hand: np.ndarray | None = None
+        self._hand: tuple[np.ndarray, np.ndarray] | None = None
         self._tried: list[Grasp] = []
+        self._slots: dict[str, np.ndarray] = {}
         self._script = None
         self._episode = None
         self._steps = 0
@@ -365,12 +370,63 @@ class LiberoExpert(ChunkedPolicy):
                 surface = max(rim, centre[2] - size[2])
             else:
                 surface = centre[2] + size[2]
+                slot = self._slots.get(goal.obj)
+                centre[:2] = slot if slot is not None else self._free_spot(goal, centre[:2], axes[:2, :2], size[:2], surface)
             narrow = axes if size[0] > 1.5 * size[1] or size[1] > 1.5 * size[0] else None
             if narrow is not None:
                 narrow = narrow[:, int(np.argmin(size[:2]))]
             return centre[:2], float(surface), narrow
         cloud = self._cloud(goal.target)
         return self._body_pos(goal.target)[:2], float(cloud[:, 2].max()), None
+
+    def _plan_slots(self, goals: list[PlaceGoal]) -> dict[str, np.ndarray]:
+        """Side-by-side spots for several objects bound for one site region (both moka pots on
+        the stove): spread along the region axis where their footprints fit best."""
+        inner = self._inner
+        slots: dict[str, np.ndarray] = {}
+        targets = {g.target for g in goals if g.predicate == "on" and g.target in inner.object_sites_dict}
+        for target in targets:
+            group = [g.obj for g in goals if g.predicate == "on" and g.target == target]
+            if len(group) < 2:
+                continue
+            site = inner.sim.model.site_name2id(target)
+            centre = np.array(inner.sim.data.site_xpos[site][:2])
+            half = np.array(inner.sim.model.site_size[site][:2])
+            axes = np.array(inner.sim.data.site_xmat[site]).reshape(3, 3)[:2, :2]
+            clouds = [self._cloud(o)[:, :2] for o in group]
+            width = [max(float(np.ptp(c @ axes[:, j])) for c in clouds) for j in range(2)]
+            j = int(np.argmin([w * len(group) / (2 * h) for w, h in zip(width, half)]))
+            reach = 0.8 * half[j]  # as far apart as the region allows, origins kept inside it
+            for obj, off in zip(group, np.linspace(-reach, reach, len(group))):
+                slots[obj] = centre + axes[:, j] * off
+        return slots
+
+    def _free_spot(
+        self, goal: PlaceGoal, centre: np.ndarray, axes: np.ndarray, half: np.ndarray, surface: float
+    ) -> np.ndarray:
+        """The point of a site region where the carried object's footprint keeps the most room
+        from objects already standing there (two moka pots on one stove), near the centre."""
+        inner = self._inner
+        obj = self._cloud(goal.obj)
+        foot = obj[:, :2] - self._body_pos(goal.obj)[:2]
+        others = [
+            c[c[:, 2] > surface + 0.01][:, :2]
+            for n in inner.objects_dict
+            if n != goal.obj and len(c := self._cloud(n))
+        ]
+        others = [o for o in others if len(o)]
+        if not others:
+            return centre
+        pts = np.concatenate(others)
+        best, best_score = centre, -np.inf
+        for a in np.linspace(-0.6, 0.6, 7):
+            for b in np.linspace(-0.6, 0.6, 7):
+                c = centre + axes @ (np.array([a, b]) * half)
+                gap = np.min(np.linalg.norm((foot + c)[:, None, :] - pts[None, :, :], axis=2))
+                score = min(gap, 0.03) - 0.1 * np.linalg.norm(c - centre)
+                if score > best_score:
+                    best, best_score = c, score
+        return best
 
     # ---- primitives -----------------------------------------------------------------------
     def _action(self, pos: np.ndarray, yaw: float, grip: float, speed: float) -> np.ndarray:
@@ -413,8 +469,10 @@ class LiberoExpert(ChunkedPolicy):
 
     def _run(self) -> Iterator[np.ndarray]:
         goals, unsupported = parse_goals([list(g) for g in self._inner.parsed_problem["goal_state"]])
-        if unsupported:
-            self._note(f"unsupported goal predicates {unsupported}: not attempted")
+        self._slots = self._plan_slots(goals)
+        missing = [p for p in unsupported if not self._inner._eval_predicate(p)]
+        if missing:
+            self._note(f"goal predicates the expert cannot do yet {missing}: not attempted")
         for goal in goals:
             if self._goal_true(goal):
                 self._note(f"{goal}: already true")
@@ -439,7 +497,8 @@ class LiberoExpert(ChunkedPolicy):
         self._note(f"{goal.obj}: {grasp.kind} grasp at {np.round(grasp.pos, 3).tolist()} yaw {grasp.yaw:.2f}")
         obj_top = float(cloud[:, 2].max())
         p, _ = self._eef()
-        safe = max(obj_top + 0.08, grasp.pos[2] + 0.08)
+        path_top = self._obstacle_top(goal, p[:2], grasp.pos[:2], margin=0.08)
+        safe = max(obj_top + 0.08, grasp.pos[2] + 0.08, path_top + 0.05)
         above = np.array([grasp.pos[0], grasp.pos[1], safe])
         if p[2] < safe - 0.02:
             yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_OPEN, tol=0.03)
@@ -493,14 +552,17 @@ class LiberoExpert(ChunkedPolicy):
             yield self._hold(GRIPPER_OPEN)
         return self._goal_true(goal)
 
-    def _hand_local(self) -> np.ndarray:
-        """The open hand's collision vertices in the grip-site frame (taken at the episode start,
-        when the fingers are open)."""
+    def _hand_local(self) -> tuple[np.ndarray, np.ndarray]:
+        """The open hand's collision vertices in the grip-site frame, and the forearm's (link 6)
+        as world-frame offsets from the grip site. Taken on the first grasp of an episode, when
+        the fingers are open; link 6 sits above joint 7, so it does not turn with the hand's yaw."""
         if self._hand is None:
             inner = self._inner
-            root = inner.sim.model.body_name2id(inner.robots[0].gripper.root_body)
+            model = inner.sim.model
             p, r = self._eef()
-            self._hand = r.inv().apply(object_cloud(inner.sim, root) - p)
+            hand = object_cloud(inner.sim, model.body_name2id("robot0_link7"))
+            link6 = np.concatenate(geom_clouds(inner.sim, model.body_name2id("robot0_link6"), children=False))
+            self._hand = (r.inv().apply(hand - p), link6 - p)
         return self._hand
 
     def _choose_grasp(self, goal: PlaceGoal, cloud: np.ndarray, table: float) -> Grasp | None:
