@@ -92,6 +92,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
+    if args.env.startswith("IVLR-Libero"):
+        from ivlr_gym.data.collect_libero import collect_libero
+
+        tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
+        report = collect_libero(
+            args.env, args.out, inits=args.n, tasks=tasks, image_size=args.image_size,
+            wrist=not args.no_wrist, workers=args.workers, render=not args.no_render,
+            progress=not args.no_progress,
+        )  # fmt: skip
+        print(report.summary())
+        print(report.table())
+        return 0
     from ivlr_gym.data.collect import collect_maniskill
 
     report = collect_maniskill(
@@ -127,14 +139,20 @@ def _cmd_traces_show(args: argparse.Namespace) -> int:
 
 def _add_data_commands(sub: Any) -> None:
     """``collect`` and ``traces build|show`` (alias ``annotate`` = ``traces build``)."""
-    co = sub.add_parser("collect", help="record successful expert demos of a ManiSkill env (resumable)")
+    co = sub.add_parser("collect", help="record successful expert demos of a ManiSkill or LIBERO env (resumable)")
     co.add_argument("--env", default=DEFAULT_ENV, help=f"harness env id (default {DEFAULT_ENV})")
-    co.add_argument("-n", type=int, required=True, help="number of demos the file should hold")
+    co.add_argument(
+        "-n", type=int, required=True,
+        help="ManiSkill: demos the file should hold; LIBERO: init states tried per task (0..n-1)",
+    )  # fmt: skip
     co.add_argument("--out", required=True, help="LIBERO-layout .hdf5 file (appended to)")
     co.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds")
     co.add_argument("--image-size", type=int, default=128)
     co.add_argument("--no-wrist", action="store_true", help="third-person camera only")
     co.add_argument("--no-progress", action="store_true")
+    co.add_argument("--tasks", default=None, help="LIBERO: comma-separated task ids (default all)")
+    co.add_argument("--workers", type=int, default=2, help="LIBERO: render processes")
+    co.add_argument("--no-render", action="store_true", help="LIBERO: store sim states only, no frames")
     co.set_defaults(fn=_cmd_collect)
 
     def build_args(p: argparse.ArgumentParser) -> None:

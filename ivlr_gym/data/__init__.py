@@ -9,6 +9,8 @@ The pipeline, one module per step:
 * :mod:`ivlr_gym.data.uvd` — the Universal Visual Decomposer: stage boundaries and keyframes;
 * :mod:`ivlr_gym.data.filters` — Appendix A's rejection rules for VLM stage records;
 * :mod:`ivlr_gym.data.collect` — ManiSkill demos from the scripted expert, with a replay check;
+* :mod:`ivlr_gym.data.collect_libero` — LIBERO demos from the privileged scripted expert
+  (acting without cameras, frames rendered afterwards from stored states in worker processes);
 * :mod:`ivlr_gym.data.captioners` — stage records from the simulator's privileged state;
 * :mod:`ivlr_gym.data.vlm_captioner` — stage records from a local vision-language model;
 * :mod:`ivlr_gym.data.pseudotrace` — demo → UVD → captions → filters → ``traces.jsonl``.
@@ -45,6 +47,10 @@ _EXPORTS = {
     "collect_maniskill": "collect",
     "replay_demo": "collect",
     "replay_check": "collect",
+    "collect_libero": "collect_libero",
+    "record_episode": "collect_libero",
+    "render_states": "collect_libero",
+    "replay_libero": "collect_libero",
     "Captioner": "captioners",
     "PrivilegedStateCaptioner": "captioners",
     "make_captioner": "captioners",

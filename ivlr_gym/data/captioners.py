@@ -58,6 +58,23 @@ OBJECT_NAMES: dict[str, dict[str, str]] = {
 }
 """ManiSkill task id → actor name → readable name (used in captions and the scene list)."""
 
+LIBERO_NAMES: dict[str, str] = {
+    "akita_black_bowl": "black bowl",
+    "porcelain_mug": "white mug",
+    "white_yellow_mug": "yellow and white mug",
+    "red_coffee_mug": "red mug",
+    "glazed_rim_porcelain_ramekin": "ramekin",
+    "black_book": "book",
+    "yellow_book": "yellow book",
+    "desk_caddy": "caddy",
+    "flat_stove": "stove",
+    "white_cabinet": "cabinet",
+    "cookies": "cookie box",
+    "new_salad_dressing": "salad dressing",
+}
+"""LIBERO object name without its ``_<k>`` suffix → the words LIBERO's instructions use
+(others read as the name with spaces: ``alphabet_soup_1`` → "alphabet soup")."""
+
 MAIN_OBJECT = {
     "PickCube-v1": "cube",
     "PlaceSphere-v1": "sphere",
@@ -69,8 +86,12 @@ MAIN_OBJECT = {
 
 MARKERS = ("goal_site", "goal_region")
 """Actors that are goal markers (not physical): relation "at", never grasped or moved."""
-CONTAINERS = ("bin", "box_with_hole_0", "receptacle")
-"""Actors an object ends up "inside" / "into"."""
+CONTAINERS = ("bin", "box_with_hole", "receptacle", "basket", "desk_caddy", "microwave", "white_cabinet")
+"""Actors (names without a ``_<k>`` suffix) an object ends up "inside" / "into"."""
+
+
+def is_container(actor: str) -> bool:
+    return re.sub(r"_\d+$", "", actor) in CONTAINERS
 
 
 class Captioner(Protocol):
@@ -100,6 +121,9 @@ def readable(actor: str, task: str = "") -> str:
     table = OBJECT_NAMES.get(backend_task(task), {})
     if actor in table:
         return table[actor]
+    if (task or "").startswith("IVLR-Libero"):
+        base = re.sub(r"_\d+$", "", actor)
+        return LIBERO_NAMES.get(base, base.replace("_", " "))
     words = [w for w in re.split(r"[_\-]+", re.sub(r"([a-z])([A-Z])", r"\1 \2", actor)) if w and not w.isdigit()]
     return " ".join(words).lower() or actor
 
@@ -235,7 +259,7 @@ class PrivilegedStateCaptioner:
             dz = float(p[2] - q[2])
             if other in MARKERS:
                 rel = "at" if np.linalg.norm(p - q) < 0.03 or (dxy < 0.03 and other == "goal_region") else ""
-            elif other in CONTAINERS:
+            elif is_container(other):
                 rel = "inside" if dxy < 0.06 and abs(dz) < 0.06 else ""
             elif dxy < cfg.on_xy and cfg.on_dz[0] < dz < cfg.on_dz[1]:
                 rel = "on top of"

@@ -75,6 +75,7 @@ class LiberoEnv(SuiteEnv):
             raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(LIBERO_SUITES)}")
         if image_convention not in IMAGE_CONVENTIONS:
             raise ValueError(f"image_convention={image_convention!r}; choose one of {IMAGE_CONVENTIONS}")
+        self.suite_key = suite
         self.spec_suite = LIBERO_SUITES[suite]
         self.suite = self.spec_suite.title
         self.image_convention = image_convention
@@ -212,6 +213,18 @@ class LiberoEnv(SuiteEnv):
             "success": bool(self.backend.check_success()),
             "sim_state": self.backend.get_sim_state(),
         }
+
+    def restore_state(self, state: np.ndarray) -> None:
+        """Put the loaded task into a flattened MuJoCo state (``privileged_state()["sim_state"]``),
+        e.g. a demo's ``states[0]``; observations and success follow the restored state."""
+        sim = self.backend
+        self._raw_obs = sim.set_init_state(np.asarray(state, np.float64))
+        self._goal_reached = bool(sim.check_success())
+
+    def render_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Camera frames (``image``, ``wrist_image``) of a flattened MuJoCo state of the loaded task."""
+        self.restore_state(state)
+        return self._render()
 
     def set_object_pose(self, name: str, pos, quat_wxyz=None) -> None:
         """Teleport a movable object (free joint) — for oracles and tests."""

@@ -1,0 +1,333 @@
+"""LIBERO demonstrations with nothing downloaded: the scripted expert acts, frames come later.
+
+Why two phases: on this CPU one 128 px LIBERO camera costs ≈ 75 ms while a physics step costs
+≈ 15 ms, so rendering both cameras at every acting step would dominate collection — and most
+rollouts of a hard task are not even kept. The expert (:class:`policies.libero_expert.LiberoExpert`)
+needs no images, so :func:`record_episode` plays an episode camera-free and stores the MuJoCo
+state of every step; :func:`render_states` then restores those states in worker processes and
+renders only the frames of successful episodes. Rendering of one demo overlaps the acting of the
+next, so collection is bounded by rendering the stored frames.
+
+A demo (LIBERO/robomimic layout, :mod:`ivlr_gym.data.demo`) holds, with L = T + 1 steps:
+
+* ``obs/agentview_rgb``, ``obs/eye_in_hand_rgb`` (L, H, W, 3) in the env's image convention,
+  ``obs/ee_states`` (L, 6), ``obs/gripper_states`` (L, 2);
+* ``actions`` (T, 7), ``states`` (L, D) flattened MuJoCo states (``states[0]`` is the official
+  init state after the settle steps), ``rewards``/``dones``;
+* ``privileged/objects/<name>/pos`` and ``quat_wxyz`` for every object and fixture,
+  ``tcp_pos``, ``gripper_qpos``, ``evaluate/is_<object>_grasped`` (robosuite's grasp check) and
+  ``goal/<k>`` (truth of the k-th BDDL goal predicate; the predicates are in the metadata).
+
+Demo ids are ``task<t>_init<i>`` (task id, init-state index), so a re-run skips what the file
+already holds and demos of every task of a suite can share one file.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from ivlr_gym.data.collect import CollectReport, _stack
+from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+
+COLLECTOR = "LiberoExpert"
+
+
+def libero_demo_id(task_id: int, init: int) -> str:
+    return f"task{int(task_id)}_init{int(init)}"
+
+
+# ---- acting ---------------------------------------------------------------------------------
+def privileged_step(env: Any) -> dict[str, Any]:
+    """Per-step privileged state of a LIBERO harness env, as flat arrays (see the module doc)."""
+    inner = env.unwrapped.backend.env
+    data = inner.sim.data
+    out: dict[str, Any] = {}
+    for name, body in inner.obj_body_id.items():
+        out[f"objects/{name}/pos"] = np.array(data.body_xpos[body])
+        out[f"objects/{name}/quat_wxyz"] = np.array(data.body_xquat[body])
+    raw = env.unwrapped._raw_obs
+    out["tcp_pos"] = np.array(raw["robot0_eef_pos"])
+    out["gripper_qpos"] = np.array(raw["robot0_gripper_qpos"])
+    gripper = inner.robots[0].gripper
+    for name, obj in inner.objects_dict.items():
+        out[f"evaluate/is_{name}_grasped"] = np.array(bool(inner._check_grasp(gripper, obj.contact_geoms)))
+    for k, goal in enumerate(inner.parsed_problem["goal_state"]):
+        out[f"goal/{k}"] = np.array(bool(inner._eval_predicate(goal)))
+    return out
+
+
+def record_episode(env: Any, expert: Any, task_id: int, init: int) -> tuple[Demo, bool]:
+    """Play the expert from init state ``init`` of ``task_id`` without cameras; the demo holds
+    states, proprio, actions and privileged state, but no frames yet (:func:`render_states`)."""
+    base = env.unwrapped
+    obs, _ = env.reset(options={"task_id": int(task_id), "episode": int(init)})
+    expert.reset()
+    sim = base.backend
+    states, proprio, priv, actions = [sim.get_sim_state()], [obs["state"]], [privileged_step(env)], []
+    success = False
+    while True:
+        base.request_images(False)
+        action = np.asarray(expert.act(obs), np.float32)
+        obs, _, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        states.append(sim.get_sim_state())
+        proprio.append(obs["state"])
+        priv.append(privileged_step(env))
+        success = bool(info.get("success", False))
+        if terminated or truncated:
+            break
+    state = np.stack(proprio).astype(np.float32)
+    t = len(actions)
+    rewards = np.zeros(t, np.float32)
+    dones = np.zeros(t, np.uint8)
+    rewards[-1], dones[-1] = float(success), int(success)
+    demo = Demo(
+        demo_id=libero_demo_id(task_id, init),
+        actions=np.stack(actions),
+        obs={"ee_states": state[:, :6], "gripper_states": state[:, 6:8]},
+        instruction=base.instruction,
+        env_id=env.spec.id if env.spec is not None else "",
+        success=success,
+        states=np.stack(states),
+        rewards=rewards,
+        dones=dones,
+        privileged=_stack(priv),
+        metadata={
+            "task_id": int(task_id),
+            "init_state": int(init),
+            "task_name": base.task_name,
+            "collector": COLLECTOR,
+            "goal_predicates": [list(g) for g in base.backend.env.parsed_problem["goal_state"]],
+            "expert_log": list(getattr(expert, "log", [])),
+        },
+    )
+    return demo, success
+
+
+# ---- rendering ------------------------------------------------------------------------------
+_WORKER_ENV: Any = None
+
+
+def _worker_init(env_kwargs: dict[str, Any]) -> None:
+    global _WORKER_ENV
+    from ivlr_gym.envs.libero import LiberoEnv
+
+    _WORKER_ENV = LiberoEnv(**env_kwargs)
+
+
+def _render_chunk(task_id: int, states: np.ndarray) -> dict[str, np.ndarray]:
+    env = _WORKER_ENV
+    if env._sim_task != task_id:
+        env.reset(options={"task_id": int(task_id), "episode": 0})
+    frames = [env.render_state(s) for s in states]
+    return {k: np.stack([f[k] for f in frames]) for k in frames[0]}
+
+
+class StateRenderer:
+    """A pool of worker processes, each with its own LIBERO env, turning sim states into frames.
+
+    ``submit(task_id, states)`` returns a future of ``{"image": (L, H, W, 3), "wrist_image": ...}``;
+    the states are split into chunks so all workers share one demo's frames.
+    """
+
+    def __init__(self, env_kwargs: dict[str, Any], workers: int = 2, chunk: int = 32) -> None:
+        self.chunk = int(chunk)
+        self.pool = ProcessPoolExecutor(
+            max_workers=max(1, int(workers)),
+            mp_context=mp.get_context("spawn"),
+            initializer=_worker_init,
+            initargs=(env_kwargs,),
+        )
+
+    def submit(self, task_id: int, states: np.ndarray) -> "_Frames":
+        parts = [
+            self.pool.submit(_render_chunk, int(task_id), states[i : i + self.chunk])
+            for i in range(0, len(states), self.chunk)
+        ]
+        return _Frames(parts)
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> "StateRenderer":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+@dataclass
+class _Frames:
+    parts: list[Future]
+
+    def result(self) -> dict[str, np.ndarray]:
+        chunks = [p.result() for p in self.parts]
+        return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+
+def render_states(env_kwargs: dict[str, Any], task_id: int, states: np.ndarray, workers: int = 2) -> dict[str, np.ndarray]:
+    """Frames of every state in ``states`` (one call; :class:`StateRenderer` to reuse workers)."""
+    with StateRenderer(env_kwargs, workers) as r:
+        return r.submit(task_id, states).result()
+
+
+def attach_frames(demo: Demo, frames: dict[str, np.ndarray]) -> Demo:
+    """The demo with rendered camera frames under LIBERO's obs keys."""
+    demo.obs["agentview_rgb"] = frames["image"]
+    if "wrist_image" in frames:
+        demo.obs["eye_in_hand_rgb"] = frames["wrist_image"]
+    return demo
+
+
+# ---- collection -----------------------------------------------------------------------------
+@dataclass
+class LiberoCollectReport(CollectReport):
+    """:class:`CollectReport` plus the expert's success per task (init states tried → solved)."""
+
+    per_task: dict[int, list[int]] = field(default_factory=dict)
+    """task id → [successes, rollouts] of this call."""
+
+    def table(self) -> str:
+        rows = ["| Task | Expert success | Rollouts |", "|---|---|---|"]
+        for task, (ok, n) in sorted(self.per_task.items()):
+            rows.append(f"| {task} | {100.0 * ok / max(n, 1):.0f}% | {n} |")
+        return "\n".join(rows)
+
+
+def collect_libero(
+    env_id: str,
+    out_path: str | Path,
+    inits: int | Sequence[int] = 10,
+    tasks: Iterable[int] | None = None,
+    image_size: int = 128,
+    wrist: bool = True,
+    workers: int = 2,
+    render: bool = True,
+    progress: bool = True,
+) -> LiberoCollectReport:
+    """Roll the expert out from official init states and store the successful episodes.
+
+    Args:
+        env_id: a harness LIBERO id (``IVLR-LiberoLong-v0``).
+        out_path: LIBERO-layout ``.hdf5`` (appended to; ids already there are skipped).
+        inits: init-state indices per task (an int n means 0..n-1).
+        tasks: task ids (default every task of the suite).
+        workers: render processes (frames are rendered while the expert acts on the next episode).
+        render: False stores states only (render later, or train from states).
+    """
+    import gymnasium as gym
+    from tqdm.auto import tqdm
+
+    import ivlr_gym  # noqa: F401  (registers the ids)
+    from policies.libero_expert import LiberoExpert
+
+    if not env_id.startswith("IVLR-Libero"):
+        raise ValueError(
+            f"collect_libero needs a harness LIBERO env id like 'IVLR-LiberoLong-v0', got {env_id!r}; "
+            "list them with `ivlr-gym list-envs`"
+        )
+    out_path = Path(out_path)
+    present = set(demo_ids(out_path)) if out_path.exists() else set()
+    if present:
+        first = read_demos(out_path, keys=["ee_states"], ids=sorted(present)[:1])[0]
+        if first.env_id and first.env_id != env_id:
+            raise DemoFormatError(f"{out_path} holds demos of {first.env_id!r}, not {env_id!r}; use another --out")
+    env = gym.make(env_id, image_size=image_size)
+    base = env.unwrapped
+    task_list = list(tasks) if tasks is not None else base.task_ids()
+    init_list = list(range(inits)) if isinstance(inits, int) else [int(i) for i in inits]
+    todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i) not in present]
+    report = LiberoCollectReport(env_id=env_id, out_path=str(out_path))
+    report.skipped = sorted(present)
+    expert = LiberoExpert()
+    expert.bind(env)
+    env_kwargs = {
+        "suite": base.suite_key,
+        "image_size": image_size,
+        "image_convention": base.image_convention,
+    }
+    renderer = StateRenderer(env_kwargs, workers) if render else None
+    pending: tuple[Demo, Any] | None = None
+    t0 = time.perf_counter()
+
+    def flush() -> None:
+        nonlocal pending
+        if pending is None:
+            return
+        demo, frames = pending
+        if frames is not None:
+            got = frames.result()
+            if not wrist:
+                got.pop("wrist_image", None)
+            attach_frames(demo, got)
+        demo.metadata.update({"image_size": int(image_size), "wrist": bool(wrist and render)})
+        write_demos(out_path, [demo])
+        report.written.append(demo.demo_id)
+        pending = None
+
+    bar = tqdm(total=len(todo), disable=not progress, desc=f"collect {env_id}")
+    try:
+        for task_id, init in todo:
+            demo, ok = record_episode(env, expert, task_id, init)
+            report.attempts += 1
+            report.steps += demo.num_steps
+            stat = report.per_task.setdefault(int(task_id), [0, 0])
+            stat[1] += 1
+            if ok:
+                stat[0] += 1
+                flush()  # the previous demo's frames were rendering while this one was acted
+                pending = (demo, renderer.submit(task_id, demo.states) if renderer else None)
+            else:
+                report.failed_seeds.append(task_id * 1000 + init)
+            bar.update(1)
+            bar.set_postfix(kept=len(report.written) + (pending is not None), failed=len(report.failed_seeds))
+        flush()
+    finally:
+        bar.close()
+        if renderer is not None:
+            renderer.close()
+        env.close()
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+# ---- replay ---------------------------------------------------------------------------------
+def replay_libero(demo: Demo, env: Any = None) -> bool:
+    """Restore the demo's first state in its task and replay its actions; True on success.
+
+    ``env`` defaults to a new env of ``demo.env_id``. Works for the original LIBERO datasets too
+    when their metadata names the task (``task_id``) — their ``states[0]`` is the init state.
+    """
+    import gymnasium as gym
+
+    import ivlr_gym  # noqa: F401
+
+    if demo.states is None or "task_id" not in demo.metadata:
+        raise DemoFormatError(
+            f"demo {demo.demo_id!r} has no states or no task_id metadata; replay needs both "
+            "(demos written by collect_libero have them)"
+        )
+    own = env is None
+    env = env if env is not None else gym.make(demo.env_id, image_size=64)
+    try:
+        base = env.unwrapped
+        env.reset(options={"task_id": int(demo.metadata["task_id"]), "episode": int(demo.metadata.get("init_state", 0))})
+        base.restore_state(demo.states[0])
+        success = False
+        for action in demo.actions:
+            base.request_images(False)
+            _, _, terminated, truncated, info = env.step(action)
+            success = bool(info.get("success", False))
+            if terminated or truncated:
+                break
+        return success
+    finally:
+        if own:
+            env.close()
