@@ -1,4 +1,5 @@
-"""``ivlr-gym bench env``: harness overhead, render-on-demand and parallel-evaluation ratios.
+"""``ivlr-gym bench env|model|collect``: harness overhead, render-on-demand, parallel-evaluation,
+model-decoding and LIBERO demo-collection ratios.
 
 Each ratio compares two things measured in the same run, interleaved in blocks so a noisy
 machine affects both sides alike; the medians over blocks are reported.
@@ -196,6 +197,75 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
     return rows
 
 
+def bench_collect(task_id: int = 0, pairs: int = 2, per_block: int = 2, image_size: int = 128, workers: int = 2) -> dict[str, float]:
+    """LIBERO-Long demos/hour with both cameras: render every step while acting (live) vs act
+    camera-free and render the stored states in worker processes (deferred, overlapped with the
+    next episode's acting). Blocks of ``per_block`` init states alternate the order; the
+    renderer's start-up (paid once per collection) is reported apart."""
+    import tempfile
+    from pathlib import Path
+
+    import gymnasium as gym
+
+    import ivlr_gym  # noqa: F401
+    from ivlr_gym.data.collect_libero import StateRenderer, attach_frames, record_episode
+    from ivlr_gym.data.demo import write_demos
+    from policies.libero_expert import LiberoExpert
+
+    env = gym.make("IVLR-LiberoLong-v0", image_size=image_size)
+    expert = LiberoExpert()
+    expert.bind(env)
+    tmp = Path(tempfile.mkdtemp(prefix="ivlr-bench-collect-"))
+    t0 = time.perf_counter()
+    renderer = StateRenderer({"suite": "long", "image_size": image_size}, workers)
+    warm = renderer.submit(task_id, _first_state(env, task_id)).result()
+    startup = time.perf_counter() - t0
+    assert warm["image"].shape[1] == image_size
+
+    def live(inits: list[int]) -> float:
+        start = time.perf_counter()
+        for i in inits:
+            demo, _ = record_episode(env, expert, task_id, i, live_images=True)
+            write_demos(tmp / "live.hdf5", [demo])
+        return (time.perf_counter() - start) / len(inits)
+
+    def deferred(inits: list[int]) -> float:
+        start = time.perf_counter()
+        pending = None
+        for i in inits:
+            demo, _ = record_episode(env, expert, task_id, i)
+            if pending is not None:
+                write_demos(tmp / "deferred.hdf5", [attach_frames(pending[0], pending[1].result())])
+            pending = (demo, renderer.submit(task_id, demo.states))
+        write_demos(tmp / "deferred.hdf5", [attach_frames(pending[0], pending[1].result())])
+        return (time.perf_counter() - start) / len(inits)
+
+    blocks = [list(range(b * per_block, (b + 1) * per_block)) for b in range(2 * pairs)]
+    t_live, t_def = [], []
+    for k in range(pairs):
+        a, b = blocks[2 * k], blocks[2 * k + 1]
+        if k % 2 == 0:
+            t_live.append(live(a))
+            t_def.append(deferred(a))
+        else:
+            t_def.append(deferred(b))
+            t_live.append(live(b))
+    renderer.close()
+    env.close()
+    live_s, def_s = statistics.median(t_live), statistics.median(t_def)
+    return {
+        "live_demos_per_h": 3600.0 / live_s,
+        "deferred_demos_per_h": 3600.0 / def_s,
+        "renderer_startup_s": startup,
+        "ratio": live_s / def_s,
+    }
+
+
+def _first_state(env: Any, task_id: int) -> np.ndarray:
+    env.reset(options={"task_id": int(task_id), "episode": 0})
+    return np.stack([env.unwrapped.backend.get_sim_state()])
+
+
 def _print_rows(rows: list[tuple[str, dict[str, float]]]) -> None:
     print("| benchmark | measurements | ratio |")
     print("|---|---|---|")
@@ -207,6 +277,9 @@ def _print_rows(rows: list[tuple[str, dict[str, float]]]) -> None:
 def main(what: str, args: Any) -> int:
     if what == "model":
         _print_rows(bench_model())
+        return 0
+    if what == "collect":
+        _print_rows([("LIBERO-Long task 0 demos/hour, both cameras 128 px (deferred vs live)", bench_collect())])
         return 0
     if what != "env":
         raise SystemExit(f"unknown benchmark {what!r}")

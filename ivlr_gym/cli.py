@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     mg.set_defaults(fn=_cmd_merge)
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    bn.add_argument("what", choices=["env", "model"])
+    bn.add_argument("what", choices=["env", "model", "collect"])
     bn.add_argument("--steps", type=int, default=100, help="steps per timing block")
     bn.add_argument("--episodes", type=int, default=24, help="episodes for the parallel benchmark")
     bn.add_argument("--skip-libero", action="store_true")

@@ -94,6 +94,10 @@ def is_container(actor: str) -> bool:
     return re.sub(r"_\d+$", "", actor) in CONTAINERS
 
 
+GOAL_RELATIONS = {"on": "on top of", "in": "inside"}
+"""BDDL goal predicate → the relation words of a caption."""
+
+
 class Captioner(Protocol):
     """Anything that describes a demo's stages in the appendix schema."""
 
@@ -123,6 +127,13 @@ def readable(actor: str, task: str = "") -> str:
         return table[actor]
     if (task or "").startswith("IVLR-Libero"):
         base = re.sub(r"_\d+$", "", actor)
+        region = re.match(
+            r"^(?:(?:main|living_room|kitchen|study|coffee)_table_|floor_)?(.+?)_region$", re.sub(r"_\d+(?=_)", "", base)
+        )
+        if region:  # a BDDL site region: "living_room_table_plate_right_region" → "right of the plate"
+            side = re.match(r"^(.+)_(left|right|front|back)$", region.group(1))
+            words = region.group(1).replace("_", " ")
+            return f"{side.group(2)} of the {side.group(1).replace('_', ' ')}" if side else f"{words} area"
         return LIBERO_NAMES.get(base, base.replace("_", " "))
     words = [w for w in re.split(r"[_\-]+", re.sub(r"([a-z])([A-Z])", r"\1 \2", actor)) if w and not w.isdigit()]
     return " ".join(words).lower() or actor
@@ -245,10 +256,30 @@ class PrivilegedStateCaptioner:
         return events
 
     # ---- relations ------------------------------------------------------------------------
+    @staticmethod
+    def _goal_relation(demo: "Demo", actor: str, t: int, tracks: dict[str, _Track]) -> tuple[str, str | None] | None:
+        """The relation a simulator goal predicate that holds at ``t`` states for ``actor``
+        (LIBERO demos record ``goal/<k>`` with the BDDL predicates in the metadata): exact where
+        the geometric rules below only guess. A region target names its owner object
+        (``basket_1_contain_region`` → ``basket_1``), or the region itself."""
+        for k, pred in enumerate(demo.metadata.get("goal_predicates") or []):
+            flag = demo.privileged.get(f"goal/{k}")
+            if len(pred) != 3 or pred[1] != actor or flag is None or t >= len(flag) or not bool(flag[t]):
+                continue
+            head, target = str(pred[0]).lower(), str(pred[2])
+            if head not in GOAL_RELATIONS:
+                continue
+            owner = max((a for a in tracks if target == a or target.startswith(a + "_")), key=len, default=None)
+            return (GOAL_RELATIONS[head], owner) if owner else ("at", target)
+        return None
+
     def relation(self, demo: "Demo", actor: str, t: int, tracks: dict[str, _Track] | None = None) -> tuple[str, str | None]:
         """(relation words, other actor) that ``actor`` is in at step ``t``; ("", None) if none."""
         cfg = self.config
         tracks = tracks or self._tracks(demo)
+        goal = self._goal_relation(demo, actor, t, tracks)
+        if goal is not None:
+            return goal
         p = tracks[actor].pos[t]
         best: tuple[float, str, str | None] = (np.inf, "", None)
         for other, track in tracks.items():
@@ -260,7 +291,7 @@ class PrivilegedStateCaptioner:
             if other in MARKERS:
                 rel = "at" if np.linalg.norm(p - q) < 0.03 or (dxy < 0.03 and other == "goal_region") else ""
             elif is_container(other):
-                rel = "inside" if dxy < 0.06 and abs(dz) < 0.06 else ""
+                rel = "inside" if dxy < 0.08 and -0.02 < dz < 0.15 else ""
             elif dxy < cfg.on_xy and cfg.on_dz[0] < dz < cfg.on_dz[1]:
                 rel = "on top of"
             elif dxy < cfg.on_xy * 2 and dz >= cfg.on_dz[0]:
@@ -317,7 +348,7 @@ class PrivilegedStateCaptioner:
             relation, other = self.relation(demo, subject, end, tracks)
         rel_text = f"{name(subject)} {relation} {name(other)}" if relation and other else ""
         lifted = subject is not None and tracks[subject].pos[end][2] - tracks[subject].pos[start][2] > cfg.lift
-        objects = [name(a) for a in (subject, other) if a is not None]
+        objects = [name(a) for a in (subject, other) if a is not None and a in tracks]  # regions are no objects
 
         if released:
             x = name(released[-1])
@@ -348,7 +379,10 @@ class PrivilegedStateCaptioner:
                 key=lambda a: np.linalg.norm(tracks[a].pos[end] - tcp[end]),
                 default=None,
             )
-            if near is not None and np.linalg.norm(tracks[near].pos[end] - tcp[end]) < 0.08:
+            closer = near is not None and (
+                np.linalg.norm(tracks[near].pos[end] - tcp[end]) < np.linalg.norm(tracks[near].pos[start] - tcp[start])
+            )
+            if closer:
                 caption = f"move the gripper to the {name(near)}"
             elif near is not None:
                 caption = f"move the gripper away from the {name(near)}"

@@ -63,23 +63,32 @@ def privileged_step(env: Any) -> dict[str, Any]:
     return out
 
 
-def record_episode(env: Any, expert: Any, task_id: int, init: int) -> tuple[Demo, bool]:
+def record_episode(
+    env: Any, expert: Any, task_id: int, init: int, live_images: bool = False
+) -> tuple[Demo, bool]:
     """Play the expert from init state ``init`` of ``task_id`` without cameras; the demo holds
-    states, proprio, actions and privileged state, but no frames yet (:func:`render_states`)."""
+    states, proprio, actions and privileged state, but no frames yet (:func:`render_states`).
+
+    ``live_images=True`` renders both cameras at every step instead and stores the frames — the
+    straightforward way, kept as the baseline of ``ivlr-gym bench collect``."""
     base = env.unwrapped
     obs, _ = env.reset(options={"task_id": int(task_id), "episode": int(init)})
     expert.reset()
     sim = base.backend
     states, proprio, priv, actions = [sim.get_sim_state()], [obs["state"]], [privileged_step(env)], []
+    frames: dict[str, list[np.ndarray]] = {"image": [obs["image"]], "wrist_image": [obs["wrist_image"]]}
     success = False
     while True:
-        base.request_images(False)
+        base.request_images(live_images)
         action = np.asarray(expert.act(obs), np.float32)
         obs, _, terminated, truncated, info = env.step(action)
         actions.append(action)
         states.append(sim.get_sim_state())
         proprio.append(obs["state"])
         priv.append(privileged_step(env))
+        if live_images:
+            frames["image"].append(obs["image"])
+            frames["wrist_image"].append(obs["wrist_image"])
         success = bool(info.get("success", False))
         if terminated or truncated:
             break
@@ -108,6 +117,8 @@ def record_episode(env: Any, expert: Any, task_id: int, init: int) -> tuple[Demo
             "expert_log": list(getattr(expert, "log", [])),
         },
     )
+    if live_images:
+        attach_frames(demo, {k: np.stack(v) for k, v in frames.items()})
     return demo, success
 
 
@@ -115,8 +126,13 @@ def record_episode(env: Any, expert: Any, task_id: int, init: int) -> tuple[Demo
 _WORKER_ENV: Any = None
 
 
-def _worker_init(env_kwargs: dict[str, Any]) -> None:
+def _worker_init(env_kwargs: dict[str, Any], threads: int) -> None:
     global _WORKER_ENV
+    import os
+
+    # Mesa's software rasteriser (llvmpipe) spreads one render over every core by default;
+    # with several render workers that oversubscribes the CPU, so each gets its share.
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
     from ivlr_gym.envs.libero import LiberoEnv
 
     _WORKER_ENV = LiberoEnv(**env_kwargs)
@@ -138,12 +154,15 @@ class StateRenderer:
     """
 
     def __init__(self, env_kwargs: dict[str, Any], workers: int = 2, chunk: int = 32) -> None:
+        import os
+
         self.chunk = int(chunk)
+        workers = max(1, int(workers))
         self.pool = ProcessPoolExecutor(
-            max_workers=max(1, int(workers)),
+            max_workers=workers,
             mp_context=mp.get_context("spawn"),
             initializer=_worker_init,
-            initargs=(env_kwargs,),
+            initargs=(env_kwargs, max(1, (os.cpu_count() or 1) // workers)),
         )
 
     def submit(self, task_id: int, states: np.ndarray) -> "_Frames":

@@ -1,0 +1,179 @@
+"""The LIBERO scripted expert and LIBERO demo collection, on the real simulator (plus unit tests
+of the grasp geometry on synthetic point clouds)."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import ivlr_gym
+from ivlr_gym.data.collect_libero import (
+    collect_libero,
+    libero_demo_id,
+    record_episode,
+    render_states,
+    replay_libero,
+)
+from ivlr_gym.data.demo import read_demos, write_demos
+from policies.libero_expert import (
+    Box,
+    Grasp,
+    LiberoExpert,
+    grasp_candidates,
+    hand_penetration,
+    parse_goals,
+    wrap_yaw,
+)
+
+
+# ---- geometry (no simulator) ------------------------------------------------------------------
+def _box_cloud(size, yaw=0.0, centre=(0.0, 0.0, 0.0)):
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (0, 1)], float) * [0.5, 0.5, 1.0]
+    return Rotation.from_euler("z", yaw).apply(corners * size) + centre
+
+
+def test_parse_goals_keeps_order_and_reports_the_rest():
+    goals, rest = parse_goals([["On", "a_1", "plate_1"], ["Turnon", "flat_stove_1"], ["In", "b_1", "basket_1_contain_region"]])
+    assert [(g.predicate, g.obj, g.target) for g in goals] == [("on", "a_1", "plate_1"), ("in", "b_1", "basket_1_contain_region")]
+    assert rest == [["Turnon", "flat_stove_1"]]
+
+
+def test_wrap_yaw_uses_the_finger_symmetry_and_stays_in_range():
+    assert wrap_yaw(np.pi, 0.0) == pytest.approx(0.0)
+    assert wrap_yaw(-np.pi / 2 + 0.05, 1.4) == pytest.approx(np.pi / 2 + 0.05)
+    for y in np.linspace(-4, 4, 33):
+        assert abs(wrap_yaw(y, 0.0)) <= np.pi / 2 + 0.3 + 1e-9
+
+
+@pytest.mark.parametrize("yaw", [0.0, np.deg2rad(30), np.deg2rad(-60)])
+def test_narrow_box_is_grasped_across_its_narrow_side(yaw):
+    cloud = _box_cloud([0.08, 0.04, 0.02], yaw, centre=(0.1, -0.2, 0.0))
+    g = grasp_candidates(cloud, table_z=0.0)[0]
+    assert g.kind == "centre"
+    np.testing.assert_allclose(g.pos[:2], [0.1, -0.2], atol=1e-6)
+    closing = np.array([-np.sin(g.yaw), np.cos(g.yaw)])  # yaw 0: fingers close along world y
+    narrow = Rotation.from_euler("z", yaw).apply([0.0, 1.0, 0.0])[:2]
+    assert abs(closing @ narrow) == pytest.approx(1.0, abs=0.01)
+    assert 0.012 <= g.pos[2] <= 0.02  # inside the object, fingertips above the table
+
+
+def test_wide_ring_is_grasped_on_the_rim_nearest_the_robot():
+    ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    ring = np.concatenate([np.stack([0.055 * np.cos(ang), 0.055 * np.sin(ang), np.full_like(ang, z)], 1) for z in (0.0, 0.05)])
+    g = grasp_candidates(ring, robot_xy=np.array([-0.6, 0.0]), table_z=0.0)[0]
+    assert g.kind == "rim"
+    np.testing.assert_allclose(g.pos[:2], [-0.047, 0.0], atol=1e-3)  # on the wall, robot side
+    closing = np.array([-np.sin(g.yaw), np.cos(g.yaw)])
+    assert abs(closing[0]) == pytest.approx(1.0, abs=1e-6)  # fingers close across the wall (radially)
+
+
+def test_hand_penetration_sees_a_neighbour_under_the_fingers():
+    hand = (np.array([[0.0, 0.04, 0.0], [0.0, -0.04, 0.0], [0.0, 0.0, -0.1]]), np.zeros((0, 3)))
+    grasp = Grasp(np.array([0.0, 0.0, 0.02]), 0.0, "centre")
+    under = Box(np.array([0.0, -0.04, 0.0]), np.eye(3), np.array([0.02, 0.02, 0.05]))
+    away = Box(np.array([0.3, 0.0, 0.0]), np.eye(3), np.array([0.02, 0.02, 0.05]))
+    assert hand_penetration(hand, grasp, [under]) > 0.01
+    assert hand_penetration(hand, grasp, [away]) == 0.0
+
+
+# ---- real LIBERO ------------------------------------------------------------------------------
+def _bound_expert(env) -> LiberoExpert:
+    expert = LiberoExpert()
+    expert.bind(env)
+    return expert
+
+
+def _solve(env, task_id: int, init: int = 0) -> tuple[bool, int, LiberoExpert]:
+    expert = _bound_expert(env)
+    obs, _ = env.reset(options={"task_id": task_id, "episode": init})
+    expert.reset()
+    for t in range(env.unwrapped.max_episode_steps):
+        env.unwrapped.request_images(False)
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            return bool(info["success"]), t + 1, expert
+    return False, t + 1, expert
+
+
+@pytest.mark.libero
+def test_expert_solves_libero_object_task_from_first_init_state():
+    env = gym.make("IVLR-LiberoObject-v0", image_size=32)
+    try:
+        ok, steps, expert = _solve(env, 0)
+        assert ok, expert.log
+        assert steps < env.unwrapped.max_episode_steps
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_expert_runs_in_evaluate_on_libero_long(tmp_path):
+    """Long task 0 (two objects into the basket), first init state, through ``evaluate``."""
+    env = gym.make("IVLR-LiberoLong-v0", image_size=32)
+    try:
+        result = ivlr_gym.evaluate(LiberoExpert(), env, episodes=1, tasks=[0], progress=False, out_dir=tmp_path)
+        assert result.success_rate == 1.0
+        line = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[0])
+        assert line["success"] and line["length"] < 520
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_expert_rejects_other_envs(fake_env):
+    with pytest.raises(ValueError, match="LIBERO env"):
+        LiberoExpert().bind(fake_env)
+
+
+@pytest.mark.libero
+def test_recorded_demo_writes_reads_and_replays_to_success(tmp_path):
+    env = gym.make("IVLR-LiberoLong-v0", image_size=32)
+    try:
+        demo, ok = record_episode(env, _bound_expert(env), 0, 0)
+        assert ok and demo.demo_id == libero_demo_id(0, 0) == "task0_init0"
+        length = demo.num_steps + 1
+        assert demo.states.shape[0] == length and demo.obs["ee_states"].shape == (length, 6)
+        assert demo.privileged["goal/0"][-1] and demo.privileged["goal/1"][-1]
+        assert not demo.privileged["goal/0"][0]
+        grasped = demo.privileged["evaluate/is_alphabet_soup_1_grasped"]
+        assert grasped.any() and not grasped[0] and not grasped[-1]  # picked up, then let go
+        write_demos(tmp_path / "d.hdf5", [demo])
+        back = read_demos(tmp_path / "d.hdf5")[0]
+        np.testing.assert_array_equal(back.actions, demo.actions)
+        np.testing.assert_array_equal(back.states, demo.states)
+        assert back.metadata["task_id"] == 0 and back.env_id == "IVLR-LiberoLong-v0"
+        assert replay_libero(back, env)
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_collect_renders_stored_states_like_live_frames_and_resumes(tmp_path):
+    """End to end through the CLI path: act camera-free, render in a worker, write; a re-run
+    adds nothing; the frames match what the env renders live; captions name LIBERO's objects."""
+    from ivlr_gym.data.pseudotrace import build_traces
+
+    out = tmp_path / "object.hdf5"
+    report = collect_libero("IVLR-LiberoObject-v0", out, inits=1, tasks=[0], image_size=32, workers=1, progress=False)
+    assert report.written == ["task0_init0"] and report.per_task == {0: [1, 1]}
+    again = collect_libero("IVLR-LiberoObject-v0", out, inits=1, tasks=[0], image_size=32, workers=1, progress=False)
+    assert again.written == [] and again.skipped == ["task0_init0"]
+    demo = read_demos(out)[0]
+    assert demo.obs["agentview_rgb"].shape == (demo.num_steps + 1, 32, 32, 3)
+    assert demo.obs["eye_in_hand_rgb"].shape == demo.obs["agentview_rgb"].shape
+    env = gym.make("IVLR-LiberoObject-v0", image_size=32)
+    try:
+        obs, _ = env.reset(options={"task_id": 0, "episode": 0})
+        assert np.abs(obs["image"].astype(int) - demo.obs["agentview_rgb"][0]).max() <= 2
+        again = render_states({"suite": "object", "image_size": 32}, 0, demo.states[-2:], workers=1)
+        np.testing.assert_array_equal(again["image"], demo.obs["agentview_rgb"][-2:])
+    finally:
+        env.close()
+    built = build_traces(out)
+    line = json.loads(open(built.out_path).read().splitlines()[0])
+    captions = " | ".join(s["caption"] for s in line["stages"])
+    assert len(line["stages"]) >= 2, line
+    assert "alphabet soup" in captions and "basket" in captions, captions
