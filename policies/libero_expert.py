@@ -47,7 +47,7 @@ DOWN = Rotation.from_euler("x", np.pi)
 """Hand pointing down with the fingers closing along world y: yaw 0."""
 
 PLACE_PREDICATES = ("on", "in")
-SUPPORTED = PLACE_PREDICATES
+SUPPORTED = (*PLACE_PREDICATES, "turnon")
 """BDDL goal predicates the expert solves (others make the episode a failure it reports)."""
 
 
@@ -60,6 +60,13 @@ class PlaceGoal:
     target: str
 
 
+@dataclass(frozen=True)
+class TurnOnGoal:
+    """``(turnon fixture)``: turn the fixture's knob (the stove) into its "on" range."""
+
+    obj: str
+
+
 @dataclass
 class Grasp:
     """Where the grip site goes and how the fingers close (world frame)."""
@@ -69,13 +76,16 @@ class Grasp:
     kind: str  # "centre" or "rim"
 
 
-def parse_goals(predicates: list[list[str]]) -> tuple[list[PlaceGoal], list[list[str]]]:
-    """BDDL goal predicates → the place goals in BDDL order, and the ones not supported."""
-    goals, unsupported = [], []
+def parse_goals(predicates: list[list[str]]) -> tuple[list[PlaceGoal | TurnOnGoal], list[list[str]]]:
+    """BDDL goal predicates → the goals the expert solves, in BDDL order, and the others."""
+    goals: list[PlaceGoal | TurnOnGoal] = []
+    unsupported = []
     for p in predicates:
         head = p[0].lower()
         if head in PLACE_PREDICATES and len(p) == 3:
             goals.append(PlaceGoal(head, p[1], p[2]))
+        elif head == "turnon" and len(p) == 2:
+            goals.append(TurnOnGoal(p[1]))
         else:
             unsupported.append(list(p))
     return goals, unsupported
@@ -160,13 +170,15 @@ def grasp_candidates(
     robot_xy: np.ndarray | None = None,
     current_yaw: float = 0.0,
     table_z: float | None = None,
+    depth: float | None = None,
 ) -> list[Grasp]:
     """Top-down grasps for an object given its vertices, most preferred first (see the module
-    docstring); the caller drops those whose hand would hit a neighbour."""
+    docstring); the caller drops those whose hand would hit a neighbour. ``depth``: how far
+    below the top the fingers close (default 3 cm, less for short objects)."""
     top, bottom = cloud[:, 2].max(), cloud[:, 2].min()
     height = top - bottom
     floor = (table_z if table_z is not None else bottom) + 0.012  # fingertips above the table
-    depth = min(0.03, 0.55 * height)
+    depth = min(depth if depth is not None else 0.03, 0.55 * height)
     slice_ = cloud[cloud[:, 2] >= top - max(depth, 0.01)]
     th, w, mid = _widths(slice_[:, :2])
     if w.min() <= max_width:
@@ -341,7 +353,9 @@ class LiberoExpert(ChunkedPolicy):
         inner = self._inner
         return object_cloud(inner.sim, inner.obj_body_id[name])
 
-    def _goal_true(self, goal: PlaceGoal) -> bool:
+    def _goal_true(self, goal: PlaceGoal | TurnOnGoal) -> bool:
+        if isinstance(goal, TurnOnGoal):
+            return bool(self._inner._eval_predicate(["turnon", goal.obj]))
         return bool(self._inner._eval_predicate([goal.predicate, goal.obj, goal.target]))
 
     def _table_z(self) -> float:
@@ -469,7 +483,7 @@ class LiberoExpert(ChunkedPolicy):
 
     def _run(self) -> Iterator[np.ndarray]:
         goals, unsupported = parse_goals([list(g) for g in self._inner.parsed_problem["goal_state"]])
-        self._slots = self._plan_slots(goals)
+        self._slots = self._plan_slots([g for g in goals if isinstance(g, PlaceGoal)])
         missing = [p for p in unsupported if not self._inner._eval_predicate(p)]
         if missing:
             self._note(f"goal predicates the expert cannot do yet {missing}: not attempted")
@@ -479,12 +493,54 @@ class LiberoExpert(ChunkedPolicy):
                 continue
             self._tried = []
             for attempt in range(self.attempts):
-                done = yield from self._place(goal)
+                done = yield from (self._turn_on(goal) if isinstance(goal, TurnOnGoal) else self._place(goal))
                 if done:
                     break
                 self._note(f"{goal}: attempt {attempt + 1} failed")
         while True:
             yield self._hold(GRIPPER_OPEN)
+
+    def _turn_on(self, goal: TurnOnGoal, turn: float = 1.1) -> Iterator[np.ndarray]:
+        """Grip the fixture's knob lever from above and twist the wrist until the knob's hinge
+        is ``turn`` rad into its "on" direction; returns whether the goal holds afterwards."""
+        inner = self._inner
+        fixture = inner.get_object(goal.obj)
+        joint = fixture.joints[0]
+        model, data = inner.sim.model, inner.sim.data
+        jid = model.joint_name2id(joint)
+        body = int(model._model.jnt_bodyid[jid])
+        axis = data.body_xmat[body].reshape(3, 3) @ model._model.jnt_axis[jid]
+        qpos = float(data.qpos[model.get_joint_qpos_addr(joint)])
+        on_from = min(fixture.object_properties["articulation"]["default_turnon_ranges"])
+        delta = (max(on_from + 0.5, qpos + 0.6) - qpos) * np.sign(axis[2] or 1.0)
+        knob = object_cloud(inner.sim, body)
+        cands = grasp_candidates(knob, current_yaw=0.0, depth=0.012)
+        cands = [g for g in cands if g.kind == "centre"] or cands
+        if not cands:
+            self._note(f"{goal.obj}: no knob grasp")
+            return False
+        grasp = cands[min(len(self._tried), len(cands) - 1)]
+        self._tried.append(grasp)
+        # of the two equivalent finger yaws, take the one that keeps the twist inside the wrist range
+        start = min((grasp.yaw + k * np.pi for k in (-1, 0, 1)), key=lambda y: max(abs(y), abs(y + delta)))
+        self._note(f"{goal.obj}: knob grasp at {np.round(grasp.pos, 3).tolist()} yaw {start:.2f}, twist {delta:.2f}")
+        p, _ = self._eef()
+        safe = float(knob[:, 2].max()) + 0.08
+        path_top = self._obstacle_top(PlaceGoal("on", goal.obj, goal.obj), p[:2], grasp.pos[:2], margin=0.08)
+        safe = max(safe, path_top + 0.05)
+        if p[2] < safe - 0.02:
+            yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_OPEN, tol=0.03)
+        yield from self._move(np.array([*grasp.pos[:2], safe]), start, GRIPPER_OPEN, tol=0.015)
+        yield from self._descend(grasp.pos, start, GRIPPER_OPEN)
+        yield from self._gripper(GRIPPER_CLOSE, 10)
+        for _ in range(40):
+            if self._goal_true(goal) and abs(wrap_yaw(self._yaw() - (start + delta), 0.0)) < 0.15:
+                break
+            yield self._action(grasp.pos, start + delta, GRIPPER_CLOSE, self.fine_speed)
+        yield from self._gripper(GRIPPER_OPEN, 8)
+        p, _ = self._eef()
+        yield from self._move(p + np.array([0, 0, 0.08]), self._yaw(), GRIPPER_OPEN, tol=0.02, max_steps=30)
+        return self._goal_true(goal)
 
     def _place(self, goal: PlaceGoal) -> Iterator[np.ndarray]:
         """One attempt at ``goal``; returns whether it holds afterwards."""

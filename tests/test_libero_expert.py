@@ -21,6 +21,8 @@ from policies.libero_expert import (
     Box,
     Grasp,
     LiberoExpert,
+    PlaceGoal,
+    TurnOnGoal,
     grasp_candidates,
     hand_penetration,
     parse_goals,
@@ -35,9 +37,11 @@ def _box_cloud(size, yaw=0.0, centre=(0.0, 0.0, 0.0)):
 
 
 def test_parse_goals_keeps_order_and_reports_the_rest():
-    goals, rest = parse_goals([["On", "a_1", "plate_1"], ["Turnon", "flat_stove_1"], ["In", "b_1", "basket_1_contain_region"]])
-    assert [(g.predicate, g.obj, g.target) for g in goals] == [("on", "a_1", "plate_1"), ("in", "b_1", "basket_1_contain_region")]
-    assert rest == [["Turnon", "flat_stove_1"]]
+    goals, rest = parse_goals(
+        [["On", "a_1", "plate_1"], ["Turnon", "flat_stove_1"], ["In", "b_1", "basket_1_contain_region"], ["Open", "microwave_1"]]
+    )
+    assert goals == [PlaceGoal("on", "a_1", "plate_1"), TurnOnGoal("flat_stove_1"), PlaceGoal("in", "b_1", "basket_1_contain_region")]
+    assert rest == [["Open", "microwave_1"]]
 
 
 def test_wrap_yaw_uses_the_finger_symmetry_and_stays_in_range():
