@@ -1,4 +1,4 @@
-"""Privileged scripted expert for LIBERO's pick-and-place family (no demonstrations needed).
+"""Privileged scripted expert for LIBERO's pick-and-place family and the stove knob (no demos needed).
 
 Why: the LIBERO datasets cannot be downloaded everywhere, yet demonstrations are what the
 pseudo-trace pipeline and training start from. This expert reads object geometry and poses
@@ -20,6 +20,11 @@ How a place goal ``(On|In obj target)`` is solved, closed loop every step:
    target (object body, or site region centre), turning the hand so a flat object fits a
    narrow region (a book into a caddy slot); **descend** until the object is just above the
    target surface, **open**, **retreat**.
+
+A ``(Turnon fixture)`` goal (the stove) grips the knob's lever from above and twists the wrist
+until the hinge is past the fixture's "on" angle. ``Open``/``Close`` (drawers, the microwave
+door) are not solved: pushing a drawer shut stalls with the hand against the cabinet frame, so
+those tasks are reported as failures rather than scripted unreliably.
 
 Goals are taken in the order the BDDL lists them; goals already true are skipped. Actions are
 LIBERO's OSC_POSE deltas (Δxyz/0.05 m, Δ axis-angle/0.5 rad, gripper −1 open / +1 close): the

@@ -113,6 +113,20 @@ def test_expert_solves_libero_object_task_from_first_init_state():
 
 
 @pytest.mark.libero
+def test_expert_turns_on_the_stove():
+    """LIBERO-Goal task 7: grip the knob lever and twist the wrist past the "on" angle."""
+    env = gym.make("IVLR-LiberoGoal-v0", image_size=32)
+    try:
+        env.reset(options={"task_id": 7, "episode": 0})
+        assert not env.unwrapped.goal_predicates()[0][1]  # the stove starts off
+        ok, _, expert = _solve(env, 7)
+        assert ok, expert.log
+        assert any("knob grasp" in line for line in expert.log)
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
 def test_expert_runs_in_evaluate_on_libero_long(tmp_path):
     """Long task 0 (two objects into the basket), first init state, through ``evaluate``."""
     env = gym.make("IVLR-LiberoLong-v0", image_size=32)
