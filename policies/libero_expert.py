@@ -52,8 +52,8 @@ DOWN = Rotation.from_euler("x", np.pi)
 """Hand pointing down with the fingers closing along world y: yaw 0."""
 
 PLACE_PREDICATES = ("on", "in")
-SUPPORTED = (*PLACE_PREDICATES, "turnon")
-"""BDDL goal predicates the expert solves (others make the episode a failure it reports)."""
+"""BDDL goal predicates solved by pick-and-place (``turnon`` has its own primitive; the rest are
+reported in the log and left undone)."""
 
 
 @dataclass(frozen=True)
@@ -365,8 +365,8 @@ class LiberoExpert(ChunkedPolicy):
 
     def _table_z(self) -> float:
         """Height of the surface the objects rest on (lowest object bottom)."""
-        inner = self._inner
-        return min(float(self._cloud(n)[:, 2].min()) for n in inner.objects_dict if len(self._cloud(n)))
+        clouds = [self._cloud(n) for n in self._inner.objects_dict]
+        return min(float(c[:, 2].min()) for c in clouds if len(c))
 
     def _robot_xy(self) -> np.ndarray:
         inner = self._inner

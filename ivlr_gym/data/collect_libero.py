@@ -212,6 +212,8 @@ class LiberoCollectReport(CollectReport):
 
     per_task: dict[int, list[int]] = field(default_factory=dict)
     """task id → [successes, rollouts] of this call."""
+    failed: list[str] = field(default_factory=list)
+    """Ids (``task<t>_init<i>``) of the rollouts the expert did not solve (not stored)."""
 
     def table(self) -> str:
         rows = ["| Task | Expert success | Rollouts |", "|---|---|---|"]
@@ -304,9 +306,9 @@ def collect_libero(
                 flush()  # the previous demo's frames were rendering while this one was acted
                 pending = (demo, renderer.submit(task_id, demo.states) if renderer else None)
             else:
-                report.failed_seeds.append(task_id * 1000 + init)
+                report.failed.append(libero_demo_id(task_id, init))
             bar.update(1)
-            bar.set_postfix(kept=len(report.written) + (pending is not None), failed=len(report.failed_seeds))
+            bar.set_postfix(kept=len(report.written) + (pending is not None), failed=len(report.failed))
         flush()
     finally:
         bar.close()
