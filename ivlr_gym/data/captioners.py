@@ -148,7 +148,9 @@ class PrivilegedCaptionerConfig:
     grasp_distance: float = 0.05
     """Fallback grasp test (no grasp flag): object centre within this of the TCP ..."""
     closed_width: float = 0.075
-    """... and the two finger joints sum to less than this (Panda open ≈ 0.08)."""
+    """... and the two finger joints sum to less than this (Panda open ≈ 0.08) ..."""
+    lifted_by: float = 0.008
+    """... and the object is this much above the lowest height it had in the demo."""
     on_xy: float = 0.025
     """'on top of': horizontal centre distance below this ..."""
     on_dz: tuple[float, float] = (0.015, 0.08)
@@ -225,6 +227,7 @@ class PrivilegedStateCaptioner:
             fingers = np.asarray(demo.obs["gripper_states"], np.float64).sum(axis=1)
         elif "qpos" in demo.privileged:
             fingers = np.asarray(demo.privileged["qpos"], np.float64)[:, -2:].sum(axis=1)
+        rest_z = {a: float(tr.pos[:, 2].min()) for a, tr in tracks.items()}
         out: list[str | None] = []
         for t in range(length):
             holder = None
@@ -238,7 +241,13 @@ class PrivilegedStateCaptioner:
                     key=lambda a: np.linalg.norm(tracks[a].pos[t] - tcp[t]),
                     default=None,
                 )
-                if best is not None and np.linalg.norm(tracks[best].pos[t] - tcp[t]) < self.config.grasp_distance:
+                # held means lifted off its support too: a closed gripper pushing an object (or
+                # closed on nothing next to one) holds nothing
+                if (
+                    best is not None
+                    and np.linalg.norm(tracks[best].pos[t] - tcp[t]) < self.config.grasp_distance
+                    and tracks[best].pos[t][2] > rest_z[best] + self.config.lifted_by
+                ):
                     holder = best
             out.append(holder)
         return out
