@@ -97,3 +97,19 @@ def test_names_and_errors():
         PrivilegedStateCaptioner().caption(bare, [(0, 3)])
     with pytest.raises(ValueError, match="unknown captioner"):
         make_captioner("nope")
+
+
+def test_closed_gripper_pushing_an_object_holds_nothing():
+    """Finger fallback (no grasp flags): the fingers are closed next to the cube while it slides
+    along the table, as in PushCube or ManiSkill's StackPyramid plan — a push, not a grasp."""
+    length = 40
+    cube = np.stack([np.linspace(0.0, 0.1, length), np.zeros(length), np.full(length, 0.02)], 1)
+    tcp = cube - [0.03, 0.0, 0.0]
+    demo = Demo(
+        "demo_0", np.zeros((length - 1, 7)), obs={"gripper_states": np.zeros((length, 2))},
+        instruction="push the cube", env_id="IVLR-ManiSkill-PushCube-v0",
+        privileged={"tcp_pos": tcp, "objects/cube/pos": cube},
+    )
+    cap = PrivilegedStateCaptioner()
+    assert cap.grasp_events(demo) == []
+    assert cap.caption(demo, [(0, length - 1)])[0]["caption"] == "push the cube"

@@ -227,7 +227,6 @@ class PrivilegedStateCaptioner:
             fingers = np.asarray(demo.obs["gripper_states"], np.float64).sum(axis=1)
         elif "qpos" in demo.privileged:
             fingers = np.asarray(demo.privileged["qpos"], np.float64)[:, -2:].sum(axis=1)
-        rest_z = {a: float(tr.pos[:, 2].min()) for a, tr in tracks.items()}
         out: list[str | None] = []
         for t in range(length):
             holder = None
@@ -241,15 +240,26 @@ class PrivilegedStateCaptioner:
                     key=lambda a: np.linalg.norm(tracks[a].pos[t] - tcp[t]),
                     default=None,
                 )
-                # held means lifted off its support too: a closed gripper pushing an object (or
-                # closed on nothing next to one) holds nothing
-                if (
-                    best is not None
-                    and np.linalg.norm(tracks[best].pos[t] - tcp[t]) < self.config.grasp_distance
-                    and tracks[best].pos[t][2] > rest_z[best] + self.config.lifted_by
-                ):
+                if best is not None and np.linalg.norm(tracks[best].pos[t] - tcp[t]) < self.config.grasp_distance:
                     holder = best
             out.append(holder)
+        return out if flags else self._lifted_runs(out, tracks)
+
+    def _lifted_runs(self, held: list[str | None], tracks: dict[str, _Track]) -> list[str | None]:
+        """Keep a fallback "held" run only if the object leaves its support during it: a closed
+        gripper pushing an object, or closed on nothing next to one, holds nothing."""
+        rest_z = {a: float(tr.pos[:, 2].min()) for a, tr in tracks.items()}
+        out = list(held)
+        t = 0
+        while t < len(out):
+            actor, end = out[t], t
+            while end < len(out) and out[end] == actor:
+                end += 1
+            if actor is not None and not any(
+                tracks[actor].pos[i][2] > rest_z[actor] + self.config.lifted_by for i in range(t, end)
+            ):
+                out[t:end] = [None] * (end - t)
+            t = end
         return out
 
     def grasp_events(self, demo: "Demo") -> list[tuple[int, str, str]]:
