@@ -23,8 +23,10 @@ How a place goal ``(On|In obj target)`` is solved, closed loop every step:
 
 A ``(Turnon fixture)`` goal (the stove) grips the knob's lever from above and twists the wrist
 until the hinge is past the fixture's "on" angle. ``Open``/``Close`` (drawers, the microwave
-door) are not solved: pushing a drawer shut stalls with the hand against the cabinet frame, so
-those tasks are reported as failures rather than scripted unreliably.
+door) are not solved: a drawer handle sits under the cabinet's upper body, so a top-down hand
+hits the cabinet, and pushing a drawer shut stalls with the hand against the frame; those need
+a sideways hand orientation this script does not have, so the tasks are reported as failures
+rather than scripted unreliably.
 
 Goals are taken in the order the BDDL lists them; goals already true are skipped. Actions are
 LIBERO's OSC_POSE deltas (Δxyz/0.05 m, Δ axis-angle/0.5 rad, gripper −1 open / +1 close): the
