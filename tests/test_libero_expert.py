@@ -89,7 +89,7 @@ def _bound_expert(env) -> LiberoExpert:
     return expert
 
 
-def _solve(env, task_id: int, init: int = 0) -> tuple[bool, int, LiberoExpert]:
+def _solve(env, task_id: int, init: int = 0) -> tuple[bool, int, LiberoExpert, dict]:
     expert = _bound_expert(env)
     obs, _ = env.reset(options={"task_id": task_id, "episode": init})
     expert.reset()
@@ -97,16 +97,21 @@ def _solve(env, task_id: int, init: int = 0) -> tuple[bool, int, LiberoExpert]:
         env.unwrapped.request_images(False)
         obs, _, terminated, truncated, info = env.step(expert.act(obs))
         if terminated or truncated:
-            return bool(info["success"]), t + 1, expert
-    return False, t + 1, expert
+            break
+    return bool(info["success"]), t + 1, expert, info
 
 
 @pytest.mark.libero
 def test_expert_solves_libero_object_task_from_first_init_state():
     env = gym.make("IVLR-LiberoObject-v0", image_size=32)
     try:
-        ok, steps, expert = _solve(env, 0)
+        env.reset(options={"task_id": 0, "episode": 0})
+        for _ in range(5):  # open gripper, nothing held: the grasp metric stays off
+            _, _, _, _, info = env.step(np.array([0, 0, 0, 0, 0, 0, -1], np.float32))
+        assert info["grasp"] is False
+        ok, steps, expert, info = _solve(env, 0)
         assert ok, expert.log
+        assert info["grasp"] is True  # both finger pads were on the alphabet soup
         assert steps < env.unwrapped.max_episode_steps
     finally:
         env.close()
@@ -119,7 +124,7 @@ def test_expert_turns_on_the_stove():
     try:
         env.reset(options={"task_id": 7, "episode": 0})
         assert not env.unwrapped.goal_predicates()[0][1]  # the stove starts off
-        ok, _, expert = _solve(env, 7)
+        ok, _, expert, _ = _solve(env, 7)
         assert ok, expert.log
         assert any("knob grasp" in line for line in expert.log)
     finally:

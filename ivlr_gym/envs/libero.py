@@ -59,6 +59,7 @@ class LiberoEnv(SuiteEnv):
     """One LIBERO suite; every task of it, official init states, the suite's step budget."""
 
     has_wrist = True
+    has_grasp_metric = True
     pos_scale = 0.05  # robosuite OSC_POSE output_max for position
 
     def __init__(
@@ -121,6 +122,7 @@ class LiberoEnv(SuiteEnv):
         )
         self._init_states = np.asarray(self._bench.get_task_init_states(task_id))
         self._sim_task = task_id
+        self._index_grasp_geoms()
         self._set_camera_observables(False)
 
     @property
@@ -186,6 +188,35 @@ class LiberoEnv(SuiteEnv):
 
     def _success(self) -> bool:
         return bool(self._goal_reached)
+
+    def _index_grasp_geoms(self) -> None:
+        """Geom ids of the two finger pads and geom id → movable object, for :meth:`_grasping`."""
+        inner = self.backend.env
+        model = inner.sim.model
+        pads = inner.robots[0].gripper.important_geoms
+        self._pad_geoms = [
+            {model.geom_name2id(g) for g in pads[side]} for side in ("left_fingerpad", "right_fingerpad")
+        ]
+        self._object_of_geom = {
+            model.geom_name2id(g): name
+            for name, obj in inner.objects_dict.items()
+            for g in obj.contact_geoms
+            if g in model._geom_name2id
+        }
+
+    def _grasping(self) -> bool:
+        """Both finger pads touch the same movable object (robosuite's grasp test, done in one
+        pass over the contacts so it costs microseconds rather than a check per object)."""
+        data = self.backend.env.sim.data
+        touched: tuple[set[str], set[str]] = (set(), set())
+        for c in data.contact[: data.ncon]:
+            for a, b in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                obj = self._object_of_geom.get(b)
+                if obj is not None:
+                    for side in (0, 1):
+                        if a in self._pad_geoms[side]:
+                            touched[side].add(obj)
+        return bool(touched[0] & touched[1])
 
     # ---- privileged access ----------------------------------------------------------------
     def goal_predicates(self) -> list[tuple[list[str], bool]]:
