@@ -310,6 +310,12 @@ def collect_libero(
             bar.update(1)
             bar.set_postfix(kept=len(report.written) + (pending is not None), failed=len(report.failed))
         flush()
+    except BaseException:
+        try:  # an interrupted run still stores the demo whose frames were rendering
+            flush()
+        except Exception:  # noqa: BLE001  (the original error is the one to report)
+            pass
+        raise
     finally:
         bar.close()
         if renderer is not None:
