@@ -60,8 +60,19 @@ def _template(image: str, start: str, end: str, after_role: str = "") -> str:
     )
 
 
-def build_tiny_llava(folder) -> None:
+def _save_random(model_cls, config, processor, folder, eos: int, pad: int) -> None:
+    """Seeded random weights, generation ids set, model and processor saved side by side."""
     import torch
+
+    torch.manual_seed(0)
+    model = model_cls(config)
+    model.generation_config.eos_token_id = eos
+    model.generation_config.pad_token_id = pad
+    model.save_pretrained(folder)
+    processor.save_pretrained(folder)
+
+
+def build_tiny_llava(folder) -> None:
     from transformers import (
         CLIPVisionConfig, LlamaConfig, LlavaConfig, LlavaForConditionalGeneration, LlavaProcessor,
     )  # fmt: skip
@@ -86,16 +97,10 @@ def build_tiny_llava(folder) -> None:
         ),
         image_token_id=ids["<image>"], vision_feature_select_strategy="default", vision_feature_layer=-1,
     )  # fmt: skip
-    torch.manual_seed(0)
-    model = LlavaForConditionalGeneration(config)
-    model.generation_config.eos_token_id = ids["<eos>"]
-    model.generation_config.pad_token_id = ids["<pad>"]
-    model.save_pretrained(folder)
-    processor.save_pretrained(folder)
+    _save_random(LlavaForConditionalGeneration, config, processor, folder, ids["<eos>"], ids["<pad>"])
 
 
 def build_tiny_qwen2_5_vl(folder) -> None:
-    import torch
     from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, Qwen2_5_VLProcessor
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
     from transformers.models.qwen2_vl.video_processing_qwen2_vl import Qwen2VLVideoProcessor
@@ -123,12 +128,7 @@ def build_tiny_qwen2_5_vl(folder) -> None:
         image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
         vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"],
     )  # fmt: skip
-    torch.manual_seed(0)
-    model = Qwen2_5_VLForConditionalGeneration(config)
-    model.generation_config.eos_token_id = ids["<|im_end|>"]
-    model.generation_config.pad_token_id = ids["<|endoftext|>"]
-    model.save_pretrained(folder)
-    processor.save_pretrained(folder)
+    _save_random(Qwen2_5_VLForConditionalGeneration, config, processor, folder, ids["<|im_end|>"], ids["<|endoftext|>"])
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,8 @@ A demo (LIBERO/robomimic layout, :mod:`ivlr_gym.data.demo`) holds, with L = T + 
 * ``actions`` (T, 7), ``states`` (L, D) flattened MuJoCo states (``states[0]`` is the official
   init state after the settle steps), ``rewards``/``dones``;
 * ``privileged/objects/<name>/pos`` and ``quat_wxyz`` for every object and fixture,
-  ``tcp_pos``, ``gripper_qpos``, ``evaluate/is_<object>_grasped`` (robosuite's grasp check) and
+  ``tcp_pos``, ``gripper_qpos``, ``evaluate/is_<object>_grasped`` (both finger pads on it, as
+  robosuite's grasp check) and
   ``goal/<k>`` (truth of the k-th BDDL goal predicate; the predicates are in the metadata).
 
 Demo ids are ``task<t>_init<i>`` (task id, init-state index), so a re-run skips what the file
@@ -55,9 +56,9 @@ def privileged_step(env: Any) -> dict[str, Any]:
     raw = env.unwrapped._raw_obs
     out["tcp_pos"] = np.array(raw["robot0_eef_pos"])
     out["gripper_qpos"] = np.array(raw["robot0_gripper_qpos"])
-    gripper = inner.robots[0].gripper
-    for name, obj in inner.objects_dict.items():
-        out[f"evaluate/is_{name}_grasped"] = np.array(bool(inner._check_grasp(gripper, obj.contact_geoms)))
+    held = env.unwrapped.grasped_objects()
+    for name in inner.objects_dict:
+        out[f"evaluate/is_{name}_grasped"] = np.array(name in held)
     for k, goal in enumerate(inner.parsed_problem["goal_state"]):
         out[f"goal/{k}"] = np.array(bool(inner._eval_predicate(goal)))
     return out

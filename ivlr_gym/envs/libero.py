@@ -204,9 +204,9 @@ class LiberoEnv(SuiteEnv):
             if g in model._geom_name2id
         }
 
-    def _grasping(self) -> bool:
-        """Both finger pads touch the same movable object (robosuite's grasp test, done in one
-        pass over the contacts so it costs microseconds rather than a check per object)."""
+    def grasped_objects(self) -> set[str]:
+        """Movable objects both finger pads touch (robosuite's grasp test for every object in
+        one pass over the contacts, so it costs microseconds rather than a check per object)."""
         data = self.backend.env.sim.data
         touched: tuple[set[str], set[str]] = (set(), set())
         for c in data.contact[: data.ncon]:
@@ -216,7 +216,10 @@ class LiberoEnv(SuiteEnv):
                     for side in (0, 1):
                         if a in self._pad_geoms[side]:
                             touched[side].add(obj)
-        return bool(touched[0] & touched[1])
+        return touched[0] & touched[1]
+
+    def _grasping(self) -> bool:
+        return bool(self.grasped_objects())
 
     # ---- privileged access ----------------------------------------------------------------
     def goal_predicates(self) -> list[tuple[list[str], bool]]:
