@@ -208,7 +208,7 @@ def bench_collect(task_id: int = 0, pairs: int = 2, per_block: int = 2, image_si
     import gymnasium as gym
 
     import ivlr_gym  # noqa: F401
-    from ivlr_gym.data.collect_libero import StateRenderer, attach_frames, record_episode
+    from ivlr_gym.data.collect_libero import DeferredWriter, StateRenderer, record_episode
     from ivlr_gym.data.demo import write_demos
     from policies.libero_expert import LiberoExpert
 
@@ -229,27 +229,24 @@ def bench_collect(task_id: int = 0, pairs: int = 2, per_block: int = 2, image_si
             write_demos(tmp / "live.hdf5", [demo])
         return (time.perf_counter() - start) / len(inits)
 
+    writer = DeferredWriter(tmp / "deferred.hdf5", renderer)
+
     def deferred(inits: list[int]) -> float:
         start = time.perf_counter()
-        pending = None
         for i in inits:
-            demo, _ = record_episode(env, expert, task_id, i)
-            if pending is not None:
-                write_demos(tmp / "deferred.hdf5", [attach_frames(pending[0], pending[1].result())])
-            pending = (demo, renderer.submit(task_id, demo.states))
-        write_demos(tmp / "deferred.hdf5", [attach_frames(pending[0], pending[1].result())])
+            writer.put(record_episode(env, expert, task_id, i)[0], task_id)
+        writer.flush()
         return (time.perf_counter() - start) / len(inits)
 
-    blocks = [list(range(b * per_block, (b + 1) * per_block)) for b in range(2 * pairs)]
     t_live, t_def = [], []
-    for k in range(pairs):
-        a, b = blocks[2 * k], blocks[2 * k + 1]
+    for k in range(pairs):  # both sides play the same init states; the order alternates
+        inits = list(range(k * per_block, (k + 1) * per_block))
         if k % 2 == 0:
-            t_live.append(live(a))
-            t_def.append(deferred(a))
+            t_live.append(live(inits))
+            t_def.append(deferred(inits))
         else:
-            t_def.append(deferred(b))
-            t_live.append(live(b))
+            t_def.append(deferred(inits))
+            t_live.append(live(inits))
     renderer.close()
     env.close()
     live_s, def_s = statistics.median(t_live), statistics.median(t_def)

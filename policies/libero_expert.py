@@ -481,6 +481,22 @@ class LiberoExpert(ChunkedPolicy):
             yield from self._move(pos + np.array([0, 0, 0.035]), yaw, grip, tol=0.015)
         yield from self._move(pos, yaw, grip, speed=self.fine_speed, tol=tol, max_steps=40)
 
+    def _approach(self, pos: np.ndarray, yaw: float, target: str, target_top: float) -> Iterator[np.ndarray]:
+        """Open hand to ``pos`` from above: rise to a height clearing ``target`` and whatever
+        stands on the way, cross over at it while turning to ``yaw``, then descend."""
+        p, _ = self._eef()
+        path_top = self._obstacle_top(target, p[:2], pos[:2], margin=0.08)
+        safe = max(target_top + 0.08, pos[2] + 0.08, path_top + 0.05)
+        if p[2] < safe - 0.02:
+            yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_OPEN, tol=0.03)
+        yield from self._move(np.array([pos[0], pos[1], safe]), yaw, GRIPPER_OPEN, tol=0.015)
+        yield from self._descend(pos, yaw, GRIPPER_OPEN)
+
+    def _retreat(self, yaw: float) -> Iterator[np.ndarray]:
+        """Open hand 8 cm straight up, away from what it just let go."""
+        p, _ = self._eef()
+        yield from self._move(p + np.array([0, 0, 0.08]), yaw, GRIPPER_OPEN, tol=0.02, max_steps=30)
+
     def _gripper(self, grip: float, steps: int = 12) -> Iterator[np.ndarray]:
         """Hold still while the fingers open or close."""
         p, _ = self._eef()
@@ -507,9 +523,10 @@ class LiberoExpert(ChunkedPolicy):
         while True:
             yield self._hold(GRIPPER_OPEN)
 
-    def _turn_on(self, goal: TurnOnGoal, turn: float = 1.1) -> Iterator[np.ndarray]:
-        """Grip the fixture's knob lever from above and twist the wrist until the knob's hinge
-        is ``turn`` rad into its "on" direction; returns whether the goal holds afterwards."""
+    def _turn_on(self, goal: TurnOnGoal) -> Iterator[np.ndarray]:
+        """Grip the fixture's knob lever from above and twist the wrist until the hinge is 0.5 rad
+        past the start of its "on" range (at least 0.6 rad of turn); returns whether the goal
+        holds afterwards."""
         inner = self._inner
         fixture = inner.get_object(goal.obj)
         joint = fixture.joints[0]
@@ -531,22 +548,14 @@ class LiberoExpert(ChunkedPolicy):
         # of the two equivalent finger yaws, take the one that keeps the twist inside the wrist range
         start = min((grasp.yaw + k * np.pi for k in (-1, 0, 1)), key=lambda y: max(abs(y), abs(y + delta)))
         self._note(f"{goal.obj}: knob grasp at {np.round(grasp.pos, 3).tolist()} yaw {start:.2f}, twist {delta:.2f}")
-        p, _ = self._eef()
-        safe = float(knob[:, 2].max()) + 0.08
-        path_top = self._obstacle_top(PlaceGoal("on", goal.obj, goal.obj), p[:2], grasp.pos[:2], margin=0.08)
-        safe = max(safe, path_top + 0.05)
-        if p[2] < safe - 0.02:
-            yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_OPEN, tol=0.03)
-        yield from self._move(np.array([*grasp.pos[:2], safe]), start, GRIPPER_OPEN, tol=0.015)
-        yield from self._descend(grasp.pos, start, GRIPPER_OPEN)
+        yield from self._approach(grasp.pos, start, goal.obj, float(knob[:, 2].max()))
         yield from self._gripper(GRIPPER_CLOSE, 10)
         for _ in range(40):
             if self._goal_true(goal) and abs(wrap_yaw(self._yaw() - (start + delta), 0.0)) < 0.15:
                 break
             yield self._action(grasp.pos, start + delta, GRIPPER_CLOSE, self.fine_speed)
         yield from self._gripper(GRIPPER_OPEN, 8)
-        p, _ = self._eef()
-        yield from self._move(p + np.array([0, 0, 0.08]), self._yaw(), GRIPPER_OPEN, tol=0.02, max_steps=30)
+        yield from self._retreat(self._yaw())
         return self._goal_true(goal)
 
     def _place(self, goal: PlaceGoal) -> Iterator[np.ndarray]:
@@ -558,22 +567,14 @@ class LiberoExpert(ChunkedPolicy):
             self._note(f"{goal.obj}: no grasp left to try")
             return False
         self._note(f"{goal.obj}: {grasp.kind} grasp at {np.round(grasp.pos, 3).tolist()} yaw {grasp.yaw:.2f}")
-        obj_top = float(cloud[:, 2].max())
-        p, _ = self._eef()
-        path_top = self._obstacle_top(goal, p[:2], grasp.pos[:2], margin=0.08)
-        safe = max(obj_top + 0.08, grasp.pos[2] + 0.08, path_top + 0.05)
-        above = np.array([grasp.pos[0], grasp.pos[1], safe])
-        if p[2] < safe - 0.02:
-            yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_OPEN, tol=0.03)
-        yield from self._move(above, grasp.yaw, GRIPPER_OPEN, tol=0.015)
-        yield from self._descend(grasp.pos, grasp.yaw, GRIPPER_OPEN)
+        yield from self._approach(grasp.pos, grasp.yaw, goal.obj, float(cloud[:, 2].max()))
         self._note("at grasp")
         yield from self._gripper(GRIPPER_CLOSE)
         # lift until the object clears the target and anything near the path
         obj0 = self._body_pos(goal.obj)
         xy_t, surface, narrow = self._target(goal)
         bottom_off = float(cloud[:, 2].min()) - grasp.pos[2]  # object bottom relative to the grip site
-        lift_z = max(self._obstacle_top(goal, obj0[:2], xy_t), surface) + self.clearance - bottom_off
+        lift_z = max(self._obstacle_top(goal.obj, obj0[:2], xy_t), surface) + self.clearance - bottom_off
         p, _ = self._eef()
         yield from self._move(p + np.array([0, 0, 0.03]), grasp.yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
         yield from self._move(np.array([p[0], p[1], lift_z]), grasp.yaw, GRIPPER_CLOSE, tol=0.02)
@@ -607,8 +608,7 @@ class LiberoExpert(ChunkedPolicy):
         yield from self._descend(release, yaw, GRIPPER_CLOSE)
         self._note("releasing")
         yield from self._gripper(GRIPPER_OPEN, 10)
-        p, _ = self._eef()
-        yield from self._move(p + np.array([0, 0, 0.08]), yaw, GRIPPER_OPEN, tol=0.02, max_steps=30)
+        yield from self._retreat(yaw)
         for _ in range(10):  # let the object settle before judging
             if self._goal_true(goal):
                 return True
@@ -649,13 +649,14 @@ class LiberoExpert(ChunkedPolicy):
         self._tried.append(best)
         return best
 
-    def _obstacle_top(self, goal: PlaceGoal, start: np.ndarray, end: np.ndarray, margin: float = 0.12) -> float:
-        """Highest top of objects/fixtures (other than the carried one) near the carry path."""
+    def _obstacle_top(self, exclude: str, start: np.ndarray, end: np.ndarray, margin: float = 0.12) -> float:
+        """Highest top of objects/fixtures other than ``exclude`` (the carried or handled one)
+        within ``margin`` of the path; the top of ``exclude`` when nothing is near."""
         inner = self._inner
         top = -np.inf
         seg = end - start
         for name in list(inner.objects_dict) + list(inner.fixtures_dict):
-            if name == goal.obj:
+            if name == exclude:
                 continue
             c = self._cloud(name)
             if not len(c):
@@ -665,4 +666,4 @@ class LiberoExpert(ChunkedPolicy):
             d = np.linalg.norm(xy - (start + t[:, None] * seg), axis=1)
             if d.min() < margin:
                 top = max(top, float(c[:, 2].max()))
-        return top if np.isfinite(top) else float(self._cloud(goal.obj)[:, 2].max())
+        return top if np.isfinite(top) else float(self._cloud(exclude)[:, 2].max())

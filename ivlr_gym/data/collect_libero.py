@@ -206,6 +206,45 @@ def attach_frames(demo: Demo, frames: dict[str, np.ndarray]) -> Demo:
     return demo
 
 
+class DeferredWriter:
+    """Writes demos whose frames are still rendering: :meth:`put` submits a demo's states to the
+    renderer and first writes the demo submitted before it, whose frames rendered while this one
+    was acted — so rendering overlaps acting. :meth:`flush` writes the last one.
+
+    Args:
+        renderer: None stores the demos without frames.
+        wrist: False drops the wrist camera's frames.
+    """
+
+    def __init__(self, out_path: str | Path, renderer: StateRenderer | None = None, wrist: bool = True) -> None:
+        self.out_path, self.renderer, self.wrist = Path(out_path), renderer, wrist
+        self._pending: tuple[Demo, _Frames | None] | None = None
+
+    @property
+    def waiting(self) -> bool:
+        return self._pending is not None
+
+    def put(self, demo: Demo, task_id: int) -> str | None:
+        """Queue ``demo``; return the id of the demo this wrote, if any."""
+        written = self.flush()
+        self._pending = (demo, self.renderer.submit(task_id, demo.states) if self.renderer else None)
+        return written
+
+    def flush(self) -> str | None:
+        """Write the queued demo (waiting for its frames); return its id, or None if none."""
+        if self._pending is None:
+            return None
+        demo, frames = self._pending
+        self._pending = None
+        if frames is not None:
+            got = frames.result()
+            if not self.wrist:
+                got.pop("wrist_image", None)
+            attach_frames(demo, got)
+        write_demos(self.out_path, [demo])
+        return demo.demo_id
+
+
 # ---- collection -----------------------------------------------------------------------------
 @dataclass
 class LiberoCollectReport(CollectReport):
@@ -276,23 +315,12 @@ def collect_libero(
         "image_convention": base.image_convention,
     }
     renderer = StateRenderer(env_kwargs, workers) if render else None
-    pending: tuple[Demo, Any] | None = None
+    writer = DeferredWriter(out_path, renderer, wrist)
     t0 = time.perf_counter()
 
-    def flush() -> None:
-        nonlocal pending
-        if pending is None:
-            return
-        demo, frames = pending
-        if frames is not None:
-            got = frames.result()
-            if not wrist:
-                got.pop("wrist_image", None)
-            attach_frames(demo, got)
-        demo.metadata.update({"image_size": int(image_size), "wrist": bool(wrist and render)})
-        write_demos(out_path, [demo])
-        report.written.append(demo.demo_id)
-        pending = None
+    def kept(demo_id: str | None) -> None:
+        if demo_id is not None:
+            report.written.append(demo_id)
 
     bar = tqdm(total=len(todo), disable=not progress, desc=f"collect {env_id}")
     try:
@@ -304,16 +332,16 @@ def collect_libero(
             stat[1] += 1
             if ok:
                 stat[0] += 1
-                flush()  # the previous demo's frames were rendering while this one was acted
-                pending = (demo, renderer.submit(task_id, demo.states) if renderer else None)
+                demo.metadata.update({"image_size": int(image_size), "wrist": bool(wrist and render)})
+                kept(writer.put(demo, task_id))
             else:
                 report.failed.append(libero_demo_id(task_id, init))
             bar.update(1)
-            bar.set_postfix(kept=len(report.written) + (pending is not None), failed=len(report.failed))
-        flush()
+            bar.set_postfix(kept=len(report.written) + writer.waiting, failed=len(report.failed))
+        kept(writer.flush())
     except BaseException:
         try:  # an interrupted run still stores the demo whose frames were rendering
-            flush()
+            kept(writer.flush())
         except Exception:  # noqa: BLE001  (the original error is the one to report)
             pass
         raise
