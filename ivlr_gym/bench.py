@@ -140,11 +140,13 @@ def bench_parallel(episodes: int) -> dict[str, float]:
     return out
 
 
-def _bench_model_inputs(stages: int, size: int, seed: int = 0):
+def _bench_model_inputs(instruction: str, stages: int, size: int, seed: int = 0):
+    from ivlr_gym.model.sequence import Context
+
     rng = np.random.default_rng(seed)
     images = lambda n: list(rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8))  # noqa: E731
     captions = [f"stage {i} grasp the red cube and place it" for i in range(stages)]
-    return images(1)[0], captions, images(stages), images(1)[0], rng.normal(size=8)
+    return Context(instruction, images(1)[0], captions, images(stages), images(1)[0], rng.normal(size=8))
 
 
 def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
@@ -171,21 +173,21 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
             return (time.perf_counter() - start) / repeats
         return run
 
-    o0, caps, kfs, obs, state = _bench_model_inputs(8, size)
-    cache8 = model.build_prefix(instruction, o0, caps, kfs)
-    cached = per_chunk(lambda: model.decode_actions(cache8, obs, state))
-    uncached = per_chunk(lambda: model.decode_actions_uncached(instruction, o0, caps, kfs, obs, state))
+    ctx8 = _bench_model_inputs(instruction, 8, size)
+    cache8 = model.build_prefix(ctx8)
+    cached = per_chunk(lambda: model.decode_actions(cache8, ctx8.obs, ctx8.state))
+    uncached = per_chunk(lambda: model.decode_actions_uncached(ctx8))
     t_cached, t_full, ratio = paired(cached, uncached, pairs=6)
     rows.append(("cached vs full-context decoding, 8 stages (speed-up)",
                  {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_full, "ratio": ratio}))
-    o0, caps2, kfs2, obs, state = _bench_model_inputs(2, size)
-    cache2 = model.build_prefix(instruction, o0, caps2, kfs2)
-    two = per_chunk(lambda: model.decode_actions(cache2, obs, state))
+    ctx2 = _bench_model_inputs(instruction, 2, size)
+    cache2 = model.build_prefix(ctx2)
+    two = per_chunk(lambda: model.decode_actions(cache2, ctx2.obs, ctx2.state))
     t2, t8, ratio = paired(two, cached, pairs=6)
     rows.append(("cached decode time, 8 vs 2 stages in the cache",
                  {"ms_2_stages": 1e3 * t2, "ms_8_stages": 1e3 * t8, "ratio": ratio}))
     start = time.perf_counter()
-    trace, _ = model.generate_trace(instruction, o0, generator=torch.Generator().manual_seed(0), max_stages=8)
+    trace, _ = model.generate_trace(instruction, ctx8.obs0, generator=torch.Generator().manual_seed(0), max_stages=8)
     gen_s = time.perf_counter() - start
     rows.append(("trace generation, tiny preset (8 stages max)",
                  {"seconds": gen_s, "stages": float(len(trace)), "flow_steps": float(model.config.flow_steps), "ratio": float("nan")}))
@@ -274,6 +276,11 @@ def _print_rows(rows: list[tuple[str, dict[str, float]]]) -> None:
 def main(what: str, args: Any) -> int:
     if what == "model":
         _print_rows(bench_model())
+        return 0
+    if what == "train":
+        from ivlr_gym.bench_train import bench_train
+
+        _print_rows(bench_train(args.demos, pairs=args.pairs, memory_demos=args.memory_demos))
         return 0
     if what == "collect":
         _print_rows([("LIBERO-Long task 0 demos/hour, both cameras 128 px (deferred vs live)", bench_collect())])

@@ -11,6 +11,7 @@ POLICIES = {
     "random": "policies.random_policy:RandomPolicy",
     "maniskill-expert": "policies.maniskill_expert:ManiSkillExpert",
     "libero-expert": "policies.libero_expert:LiberoExpert",
+    "ivlr": "policies.ivlr:IVLRPolicy",
 }
 """Short names for ``--policy``; anything else is read as ``module:Class``."""
 
@@ -18,16 +19,25 @@ DEFAULT_ENV = "IVLR-ManiSkill-StackCube-v0"
 DEFAULT_POLICY = "maniskill-expert"
 
 
-def load_policy(spec: str) -> Any:
-    """Build a policy from a short name or ``module:Class`` (no arguments)."""
+def load_policy(spec: str, checkpoint: str | None = None, kwargs: dict[str, Any] | None = None) -> Any:
+    """Build a policy from a short name or ``module:Class``; with ``checkpoint`` through the
+    class's ``from_pretrained(checkpoint, **kwargs)``, else ``Class(**kwargs)``."""
     target = POLICIES.get(spec, spec)
     if ":" not in target:
         raise SystemExit(f"unknown policy {spec!r}; use one of {sorted(POLICIES)} or module:Class")
     module, _, name = target.partition(":")
-    return getattr(importlib.import_module(module), name)()
+    cls = getattr(importlib.import_module(module), name)
+    kwargs = kwargs or {}
+    if checkpoint is not None:
+        if not hasattr(cls, "from_pretrained"):
+            raise SystemExit(f"policy {spec!r} has no from_pretrained; --checkpoint goes with e.g. --policy ivlr")
+        return cls.from_pretrained(checkpoint, **kwargs)
+    if hasattr(cls, "from_pretrained") and spec == "ivlr":
+        raise SystemExit("--policy ivlr needs --checkpoint DIR (a folder written by save_pretrained or `ivlr-gym train`)")
+    return cls(**kwargs)
 
 
-def parse_env_kwargs(pairs: Sequence[str] | None) -> dict[str, Any]:
+def parse_env_kwargs(pairs: Sequence[str] | None, flag: str = "--env-kwarg") -> dict[str, Any]:
     """``["task_id=3", "image_size=224"]`` → {"task_id": 3, "image_size": 224} (JSON values, else str)."""
     import json
 
@@ -35,7 +45,7 @@ def parse_env_kwargs(pairs: Sequence[str] | None) -> dict[str, Any]:
     for pair in pairs or []:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise SystemExit(f"--env-kwarg expects key=value, got {pair!r}")
+            raise SystemExit(f"{flag} expects key=value, got {pair!r}")
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError:
@@ -54,7 +64,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     import ivlr_gym
 
-    policy = load_policy(args.policy)
+    policy = load_policy(args.policy, args.checkpoint, parse_env_kwargs(args.policy_kwarg, "--policy-kwarg"))
     tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
     result = ivlr_gym.evaluate(
         policy,
@@ -137,6 +147,24 @@ def _cmd_traces_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from ivlr_gym.training import train
+    from ivlr_gym.training.config import TrainConfig, apply_overrides
+
+    cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
+    try:
+        cfg = apply_overrides(cfg, args.set or [])
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    if not cfg.data.demos:
+        raise SystemExit("no demos: give data.demos in the config or --set data.demos=FILE.hdf5")
+    result = train(cfg, resume=args.resume, progress=not args.no_progress)
+    print(f"trained {result.step} steps → {result.last}")
+    if result.best:
+        print(f"best evaluation: {result.best}")
+    return 0
+
+
 def _add_data_commands(sub: Any) -> None:
     """``collect`` and ``traces build|show`` (alias ``annotate`` = ``traces build``)."""
     co = sub.add_parser("collect", help="record successful expert demos of a ManiSkill or LIBERO env (resumable)")
@@ -186,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a policy on a suite's protocol")
     ev.add_argument("--env", default=DEFAULT_ENV, help=f"env id (default {DEFAULT_ENV})")
     ev.add_argument("--policy", default=DEFAULT_POLICY, help=f"{sorted(POLICIES)} or module:Class")
+    ev.add_argument("--checkpoint", default=None, help="policy folder for from_pretrained (e.g. --policy ivlr)")
+    ev.add_argument(
+        "--policy-kwarg", action="append", metavar="KEY=VALUE", help="passed to the policy (repeatable)"
+    )
     ev.add_argument("--episodes", type=int, default=None, help="trials per task (default: protocol)")
     ev.add_argument("--tasks", default=None, help="comma-separated task ids (default: all)")
     ev.add_argument("--seed", type=int, default=0)
@@ -206,12 +238,23 @@ def build_parser() -> argparse.ArgumentParser:
     mg.set_defaults(fn=_cmd_merge)
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    bn.add_argument("what", choices=["env", "model", "collect"])
+    bn.add_argument("what", choices=["env", "model", "collect", "train"])
+    bn.add_argument("--demos", default="demos/stackcube_64.hdf5", help="train: demo file with traces.jsonl beside it")
+    bn.add_argument("--pairs", type=int, default=6, help="train: timing pairs per ratio")
+    bn.add_argument(
+        "--memory-demos", type=int, default=500, help="train: demos of the peak-memory run (0: skip it)"
+    )
     bn.add_argument("--steps", type=int, default=100, help="steps per timing block")
     bn.add_argument("--episodes", type=int, default=24, help="episodes for the parallel benchmark")
     bn.add_argument("--skip-libero", action="store_true")
     bn.add_argument("--skip-parallel", action="store_true")
     bn.set_defaults(fn=_cmd_bench)
+    tn = sub.add_parser("train", help="train the IVLR model on demos + traces (one CPU or `accelerate launch`)")
+    tn.add_argument("--config", default=None, help="YAML/JSON training config (default: the paper's recipe)")
+    tn.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field, e.g. optim.lr=1e-4")
+    tn.add_argument("--resume", action="store_true", help="continue from the out_dir's last checkpoint")
+    tn.add_argument("--no-progress", action="store_true")
+    tn.set_defaults(fn=_cmd_train)
     _add_data_commands(sub)
     return parser
 

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ivlr_gym.contract import decode_text
+from ivlr_gym.model.sequence import Context
 from ivlr_gym.trace import Trace
 from policies.base import ChunkedPolicy
 
@@ -27,8 +28,13 @@ class IVLRPolicy(ChunkedPolicy):
 
     uses_images = True
 
-    def __init__(self, model, temperature: float = 0.0, seed: int = 0) -> None:
-        super().__init__(chunk_size=model.config.chunk_size)
+    def __init__(self, model, temperature: float = 0.0, seed: int = 0, n_action_steps: int | None = None) -> None:
+        """``n_action_steps``: actions executed from each decoded chunk of K before decoding
+        again (default K; fewer re-plans more often against the live observation)."""
+        k = model.config.chunk_size
+        if n_action_steps is not None and not 1 <= n_action_steps <= k:
+            raise ValueError(f"n_action_steps must be in [1, {k}] (the model's chunk size), got {n_action_steps}")
+        super().__init__(chunk_size=n_action_steps or k)
         self.model = model.eval()
         self.temperature = temperature
         self.seed = seed
@@ -69,14 +75,12 @@ class IVLRPolicy(ChunkedPolicy):
         key = _trace_fingerprint(obs)
         if ctx.cache is None or key != ctx.trace_key:
             trace = Trace.from_obs(obs) if self.model.config.uses_trace else Trace([])
-            ctx.cache = self.model.build_prefix(
-                _instruction(obs),
-                ctx.obs0,
-                [s.caption for s in trace.stages],
-                [s.keyframe for s in trace.stages],
+            context = Context(
+                _instruction(obs), ctx.obs0, [s.caption for s in trace.stages], [s.keyframe for s in trace.stages]
             )
+            ctx.cache = self.model.build_prefix(context)
             ctx.trace_key = key
-        return self.model.decode_actions(ctx.cache, obs["image"], obs["state"])
+        return self.model.decode_actions(ctx.cache, obs, obs["state"])
 
 
 @dataclass

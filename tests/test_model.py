@@ -8,7 +8,8 @@ import torch
 
 from ivlr_gym import Trace
 from ivlr_gym.model.config import IVLRConfig, preset
-from ivlr_gym.model.ivlr import CheckpointError, IVLRModel, TraceSample, _Segments
+from ivlr_gym.model.ivlr import CheckpointError, IVLRModel, TraceSample, pad_chunk, sample_flow_noise
+from ivlr_gym.model.sequence import KIND_ACT, KIND_TEXT, Context, StageInput, collate
 from ivlr_gym.model.tokenizer import build_word_tokenizer
 
 TEXTS = ["put the bowl on the plate", "grasp the bowl", "place the bowl on the plate", "lift the bowl"]
@@ -27,62 +28,151 @@ def tiny(variant="full", **kw) -> IVLRModel:
 def sample(seed=0, actions=True) -> TraceSample:
     o0, k1, k2, o = rng_images(4, seed)
     acts = np.random.default_rng(seed).normal(size=(8, 7)).astype(np.float32) if actions else None
-    return TraceSample(INSTR, o0, ["grasp the bowl", "place the bowl on the plate"], [k1, k2], o, np.zeros(8), acts)
+    return TraceSample(INSTR, o0, ["grasp the bowl", "place the bowl on the plate"], [k1, k2], o, np.zeros(8), actions=acts)
 
 
-def test_attention_is_causal_and_bidirectional_within_blocks():
+def _row_with_noise_and_two_queries(m, seed=0):
+    """A reasoning row (noisy keyframe copies) with two action queries, and its pieces."""
+    o0, k1, k2, oa, ob = [m.encode_images(x[None])[0] for x in rng_images(5, seed)]
+    gen = torch.Generator().manual_seed(seed)
+    stages = [
+        StageInput(m.tokens("grasp the bowl"), k1, sample_flow_noise(k1.shape, gen, None)),
+        StageInput(m.tokens("lift the bowl"), k2, sample_flow_noise(k2.shape, gen, None)),
+    ]
+    row = m.new_row()
+    row.prefix(m.tokens(INSTR), o0, stages, predict=True)
+    prefix_len = row.length
+    row.query([oa], np.zeros(8))
+    row.query([ob], np.ones(8))
+    return row, prefix_len
+
+
+def test_segmented_attention_keeps_private_segments_private():
     m = tiny()
-    seq = m._prefix(INSTR, m.encode_images(rng_images(1)[0][None])[0])
-    kfs = [m.encode_images(k[None])[0] for k in rng_images(2, 1)]
-    m._add_trace(seq, ["grasp the bowl", "lift the bowl"], kfs, predict=False, noise=False)
-    embeds = torch.cat(seq.embeds).detach()[None]
-    blocks = torch.as_tensor(seq.block)[None]
+    row, prefix_len = _row_with_noise_and_two_queries(m)
+    batch = collate([row], m.token_dim)
     with torch.no_grad():
-        base = m.run(embeds, blocks)
-        text_pos = [i for i, b in enumerate(seq.block) if b < 0]
-        later = text_pos[-1]  # the [EOT] token
-        changed = embeds.clone()
-        changed[0, later] += 1.0
-        out = m.run(changed, blocks)
-        assert torch.equal(out[0, :later], base[0, :later])  # nothing before it moves
-        block1 = [i for i, b in enumerate(seq.block) if b == 1]
-        inside = embeds.clone()
-        inside[0, block1[-1]] += 1.0  # last token of the first keyframe block
-        out = m.run(inside, blocks)
-        assert (out[0, block1[0]] - base[0, block1[0]]).abs().max() > 1e-4  # an earlier block token sees it
-        assert torch.equal(out[0, : block1[0] - 1], base[0, : block1[0] - 1])  # the text before does not
+        embeds = m.embed(batch)
+        base = m.run(embeds, batch)[0]
+
+        def changed(index):
+            e = embeds.clone()
+            e[0, index] += 1.0
+            return m.run(e, batch)[0]
+
+        kind, noisy = batch.kind[0], batch.noisy[0]
+        first_noisy = int(torch.nonzero(noisy)[0])
+        out = changed(first_noisy)
+        later_shared = [i for i in range(first_noisy + m.n_img, prefix_len) if not noisy[i] and batch.segment[0, i] == 0]
+        assert torch.equal(out[later_shared], base[later_shared])  # no shared position sees a noisy copy
+        assert torch.equal(out[prefix_len:], base[prefix_len:])  # nor does a query
+        assert (out[first_noisy + 1] - base[first_noisy + 1]).abs().max() > 1e-4  # its own block does
+        acts = torch.nonzero(kind == KIND_ACT)[:, 0]
+        out = changed(prefix_len + 1)  # an image token of the first query
+        assert (out[acts[0]] - base[acts[0]]).abs().max() > 1e-4
+        assert torch.equal(out[acts[1]], base[acts[1]])  # the second query does not see the first
+        eot = prefix_len - 1
+        out = changed(eot)
+        assert torch.equal(out[:eot], base[:eot])  # causal: nothing before [EOT] moves
+
+
+def test_noisy_copy_sees_what_the_ode_sampler_sees():
+    """Train as you infer: the hidden states of a noisy keyframe copy in a training row equal
+    those of the same block run as a velocity query against the cached context at inference."""
+    m = tiny()
+    o0, k1 = [m.encode_images(x[None])[0] for x in rng_images(2, 7)]
+    x0, tau = sample_flow_noise(k1.shape, torch.Generator().manual_seed(1), None)
+    row = m.new_row()
+    row.prefix(m.tokens(INSTR), o0, [StageInput(m.tokens("grasp the bowl"), k1, (x0, tau))], predict=True)
+    batch = collate([row], m.token_dim)
+    with torch.no_grad():
+        trained = m.run(m.embed(batch), batch)[0][batch.noisy[0]]
+        cache = m.new_cache()
+        ctx = m.new_row()
+        ctx.text([m.special.bos, *m.tokens(INSTR)], predict=False)
+        ctx.shared_image(o0)
+        ctx.text(m.tokens("grasp the bowl") + [m.special.img], predict=False)
+        m._run_row(ctx, cache)
+        query = m.new_row(start=cache.get_seq_length())
+        query.private_image(tau * k1 + (1 - tau) * x0, tau)
+        inferred = m._run_row(query, cache)[1:]
+    torch.testing.assert_close(trained, inferred, atol=1e-5, rtol=1e-5)
+
+
+def test_packed_and_unpacked_losses_agree():
+    """Two queries behind one prefix give the same losses as one row per query."""
+    m = tiny()
+    gen = torch.Generator().manual_seed(3)
+    acts = [np.random.default_rng(i).normal(size=(8, 7)).astype(np.float32) for i in range(3)]
+    o0, k1, oa, ob, oc = [m.encode_images(x[None])[0] for x in rng_images(5, 4)]
+    stages = [StageInput(m.tokens("grasp the bowl"), k1, sample_flow_noise(k1.shape, gen, None))]
+    queries = [(oa, np.zeros(8), acts[0][:5]), (ob, np.ones(8), acts[1]), (oc, -np.ones(8), acts[2])]
+
+    def row(qs):
+        r = m.new_row()
+        r.prefix(m.tokens(INSTR), o0, stages, predict=True)
+        for obs, state, a in qs:
+            r.query([obs], state)
+            r.action_target(*pad_chunk(a, 8))
+        return r
+
+    with torch.no_grad():
+        packed = m(collate([row(queries)], m.token_dim))
+        unpacked = m(collate([row([q]) for q in queries], m.token_dim))
+    for key in ("text", "flow"):
+        torch.testing.assert_close(packed[key], unpacked[key], atol=1e-5, rtol=1e-5)
+    # L1 means over the unpadded steps of every query: packing changes nothing
+    torch.testing.assert_close(packed["action"], unpacked["action"], atol=1e-5, rtol=1e-5)
+
+
+def test_a_masked_keyframe_ends_its_stage_with_eoc_in_every_variant_with_captions():
+    m = tiny()
+    o0, k1 = [m.encode_images(x[None])[0] for x in rng_images(2)]
+    row = m.new_row()
+    row.prefix(m.tokens(INSTR), o0, [StageInput(m.tokens("grasp the bowl"), None), StageInput(m.tokens("lift"), k1)], predict=True)
+    cols = row.columns()
+    text = cols["token"][cols["kind"] == KIND_TEXT].tolist()
+    ids = m.special
+    assert text.count(ids.eoc) == 1 and text.count(ids.img) == 1 and text[-1] == ids.eot
+    assert text.index(ids.eoc) < text.index(ids.img)  # stage order kept
 
 
 @pytest.mark.parametrize("variant", ["full", "text_only", "vision_only", "no_trace"])
 def test_cached_and_uncached_decoding_agree(variant):
     m = tiny(variant)
     o0, k1, k2, o = rng_images(4, 2)
-    caps, kfs = ["grasp the bowl", "lift the bowl"], [k1, k2]
-    state = np.linspace(-1, 1, 8)
-    cache = m.build_prefix(INSTR, o0, caps, kfs)
-    cached = m.decode_actions(cache, o, state)
-    again = m.decode_actions(cache, o, state)  # the cache was cropped back
-    full = m.decode_actions_uncached(INSTR, o0, caps, kfs, o, state)
+    ctx = Context(INSTR, o0, ["grasp the bowl", "lift the bowl"], [k1, k2], o, np.linspace(-1, 1, 8))
+    cache = m.build_prefix(ctx)
+    cached = m.decode_actions(cache, o, ctx.state)
+    again = m.decode_actions(cache, o, ctx.state)  # the cache was cropped back
+    full = m.decode_actions_uncached(ctx)
     np.testing.assert_allclose(cached, full, atol=1e-5)
     np.testing.assert_array_equal(cached, again)
     assert cached.shape == (8, 7)
 
 
 def test_overfitting_one_batch_drives_every_loss_down():
+    """Fresh flow noise every step (one generator, never reseeded): the flow loss must fall on
+    the distribution of noisy inputs, not on one memorised pair; measured on held-out noise."""
     m = tiny().train()
     batch = [sample(0), sample(1)]
     opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=3e-3)
-    first = None
-    for step in range(120):
-        losses = m.compute_losses(batch, generator=torch.Generator().manual_seed(0))
-        if first is None:
-            first = {k: float(v) for k, v in losses.items()}
+    gen = torch.Generator().manual_seed(0)
+
+    def evaluate():
+        with torch.no_grad():
+            runs = [m.compute_losses(batch, generator=torch.Generator().manual_seed(1000 + i)) for i in range(4)]
+        return {k: float(np.mean([float(r[k]) for r in runs])) for k in ("text", "flow", "action")}
+
+    first = evaluate()
+    for step in range(150):
+        losses = m.compute_losses(batch, generator=gen)
         opt.zero_grad()
         losses["total"].backward()
         opt.step()
-    last = {k: float(v) for k, v in m.compute_losses(batch, generator=torch.Generator().manual_seed(0)).items()}
-    for key in ("text", "flow", "action"):
-        assert last[key] < 0.3 * first[key], (key, first[key], last[key])
+    last = evaluate()
+    for key, factor in (("text", 0.3), ("flow", 0.8), ("action", 0.3)):
+        assert last[key] < factor * first[key], (key, first[key], last[key])
 
 
 def test_generate_trace_returns_valid_trace():
@@ -106,29 +196,30 @@ def test_variants_ignore_what_they_should(variant, change):
     m = tiny(variant)
     o0, k1, k2, o = rng_images(4, 3)
     caps, kfs = ["grasp the bowl", "lift the bowl"], [k1, k2]
-    a = m.decode_actions_uncached(INSTR, o0, caps, kfs, o, np.zeros(8))
+    a = m.decode_actions_uncached(Context(INSTR, o0, caps, kfs, o, np.zeros(8)))
     if change == "keyframes":
         kfs = rng_images(2, 9)
     else:
         caps = ["place the bowl on the plate", "put the bowl"]
-    b = m.decode_actions_uncached(INSTR, o0, caps, kfs, o, np.zeros(8))
+    b = m.decode_actions_uncached(Context(INSTR, o0, caps, kfs, o, np.zeros(8)))
     np.testing.assert_array_equal(a, b)
     full = tiny("full")
     assert not np.allclose(
-        full.decode_actions_uncached(INSTR, o0, ["grasp the bowl", "lift the bowl"], [k1, k2], o, np.zeros(8)),
-        full.decode_actions_uncached(INSTR, o0, caps, kfs, o, np.zeros(8)),
+        full.decode_actions_uncached(Context(INSTR, o0, ["grasp the bowl", "lift the bowl"], [k1, k2], o, np.zeros(8))),
+        full.decode_actions_uncached(Context(INSTR, o0, caps, kfs, o, np.zeros(8))),
     )
 
 
 def test_save_load_same_outputs_and_action_stats(tmp_path):
     m = tiny()
     m.set_action_stats(np.arange(7) * 0.1, np.full(7, 2.0))
+    m.set_state_stats(np.arange(8) * 0.1, np.full(8, 3.0))
     m.save_pretrained(tmp_path / "ckpt")
     loaded = IVLRModel.from_pretrained(tmp_path / "ckpt")
     o0, k1, o = rng_images(3, 4)
-    args = (INSTR, o0, ["grasp the bowl"], [k1], o, np.ones(8))
-    np.testing.assert_allclose(loaded.decode_actions_uncached(*args), m.decode_actions_uncached(*args), atol=1e-6)
-    assert loaded.action_std.tolist() == [2.0] * 7
+    ctx = Context(INSTR, o0, ["grasp the bowl"], [k1], o, np.ones(8))
+    np.testing.assert_allclose(loaded.decode_actions_uncached(ctx), m.decode_actions_uncached(ctx), atol=1e-6)
+    assert loaded.action_std.tolist() == [2.0] * 7 and loaded.state_std.tolist() == [3.0] * 8
     assert loaded.tokenizer("grasp the bowl").input_ids == m.tokenizer("grasp the bowl").input_ids
 
 
@@ -146,6 +237,14 @@ def test_corrupt_checkpoints_raise_clear_errors(tmp_path):
     (other / "config.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match=r"wrong shapes .*action_head"):
         IVLRModel.from_pretrained(other)
+    nan = tiny().save_pretrained(tmp_path / "nan")
+    from safetensors.torch import load_file, save_file
+
+    state = load_file(str(nan / "model.safetensors"))
+    state["action_head.0.weight"][0, 0] = float("nan")
+    save_file(state, str(nan / "model.safetensors"))
+    with pytest.raises(CheckpointError, match=r"non-finite values in \['action_head.0.weight'\]"):
+        IVLRModel.from_pretrained(nan)
     (other / "config.json").write_text("{")
     with pytest.raises(CheckpointError, match="is not an IVLR config"):
         IVLRModel.from_pretrained(other)
@@ -176,7 +275,7 @@ def test_backbone_from_a_local_hf_directory(tmp_path):
     torch.testing.assert_close(m.backbone.layers[0].mlp.up_proj.weight, lm.model.layers[0].mlp.up_proj.weight)
     n = lm.lm_head.weight.shape[0]  # loading through the Qwen2 class may add its own eos token
     torch.testing.assert_close(m.lm_head.weight[:n], lm.lm_head.weight)
-    assert len(m.tokenizer) >= n and m.img_id != m.tokenizer.unk_token_id
+    assert len(m.tokenizer) >= n and m.special.img != m.tokenizer.unk_token_id
     with pytest.raises(CheckpointError, match="not a Hugging Face model directory"):
         IVLRModel.from_backbone(tmp_path / "missing", preset("tiny"))
 
@@ -241,7 +340,7 @@ def test_inputs_follow_the_model_dtype():
     inputs to the model's device on a GPU)."""
     m = tiny().to(torch.bfloat16)
     o0, k, o = rng_images(3)
-    cache = m.build_prefix(INSTR, o0, ["grasp the bowl"], [k])
+    cache = m.build_prefix(Context(INSTR, o0, ["grasp the bowl"], [k]))
     assert m.decode_actions(cache, o, np.zeros(8)).shape == (8, 7)
     trace, _ = m.generate_trace(INSTR, o0)
     assert all(s.keyframe.dtype == np.uint8 for s in trace.stages)

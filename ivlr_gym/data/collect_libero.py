@@ -332,7 +332,13 @@ def collect_libero(
             stat[1] += 1
             if ok:
                 stat[0] += 1
-                demo.metadata.update({"image_size": int(image_size), "wrist": bool(wrist and render)})
+                demo.metadata.update(
+                    {
+                        "image_size": int(image_size),
+                        "wrist": bool(wrist and render),
+                        "image_convention": base.image_convention,
+                    }
+                )
                 kept(writer.put(demo, task_id))
             else:
                 report.failed.append(libero_demo_id(task_id, init))

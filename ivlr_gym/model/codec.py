@@ -317,6 +317,7 @@ class ConvAutoencoder(ImageCodec):
             loss.backward()
             opt.step()
             losses.append(float(loss.detach()))
+        opt.zero_grad(set_to_none=True)  # leave no stale gradient behind (a frozen codec inside a model)
         self.eval()
         self.calibrate(images)
         return losses

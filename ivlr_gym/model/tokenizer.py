@@ -15,7 +15,11 @@ SPECIAL_TOKENS = {
     "bos_token": "[BOS]",
 }
 TRACE_TOKENS = ("[EOC]", "[IMG]", "[EOT]")
-"""End of caption (text-only traces), a keyframe follows, end of trace."""
+"""End of a stage without keyframe (text-only traces, a masked keyframe), a keyframe follows,
+end of trace."""
+MASK_TOKEN = "[MASK]"
+"""Stands for a masked caption token (dynamic context masking, the trace-mask stress test)."""
+ADDED_TOKENS = (*TRACE_TOKENS, MASK_TOKEN)
 
 
 def build_word_tokenizer(texts: Iterable[str], min_frequency: int = 1):
@@ -26,11 +30,11 @@ def build_word_tokenizer(texts: Iterable[str], min_frequency: int = 1):
     tok = Tokenizer(models.WordLevel(unk_token=SPECIAL_TOKENS["unk_token"]))
     tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
     tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace(), pre_tokenizers.Punctuation()])
-    specials = list(SPECIAL_TOKENS.values()) + list(TRACE_TOKENS)
+    specials = list(SPECIAL_TOKENS.values()) + list(ADDED_TOKENS)
     trainer = trainers.WordLevelTrainer(special_tokens=specials, min_frequency=min_frequency)
     tok.train_from_iterator(list(texts), trainer=trainer)
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, **SPECIAL_TOKENS)
-    fast.add_special_tokens({"additional_special_tokens": list(TRACE_TOKENS)})
+    fast.add_special_tokens({"additional_special_tokens": list(ADDED_TOKENS)})
     return fast
 
 
@@ -42,7 +46,7 @@ def load_tokenizer(path: str | os.PathLike):
         raise FileNotFoundError(f"tokenizer directory {path} does not exist")
     tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
     add = {k: v for k, v in SPECIAL_TOKENS.items() if getattr(tok, k, None) is None}
-    missing = [t for t in TRACE_TOKENS if t not in tok.get_vocab()]
+    missing = [t for t in ADDED_TOKENS if t not in tok.get_vocab()]
     if add or missing:
         tok.add_special_tokens({**add, "additional_special_tokens": missing} if missing else add)
     return tok

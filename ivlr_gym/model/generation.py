@@ -1,0 +1,180 @@
+"""Inference: generate the trace from (I, o_0), cache it, decode action chunks against it.
+
+At reset the prefix (instruction, o_0, trace) is run once into a key/value cache; every decode
+runs only the live observation, the state and ``[ACT]`` against it and crops the cache back,
+so a step costs the same however long the trace is. Every piece is built with the same
+:class:`~ivlr_gym.model.sequence.RowBuilder` as the training rows, so what the decoder meets
+here is what it was trained on: clean keyframes after sampling, an ODE query that sees the
+context up to its ``[IMG]``, an action query that sees the prefix and itself.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from ivlr_gym.model.flow import ode_sample
+from ivlr_gym.model.sequence import Context, RowBuilder, collate
+
+if TYPE_CHECKING:
+    from ivlr_gym.trace import Trace
+
+
+class GenerationMixin:
+    """Trace generation and cached decoding of :class:`~ivlr_gym.model.ivlr.IVLRModel`."""
+
+    def new_cache(self):
+        from transformers import DynamicCache
+
+        return DynamicCache(config=self.backbone.config)
+
+    def _run_row(self, row: RowBuilder, cache=None) -> torch.Tensor:
+        """Hidden states (n, d) of one row's new positions after ``cache`` (appended to it)."""
+        batch = collate([row], self.token_dim).to(self.device)
+        return self.run(self.embed(batch), batch, cache=cache)[0]
+
+    def context_row(self, ctx: Context, start: int = 0) -> RowBuilder:
+        """Instruction, o_0 and the clean trace of ``ctx`` as one row (the cached context z)."""
+        row = self.new_row(start)
+        obs0 = self.encode_images(np.asarray(ctx.obs0)[None])[0] if self.config.uses_trace else None
+        row.prefix(self.tokens(ctx.instruction), obs0, self.stage_inputs(ctx), predict=False)
+        return row
+
+    def _actions_from_hidden(self, h: torch.Tensor) -> np.ndarray:
+        cfg = self.config
+        chunk = self.action_head(h).reshape(cfg.chunk_size, cfg.action_dim)
+        return (chunk * self.action_std + self.action_mean).float().cpu().numpy()
+
+    # ---- actions ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def build_prefix(self, ctx: Context):
+        """Run instruction, o_0 and the trace once into a KV cache."""
+        cache = self.new_cache()
+        self._run_row(self.context_row(ctx), cache)
+        return cache
+
+    @torch.no_grad()
+    def decode_actions(self, cache, obs: dict[str, np.ndarray] | np.ndarray, state: np.ndarray) -> np.ndarray:
+        """P(a_t | o_t, I, z): run only o_t, state and [ACT] against the cached prefix → (K, 7)."""
+        past = cache.get_seq_length()
+        row = self.new_row(start=past)
+        row.query(self.observation_tokens(Context("", obs=obs).obs), state)
+        hidden = self._run_row(row, cache)
+        truncate_cache(cache, past)
+        return self._actions_from_hidden(hidden[-1])
+
+    @torch.no_grad()
+    def decode_actions_uncached(self, ctx: Context) -> np.ndarray:
+        """The same prediction from the full context in one pass, for tests and benchmarks."""
+        row = self.context_row(ctx)
+        row.query(self.observation_tokens(ctx.obs), ctx.state)
+        return self._actions_from_hidden(self._run_row(row)[-1])
+
+    # ---- the trace --------------------------------------------------------------------------
+    @torch.no_grad()
+    def generate_trace(
+        self,
+        instruction: str,
+        obs0: np.ndarray,
+        temperature: float = 0.0,
+        generator: torch.Generator | None = None,
+        max_stages: int | None = None,
+    ) -> tuple["Trace", object]:
+        """Alternate caption decoding and keyframe ODE sampling up to [EOT] or ``max_stages``.
+
+        Returns ``(Trace, cache)``; the cache holds the whole prefix (instruction, o_0, trace).
+        """
+        from ivlr_gym.trace import Stage, Trace
+
+        cfg, ids = self.config, self.special
+        max_stages = max_stages or cfg.max_stages
+        cache = self.new_cache()
+        row = self.new_row()
+        row.text([ids.bos, *self.tokens(instruction)], predict=False)
+        if not cfg.uses_trace:
+            self._run_row(row, cache)
+            return Trace([], instruction=instruction, metadata={"variant": cfg.variant}), cache
+        row.shared_image(self.encode_images(np.asarray(obs0)[None])[0])
+        last = self._run_row(row, cache)[-1]
+        stages: list[Stage] = []
+        while len(stages) < max_stages:
+            caption_ids: list[int] = []
+            if cfg.uses_captions:
+                tok = self._pick(self.lm_head(last), self._allowed_tokens(first=True), temperature, generator)
+                if tok == ids.eot:
+                    break
+                while tok not in (ids.img, ids.eoc) and len(caption_ids) < cfg.max_caption_tokens:
+                    caption_ids.append(tok)
+                    last = self._feed_token(cache, tok)
+                    tok = self._pick(self.lm_head(last), self._allowed_tokens(first=False), temperature, generator)
+                end = ids.img if cfg.uses_keyframes else ids.eoc  # forced at the length cap
+            else:
+                end = self._pick(self.lm_head(last), [ids.img, ids.eot], temperature, generator)
+                if end == ids.eot:
+                    break
+            last = self._feed_token(cache, end)
+            keyframe = None
+            if cfg.uses_keyframes:
+                tokens = self._sample_keyframe(cache, generator)
+                row = self.new_row(start=cache.get_seq_length())
+                row.shared_image(tokens)
+                last = self._run_row(row, cache)[-1]
+                keyframe = self.decode_tokens(tokens[None])[0]
+            stages.append(Stage(caption=self.tokenizer.decode(caption_ids).strip(), keyframe=keyframe))
+        self._feed_token(cache, ids.eot)
+        return Trace(stages, instruction=instruction, metadata={"variant": cfg.variant}), cache
+
+    def _allowed_tokens(self, first: bool) -> list[int]:
+        """Vocabulary open to caption decoding: never pad/bos/unk/[MASK]; the stage end per
+        variant. [EOT] only opens a stage (ending the trace), never inside a caption. Cached:
+        the list spans the whole vocabulary (152 k entries for Qwen2.5)."""
+        cached = self.__dict__.setdefault("_allowed_cache", {})
+        if first not in cached:
+            ids = self.special
+            banned = {ids.pad, ids.bos, ids.mask, self.tokenizer.unk_token_id}
+            banned.add(ids.eoc if self.config.uses_keyframes else ids.img)
+            if not first:
+                banned.add(ids.eot)
+            cached[first] = [i for i in range(self.lm_head.out_features) if i not in banned]
+        return cached[first]
+
+    @staticmethod
+    def _pick(logits: torch.Tensor, allowed: list[int] | None, temperature: float, generator) -> int:
+        if allowed is not None:
+            mask = torch.full_like(logits, float("-inf"))
+            mask[allowed] = 0.0
+            logits = logits + mask
+        if temperature <= 0:
+            return int(torch.argmax(logits))
+        probs = torch.softmax(logits.float() / temperature, dim=-1).cpu()
+        return int(torch.multinomial(probs, 1, generator=generator))
+
+    def _feed_token(self, cache, tok: int) -> torch.Tensor:
+        row = self.new_row(start=cache.get_seq_length())
+        row.text([tok], predict=False)
+        return self._run_row(row, cache)[-1]
+
+    def _sample_keyframe(self, cache, generator) -> torch.Tensor:
+        """ODE from noise to a keyframe latent; each velocity call runs the noisy block in a
+        private segment against the cached context and crops the cache back afterwards."""
+        past = cache.get_seq_length()
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            row = self.new_row(start=past)
+            row.private_image(x[0], float(tau[0]))
+            hidden = self._run_row(row, cache)[1:]
+            truncate_cache(cache, past)
+            return self.flow_head(x, tau.to(x.dtype), hidden[None])
+
+        x0 = torch.randn((1, self.n_img, self.token_dim), generator=generator).to(self.device, self.dtype)
+        cfg = self.config
+        return ode_sample(velocity, x0, steps=cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
+
+
+def truncate_cache(cache, length: int) -> None:
+    """Drop cached positions past ``length`` (transformers 5 crops by a negative count)."""
+    extra = cache.get_seq_length() - length
+    if extra > 0:
+        cache.crop(-extra)

@@ -1,0 +1,98 @@
+"""Training checkpoints in LeRobot's layout::
+
+    <out_dir>/checkpoints/<step:06d>/pretrained_model/   IVLRModel.save_pretrained (what users load)
+    <out_dir>/checkpoints/<step:06d>/training_state/     accelerate.save_state (model, optimiser,
+                                                          RNG states) + train_state.json
+    <out_dir>/checkpoints/last -> <step:06d>              the newest complete checkpoint
+    <out_dir>/best/                                       pretrained_model of the best evaluation
+
+A checkpoint is written under ``<step>.partial`` and renamed when complete, and ``last`` is
+replaced atomically, so an interrupted save never leaves a pointer to half a checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+BEST = "best"
+MODEL_DIR = "pretrained_model"
+STATE_DIR = "training_state"
+STATE_FILE = "train_state.json"
+
+
+def checkpoints_dir(out_dir: str | Path) -> Path:
+    return Path(out_dir) / CHECKPOINTS
+
+
+def last_checkpoint(out_dir: str | Path) -> Path | None:
+    """The folder ``last`` points to, or None when the run has none yet."""
+    link = checkpoints_dir(out_dir) / LAST
+    if not link.exists():
+        return None
+    return link.resolve()
+
+
+def save_checkpoint(accelerator, model, out_dir: str | Path, step: int, state: dict[str, Any], keep: int = 2) -> Path:
+    """Write checkpoint ``step`` (every process must call it) and point ``last`` at it."""
+    root = checkpoints_dir(out_dir)
+    final = root / f"{step:06d}"
+    tmp = root / f"{step:06d}.partial"
+    if accelerator.is_main_process:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    accelerator.wait_for_everyone()
+    accelerator.save_state(str(tmp / STATE_DIR))
+    if accelerator.is_main_process:
+        accelerator.unwrap_model(model).save_pretrained(tmp / MODEL_DIR)
+        (tmp / STATE_DIR / STATE_FILE).write_text(json.dumps(state, indent=2))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        _point(root / LAST, final.name)
+        _prune(root, keep)
+    accelerator.wait_for_everyone()
+    return final
+
+
+def read_state(checkpoint: Path) -> dict[str, Any]:
+    path = checkpoint / STATE_DIR / STATE_FILE
+    if not path.is_file():
+        from ivlr_gym.model.persistence import CheckpointError
+
+        raise CheckpointError(f"{checkpoint} is not a training checkpoint (no {STATE_DIR}/{STATE_FILE})")
+    return json.loads(path.read_text())
+
+
+def save_best(model, out_dir: str | Path, info: dict[str, Any]) -> Path:
+    """Replace ``<out_dir>/best`` with the model and what made it the best (``best.json``)."""
+    best = Path(out_dir) / BEST
+    tmp = best.with_name(BEST + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    model.save_pretrained(tmp)
+    (tmp / "best.json").write_text(json.dumps(info, indent=2))
+    if best.exists():
+        shutil.rmtree(best)
+    os.replace(tmp, best)
+    return best
+
+
+def _point(link: Path, target: str) -> None:
+    tmp = link.with_name(link.name + ".new")
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to(target)
+    os.replace(tmp, link)
+
+
+def _prune(root: Path, keep: int) -> None:
+    if keep <= 0:
+        return
+    steps = sorted(p for p in root.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit())
+    for old in steps[:-keep]:
+        shutil.rmtree(old)

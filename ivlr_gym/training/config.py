@@ -1,0 +1,206 @@
+"""The training configuration: one dataclass tree, YAML/JSON files, ``a.b=value`` overrides.
+
+Defaults are the paper's Appendix B recipe (AdamW β = (0.9, 0.95), ε = 1e-8, weight decay
+1e-8, clipping 1.0, accumulation 1; learning rates 1e-5 backbone / 1e-4 action model /
+2.5e-5 the rest, 5 k warm-up then cosine to 1e-6; 100 k steps or 100 epochs; save every 5 k,
+evaluate every 100, log every 10 steps; loss scales 0.1 reasoning / 1.0 action). They fit a
+pretrained 1.5 B model; a tiny model trained from scratch needs larger rates — the shipped
+recipe (``configs/``) says which it changes and why.
+
+Example:
+    >>> cfg = TrainConfig.from_dict({"optim": {"lr": 1e-3}})
+    >>> cfg = apply_overrides(cfg, ["optim.warmup_steps=100", "model.variant=no_trace"])
+    >>> cfg.optim.lr, cfg.optim.warmup_steps, cfg.model.variant
+    (0.001, 100, 'no_trace')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from ivlr_gym.model.ivlr import LossWeights
+from ivlr_gym.training.augment import AugmentConfig
+
+IMAGE_CONVENTIONS = ("upright", "raw", "openvla")
+"""How a file's frames are oriented: ``upright`` (a photo; ManiSkill, ivlr-gym's LIBERO
+default), ``raw`` (MuJoCo's bottom-up rows: the original LIBERO HDF5 files), ``openvla``
+(rotated 180°: OpenVLA's RLDS conversions)."""
+
+
+@dataclass
+class DataConfig:
+    demos: str = ""
+    """LIBERO-layout HDF5 file of demonstrations (ours or the original LIBERO files)."""
+    traces: str | None = None
+    """Pseudo-traces (``traces.jsonl``); default: beside ``demos``. Not needed by ``no_trace``."""
+    image_convention: str = "upright"
+    """Orientation of the env the policy will act in; every file's frames are converted to it."""
+    queries_per_row: int = 8
+    """Action queries packed behind one shared context (reasoning : action samples = 1 : this)."""
+    reasoning_fraction: float = 0.5
+    """Fraction of rows whose trace is a reasoning target (L_text, L_flow); the others carry the
+    augmented trace as context only."""
+    demo_ids: list[str] | None = None
+    """Train on these demos only (default: all)."""
+    cache_dir: str | None = None
+    """Latent cache folder (default: ``<demos>.ivlr-cache`` beside the file)."""
+    num_workers: int = 0
+    codec_fit_steps: int = 3000
+    """Steps of fitting the small codec on the demo frames (tiny preset; cached)."""
+    codec_fit_frames: int = 20000
+    codec_fit_batch: int = 64
+    codec_fit_lr: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.image_convention not in IMAGE_CONVENTIONS:
+            raise ValueError(f"data.image_convention={self.image_convention!r}; choose one of {IMAGE_CONVENTIONS}")
+        if self.queries_per_row < 1:
+            raise ValueError(f"data.queries_per_row must be >= 1, got {self.queries_per_row}")
+        if not 0.0 <= self.reasoning_fraction <= 1.0:
+            raise ValueError(f"data.reasoning_fraction must be in [0, 1], got {self.reasoning_fraction}")
+
+
+@dataclass
+class ModelConfig:
+    preset: str = "tiny"
+    variant: str = "full"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """IVLRConfig fields that differ from the preset (e.g. ``observation_keys``)."""
+    init: str | None = None
+    """Start from a saved IVLR checkpoint folder, or ``backbone:DIR`` for a local Qwen2 directory."""
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 2.5e-5
+    """Base learning rate: image/time interfaces, LM and flow heads."""
+    backbone_lr: float = 1e-5
+    action_lr: float = 1e-4
+    """State input, ``[ACT]`` query and action head."""
+    min_lr: float = 1e-6
+    warmup_steps: int = 5000
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    weight_decay: float = 1e-8
+    grad_clip: float = 1.0
+    grad_accum: int = 1
+
+    def __post_init__(self) -> None:
+        self.betas = tuple(self.betas)
+        if self.grad_accum < 1:
+            raise ValueError(f"optim.grad_accum must be >= 1, got {self.grad_accum}")
+        for name in ("lr", "backbone_lr", "action_lr"):
+            if getattr(self, name) < self.min_lr:
+                raise ValueError(f"optim.{name}={getattr(self, name)} is below optim.min_lr={self.min_lr}")
+
+
+@dataclass
+class EvalConfig:
+    env: str | None = None
+    """Harness env id evaluated during training (None: no evaluation)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    episodes: int = 5
+    every: int = 100
+    """Evaluate every this many optimiser steps (and at the end)."""
+    seed: int = 0
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    """``IVLRPolicy`` arguments (e.g. ``n_action_steps``)."""
+
+
+@dataclass
+class TrainConfig:
+    out_dir: str = "runs/train"
+    seed: int = 0
+    batch_size: int = 32
+    """Rows per process and micro-step (each packs ``data.queries_per_row`` action samples)."""
+    max_steps: int = 100_000
+    max_epochs: int = 100
+    save_every: int = 5000
+    log_every: int = 10
+    keep_checkpoints: int = 2
+    """Step checkpoints kept besides ``last`` and ``best`` (0: keep all)."""
+    mixed_precision: str = "auto"
+    """``auto`` (bf16 on a GPU, fp32 on the CPU), ``no``, ``bf16`` or ``fp16``."""
+    threads: int | None = None
+    """torch CPU threads (default: torch's choice)."""
+    deterministic: bool = True
+    """``torch.use_deterministic_algorithms`` (warn-only): reruns and resumes are bit-identical.
+    Measured here at no cost in step time; without it parallel index-adds differ by ~1e-6."""
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        if self.mixed_precision not in ("auto", "no", "bf16", "fp16"):
+            raise ValueError(f"mixed_precision={self.mixed_precision!r}; choose auto, no, bf16 or fp16")
+        for name in ("batch_size", "max_steps", "save_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        return _build(cls, data, "")
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "TrainConfig":
+        """A YAML (``.yaml``/``.yml``) or JSON file holding any subset of the fields."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"training config {path} does not exist")
+        text = path.read_text()
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        else:
+            data = json.loads(text)
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: a training config is a mapping of fields, got {type(data).__name__}")
+        return cls.from_dict(data)
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"config section {where or 'root'!r} must be a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown config field(s) {[where + u for u in unknown]}; known: {sorted(where + n for n in names)}")
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints[key]
+        kwargs[key] = _build(hint, value, f"{where}{key}.") if dataclasses.is_dataclass(hint) else value
+    return cls(**kwargs)
+
+
+def apply_overrides(config: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
+    """``["optim.lr=1e-3", "data.demos=demos/x.hdf5"]`` → a new config (values parsed as YAML)."""
+    import yaml
+
+    data = config.to_dict()
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {item!r} is not key=value (e.g. optim.lr=1e-4)")
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"override {item!r}: {part!r} is not a config section")
+            node = node[part]
+        if parts[-1] not in node and not (len(parts) > 2 and parts[-2] in ("overrides", "env_kwargs", "policy_kwargs")):
+            raise ValueError(f"override {item!r}: unknown field {key!r}; known here: {sorted(node)}")
+        node[parts[-1]] = yaml.safe_load(raw)
+    return TrainConfig.from_dict(data)

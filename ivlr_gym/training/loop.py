@@ -1,0 +1,345 @@
+"""``train(config)``: the paper's recipe in one loop — one CPU process or ``accelerate launch``.
+
+Read top to bottom: build the model and its data once (codec fit and latents cached on disk),
+prepare everything with accelerate (DDP/FSDP, device placement, mixed precision), then per
+optimiser step: set the learning rates, forward + backward over ``grad_accum`` micro-batches,
+clip, step; log, checkpoint and evaluate at their intervals. A resumed run restores model,
+optimiser, RNG and data position, so it continues the same loss curve.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ivlr_gym.errors import IVLRError
+from ivlr_gym.model.config import preset
+from ivlr_gym.model.persistence import CheckpointError
+from ivlr_gym.training import checkpoint as ckpt
+from ivlr_gym.training.config import TrainConfig
+from ivlr_gym.training.data import (
+    EpochSampler,
+    LatentCache,
+    RowDataset,
+    fit_codec,
+    load_episodes,
+    normalisation_stats,
+)
+from ivlr_gym.training.optim import make_optimizer, set_lr
+
+RESUME_MUST_MATCH = ("model", "data.demos", "data.traces", "data.image_convention", "data.demo_ids", "seed")
+"""Config entries a resumed run must share with its checkpoint (others may change, e.g.
+``max_steps``; batch size and world size may change too, with a warning)."""
+
+
+class TrainingError(IVLRError, RuntimeError):
+    """Training stopped: a non-finite loss (naming the step and samples) or a bad set-up."""
+
+
+@dataclass
+class TrainResult:
+    out_dir: str
+    step: int
+    last: str | None
+    best: dict[str, Any] | None
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+# ---- the model and its data ----------------------------------------------------------------
+def build_model(cfg: TrainConfig, episodes, progress: bool = True):
+    """A fresh model for ``cfg`` (tokenizer from the data, small codec fitted on its frames,
+    normalisation statistics from its actions and states), or the one ``model.init`` names."""
+    from ivlr_gym.model.ivlr import IVLRModel
+    from ivlr_gym.model.tokenizer import build_word_tokenizer
+
+    mc = cfg.model
+    config = preset(mc.preset, variant=mc.variant, **mc.overrides)
+    info: dict[str, Any] = {}
+    if mc.init and not mc.init.startswith("backbone:"):
+        model = IVLRModel.from_pretrained(mc.init)
+        if model.config.to_dict() != config.to_dict():
+            raise CheckpointError(f"model.init {mc.init} has another config than model.preset/overrides: {_diff(model.config.to_dict(), config.to_dict())}")
+        return model, {"init": mc.init}
+    if mc.init:
+        model = IVLRModel.from_backbone(mc.init.split(":", 1)[1], config)
+    else:
+        texts = [e.instruction for e in episodes] + [c for e in episodes for c in e.captions]
+        torch.manual_seed(cfg.seed)
+        model = IVLRModel(config, build_word_tokenizer(texts))
+    info["codec"] = fit_codec(model, cfg.data, episodes, cfg.seed, progress)
+    model.set_action_stats(*normalisation_stats([e.actions for e in episodes]))
+    model.set_state_stats(*normalisation_stats([e.states for e in episodes]))
+    return model, info
+
+
+def build_dataset(cfg: TrainConfig, model, episodes, progress: bool = True) -> RowDataset:
+    keys = dict.fromkeys(["image", *model.config.observation_keys])
+    latents = {k: LatentCache.build(model, cfg.data, episodes, k, progress) for k in keys}
+    return RowDataset(model, episodes, latents, cfg.data, cfg.augment, cfg.seed)
+
+
+def make_loader(dataset: RowDataset, cfg: TrainConfig) -> tuple[torch.utils.data.DataLoader, EpochSampler]:
+    sampler = EpochSampler(len(dataset), cfg.seed)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=cfg.batch_size, sampler=sampler, collate_fn=dataset.collate, num_workers=cfg.data.num_workers
+    )
+    return loader, sampler
+
+
+# ---- one optimiser step ----------------------------------------------------------------------
+def update(model, batch, optimizer, accelerator, cfg: TrainConfig, step: int) -> dict[str, float] | None:
+    """Forward + backward of one micro-batch; the optimiser steps when accumulation is complete.
+    Returns the micro-batch's losses. Raises :class:`TrainingError` on a non-finite loss."""
+    with accelerator.accumulate(model):
+        losses = model(batch)
+        total = cfg.loss.total(losses)
+        bad = accelerator.gather(torch.tensor([0.0 if torch.isfinite(total) else 1.0], device=total.device))
+        if bad.sum() > 0:
+            values = {k: float(v.detach()) for k, v in losses.items()}
+            raise TrainingError(
+                f"non-finite loss at step {step} (losses {values}) on samples {batch.sample_ids[:8]}; "
+                f"the last good checkpoint is {ckpt.last_checkpoint(cfg.out_dir)}; lower optim.lr or check the data"
+            )
+        accelerator.backward(total)
+        grad_norm = None
+        if accelerator.sync_gradients and cfg.optim.grad_clip > 0:
+            trainable = [p for p in model.parameters() if p.requires_grad]
+            grad_norm = accelerator.clip_grad_norm_(trainable, cfg.optim.grad_clip)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+    out = {k: float(v.detach()) for k, v in losses.items()}
+    out["total"] = float(total.detach())
+    if grad_norm is not None:
+        out["grad_norm"] = float(grad_norm)
+    return out
+
+
+# ---- the loop ----------------------------------------------------------------------------
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, until: int | None = None) -> TrainResult:
+    """Train ``cfg`` into ``cfg.out_dir``; ``resume`` continues from its ``last`` checkpoint.
+
+    ``until`` stops (with a checkpoint) once that many steps are done, as an interruption
+    would, without changing the schedule: a time-boxed run resumes into the same curve.
+    """
+    from accelerate import Accelerator
+    from accelerate.utils import set_seed
+    from tqdm.auto import tqdm
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # what deterministic cuBLAS needs
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    out = Path(cfg.out_dir)
+    mp = cfg.mixed_precision
+    if mp == "auto":
+        mp = "bf16" if torch.cuda.is_available() else "no"
+    accelerator = Accelerator(
+        mixed_precision=mp,
+        gradient_accumulation_steps=cfg.optim.grad_accum,
+        log_with="tensorboard",
+        project_dir=str(out),
+    )
+    main = accelerator.is_main_process
+    set_seed(cfg.seed)
+
+    last = ckpt.last_checkpoint(out) if resume else None
+    state: dict[str, Any] = {"step": 0, "epoch": 0, "batches_in_epoch": 0, "samples": 0, "best": None}
+    if last is not None:
+        state = _check_resume(cfg, ckpt.read_state(last), accelerator.num_processes, last)
+    elif main and ckpt.last_checkpoint(out) is not None:
+        raise TrainingError(f"{out} already holds checkpoints; pass resume (--resume) or use another out_dir")
+
+    episodes = load_episodes(cfg.data, need_traces=cfg.model.variant != "no_trace")
+    if last is not None:
+        from ivlr_gym.model.ivlr import IVLRModel
+
+        model, info = IVLRModel.from_pretrained(last / ckpt.MODEL_DIR), {"resumed": str(last)}
+    else:
+        with accelerator.main_process_first():  # one process fits the codec, the others read its cache
+            model, info = build_model(cfg, episodes, progress and main)
+    with accelerator.main_process_first():
+        dataset = build_dataset(cfg, model, episodes, progress and main)
+    model.train()
+    loader, sampler = make_loader(dataset, cfg)
+    optimizer = make_optimizer(model, cfg.optim)
+    model, optimizer, loader = accelerator.prepare(model, optimizer, loader)
+    if last is not None:
+        accelerator.load_state(str(last / ckpt.STATE_DIR))
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        (out / "setup.json").write_text(json.dumps({"episodes": len(episodes), **info}, indent=2, default=str))
+    accelerator.init_trackers("ivlr", config=_flat(cfg.to_dict()))
+
+    steps_per_epoch = math.ceil(len(loader) / cfg.optim.grad_accum)
+    total_steps = min(cfg.max_steps, cfg.max_epochs * steps_per_epoch)
+    queries = cfg.data.queries_per_row * cfg.batch_size * accelerator.num_processes
+    evaluator = _Evaluator(cfg) if cfg.eval.env and main else None
+    stop = _StopFlag()
+    history: list[dict[str, Any]] = []
+    bar = tqdm(total=total_steps, initial=state["step"], disable=not (progress and main), desc="train", unit="step")
+    step, epoch = state["step"], state["epoch"]
+    t_log, samples_log = time.perf_counter(), 0
+    try:
+        while step < total_steps and not stop.requested and step != until:
+            in_epoch = state["batches_in_epoch"]
+            batches = accelerator.skip_first_batches(loader, in_epoch) if in_epoch else loader
+            batches.set_epoch(epoch)  # accelerate's loaders count epochs themselves and re-seed the sampler
+            sampler.set_epoch(epoch)
+            dataset.set_epoch(epoch)
+            for batch in batches:
+                set_lr(optimizer, step, cfg.optim, total_steps)
+                metrics = update(model, batch, optimizer, accelerator, cfg, step)
+                in_epoch += 1
+                samples_log += queries
+                if not accelerator.sync_gradients:
+                    continue
+                step += 1
+                state.update(step=step, epoch=epoch, batches_in_epoch=in_epoch, samples=state["samples"] + queries)
+                bar.update(1)
+                if step % cfg.log_every == 0 or step == total_steps:
+                    dt = time.perf_counter() - t_log
+                    metrics.update({f"lr/{g['name']}": g["lr"] for g in optimizer.param_groups})
+                    metrics["samples_per_s"] = samples_log / dt if dt > 0 else float("nan")
+                    t_log, samples_log = time.perf_counter(), 0
+                    accelerator.log({f"train/{k}": v for k, v in metrics.items()}, step=step)
+                    history.append({"step": step, **metrics})
+                    if main:
+                        _append_jsonl(out / "metrics.jsonl", {"step": step, "epoch": epoch, **metrics})
+                    bar.set_postfix(loss=f"{metrics['total']:.4f}", act=f"{metrics['action']:.4f}", sps=f"{metrics['samples_per_s']:.0f}")
+                if cfg.eval.env and (step % cfg.eval.every == 0 or step == total_steps):
+                    if evaluator is not None:
+                        state["best"] = evaluator.run(accelerator.unwrap_model(model), step, state["best"], accelerator)
+                    accelerator.wait_for_everyone()
+                    t_log = time.perf_counter()
+                halt = step >= total_steps or stop.requested or step == until
+                if step % cfg.save_every == 0 or halt:
+                    state.update(world_size=accelerator.num_processes, config=cfg.to_dict())
+                    ckpt.save_checkpoint(accelerator, model, out, step, dict(state), cfg.keep_checkpoints)
+                if halt:
+                    break
+            else:  # the epoch ran out
+                epoch += 1
+                state.update(epoch=epoch, batches_in_epoch=0)
+    finally:
+        bar.close()
+        stop.restore()
+        if cfg.deterministic:
+            torch.use_deterministic_algorithms(False)
+        if evaluator is not None:
+            evaluator.close()
+        accelerator.end_training()
+    last_path = ckpt.last_checkpoint(out)
+    return TrainResult(str(out), step, str(last_path) if last_path else None, state.get("best"), history)
+
+
+def _check_resume(cfg: TrainConfig, saved: dict[str, Any], world: int, where: Path) -> dict[str, Any]:
+    old = saved.get("config", {})
+    new = cfg.to_dict()
+    diffs = []
+    for key in RESUME_MUST_MATCH:
+        a, b = _get(old, key), _get(new, key)
+        if a != b:
+            diffs.append(f"{key}: checkpoint {a!r} vs now {b!r}")
+    if diffs:
+        raise CheckpointError(f"cannot resume from {where}: the config differs in " + "; ".join(diffs))
+    if saved.get("world_size") not in (None, world) or old.get("batch_size") != cfg.batch_size:
+        warnings.warn(
+            f"resuming {where} with world size {world} and batch size {cfg.batch_size} (it ran with "
+            f"{saved.get('world_size')} and {old.get('batch_size')}): the data order and effective batch change",
+            stacklevel=3,
+        )
+    return saved
+
+
+def _get(d: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        d = d.get(part, {}) if isinstance(d, dict) else {}
+    return d
+
+
+def _diff(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v if isinstance(v, (int, float, str, bool)) else str(v)
+    return out
+
+
+def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+class _Evaluator:
+    """A few ``ivlr_gym.evaluate`` episodes on the training env; keeps the best checkpoint."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.env = None
+
+    def run(self, model, step: int, best: dict[str, Any] | None, accelerator) -> dict[str, Any] | None:
+        import ivlr_gym
+        from policies.ivlr import IVLRPolicy
+
+        ev = self.cfg.eval
+        if self.env is None:
+            self.env = ivlr_gym.make(ev.env, **ev.env_kwargs)
+        model.eval()
+        try:
+            policy = IVLRPolicy(model, **ev.policy_kwargs)
+            result = ivlr_gym.evaluate(policy, self.env, episodes=ev.episodes, seed=ev.seed, progress=False)
+        finally:
+            model.train()
+        rate = float(np.mean([r.success for r in result.records]))
+        record = {"step": step, "success": rate, "episodes": len(result.records)}
+        accelerator.log({"eval/success": rate}, step=step)
+        _append_jsonl(Path(self.cfg.out_dir) / "eval.jsonl", record)
+        if best is None or rate > best["success"]:
+            ckpt.save_best(model, self.cfg.out_dir, record)
+            return record
+        return best
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+
+
+class _StopFlag:
+    """SIGTERM/SIGINT ask the loop to save and stop after the current step (a second SIGINT
+    interrupts at once)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread
+                pass
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)

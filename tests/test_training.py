@@ -1,0 +1,190 @@
+"""Training on real demos: the loss falls, resume is exact, schedules follow the config, a model
+overfit on one trace regenerates it, and bad input stops with a message that names it.
+
+CI-sized: 3 StackCube demos (64 px, both cameras) collected once per module; a codec fitted
+for a few steps (its quality does not matter here, only that the pipeline is real)."""
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from ivlr_gym.data.collect import collect_maniskill
+from ivlr_gym.data.pseudotrace import build_traces, load_traces
+from ivlr_gym.model.ivlr import IVLRModel, LossWeights, TraceSample
+from ivlr_gym.model.persistence import CheckpointError
+from ivlr_gym.training import checkpoint as ckpt
+from ivlr_gym.training.config import OptimConfig, TrainConfig, apply_overrides
+from ivlr_gym.training.data import DataError, convert_frames, load_episodes
+from ivlr_gym.training.loop import TrainingError, train
+from ivlr_gym.training.optim import lr_at, make_optimizer, set_lr
+
+pytestmark = pytest.mark.maniskill
+
+ENV = "IVLR-ManiSkill-StackCube-v0"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("train") / "stackcube.hdf5"
+    report = collect_maniskill(ENV, 3, path, seed=11, image_size=64, wrist=True, progress=False)
+    assert len(report.written) == 3, report.summary()
+    build_traces(path)
+    return path
+
+
+def config(demos, out, **extra) -> TrainConfig:
+    base = {
+        "out_dir": str(out),
+        "seed": 0,
+        "batch_size": 3,
+        "max_steps": 40,
+        "log_every": 1,
+        "save_every": 1000,
+        "data": {"demos": str(demos), "queries_per_row": 4, "codec_fit_steps": 30, "codec_fit_frames": 300},
+        "model": {"overrides": {"observation_keys": ["image", "wrist_image"], "max_stages": 4}},
+        "optim": {"lr": 2e-3, "backbone_lr": 2e-3, "action_lr": 2e-3, "warmup_steps": 2, "min_lr": 1e-5},
+    }
+    cfg = TrainConfig.from_dict(base)
+    return apply_overrides(cfg, [f"{k}={json.dumps(v)}" for k, v in extra.items()])
+
+
+def metrics(out) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def fixed_batch_losses(cfg, model) -> dict[str, float]:
+    """Losses of one fixed batch (every demo's epoch-0 row) — deterministic, unlike the
+    training batches, whose noise hides a trend over a few dozen steps."""
+    from ivlr_gym.training.loop import build_dataset
+
+    episodes = load_episodes(cfg.data)
+    data = build_dataset(cfg, model, episodes, progress=False)
+    batch = data.collate([data[i] for i in range(len(data))])
+    model.eval()
+    with torch.no_grad():
+        return {k: float(v) for k, v in model(batch).items()}
+
+
+def test_loss_falls_and_checkpoints_load(demos, tmp_path):
+    from ivlr_gym.training.loop import build_model
+
+    cfg = config(demos, tmp_path / "run", max_steps=60, **{"data.queries_per_row": 8, "data.reasoning_fraction": 1.0})
+    result = train(cfg, progress=False)
+    folder = ckpt.last_checkpoint(tmp_path / "run")
+    assert result.step == 60 and folder.name == "000060"
+    trained = IVLRModel.from_pretrained(folder / ckpt.MODEL_DIR)
+    assert trained.config.observation_keys == ("image", "wrist_image")
+    before = fixed_batch_losses(cfg, build_model(cfg, load_episodes(cfg.data), progress=False)[0])
+    after = fixed_batch_losses(cfg, trained)
+    for key, factor in (("text", 0.5), ("flow", 0.9), ("action", 0.8)):
+        assert after[key] < factor * before[key], (key, before[key], after[key])
+    actions = np.concatenate([e.actions for e in load_episodes(cfg.data)])
+    np.testing.assert_allclose(trained.action_mean.numpy(), actions.mean(0), atol=1e-5)  # stats from the data
+
+
+def test_resume_continues_the_same_run(demos, tmp_path):
+    """Interrupted after step 3 (mid-epoch: 3 demos in batches of 2), then resumed."""
+    run = dict(max_steps=6, save_every=4, batch_size=2)
+    whole = train(config(demos, tmp_path / "whole", **run), progress=False)
+    cut = tmp_path / "cut"
+    train(config(demos, cut, **run), progress=False, until=3)
+    with pytest.raises(TrainingError, match="already holds checkpoints"):
+        train(config(demos, cut, **run), progress=False)
+    resumed = train(config(demos, cut, **run), resume=True, progress=False)
+    assert whole.step == resumed.step == 6
+    a = IVLRModel.from_pretrained(ckpt.last_checkpoint(tmp_path / "whole") / ckpt.MODEL_DIR).state_dict()
+    b = IVLRModel.from_pretrained(ckpt.last_checkpoint(cut) / ckpt.MODEL_DIR).state_dict()
+    assert max(float((a[k].float() - b[k].float()).abs().max()) for k in a) <= 1e-6
+    losses = {r["step"]: r["total"] for r in metrics(tmp_path / "whole")}
+    for r in metrics(cut):  # the resumed run continues the same loss curve
+        assert r["total"] == pytest.approx(losses[r["step"]], abs=1e-5)
+    with pytest.raises(CheckpointError, match="model: checkpoint"):
+        train(config(demos, cut, max_steps=8, **{"model.variant": "no_trace"}), resume=True, progress=False)
+    with pytest.warns(UserWarning, match="batch size 3"):
+        train(config(demos, cut, max_steps=7, batch_size=3), resume=True, progress=False)
+
+
+def test_learning_rates_follow_the_config(demos, tmp_path):
+    cfg = OptimConfig(lr=3e-4, backbone_lr=1e-4, action_lr=1e-3, min_lr=1e-6, warmup_steps=10)
+    from ivlr_gym.model.config import preset
+    from ivlr_gym.model.tokenizer import build_word_tokenizer
+
+    model = IVLRModel(preset("tiny"), build_word_tokenizer(["pick the cube"]))
+    opt = make_optimizer(model, cfg)
+    names = {g["name"]: g for g in opt.param_groups}
+    assert set(names) == {"backbone", "action", "other"}
+    assert any(p is model.act_query for p in names["action"]["params"])
+    assert any(p is model.flow_head.out.weight for p in names["other"]["params"])
+    assert sum(len(g["params"]) for g in opt.param_groups) == len([p for p in model.parameters() if p.requires_grad])
+    assert (opt.defaults["betas"], opt.defaults["eps"], opt.defaults["weight_decay"]) == ((0.9, 0.95), 1e-8, 1e-8)
+    total = 110
+    for step, expect in [(0, 0.1), (4, 0.5), (9, 1.0), (10, 1.0), (60, 0.5), (110, 0.0), (200, 0.0)]:
+        lrs = set_lr(opt, step, cfg, total)
+        for name, peak in (("backbone", 1e-4), ("action", 1e-3), ("other", 3e-4)):
+            want = peak * expect if step < 10 else cfg.min_lr + (peak - cfg.min_lr) * expect
+            assert lrs[name] == pytest.approx(want, rel=1e-9), (step, name)
+            assert names[name]["lr"] == lrs[name]
+    assert lr_at(10, 1.0, cfg, total) == pytest.approx(1.0) and lr_at(110, 1.0, cfg, total) == cfg.min_lr
+    assert math.isclose(TrainConfig().optim.warmup_steps, 5000) and TrainConfig().optim.backbone_lr == 1e-5
+
+
+def test_overfit_on_one_trace_regenerates_its_captions(demos):
+    demo, trace = load_traces(demos.with_name("traces.jsonl"), demos, ids=["demo_0"])[0]
+    frames = demo.frames()
+    from ivlr_gym.model.config import preset
+    from ivlr_gym.model.tokenizer import build_word_tokenizer
+
+    torch.manual_seed(0)
+    captions = [s.caption for s in trace.stages]
+    model = IVLRModel(preset("tiny", max_stages=5, flow_steps=4), build_word_tokenizer([demo.instruction, *captions]))
+    sample = TraceSample(demo.instruction, frames[0], captions, [s.keyframe for s in trace.stages])
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    model.train()
+    for _ in range(250):
+        loss = model.compute_losses([sample], generator=gen)
+        opt.zero_grad()
+        loss["total"].backward()
+        opt.step()
+    model.eval()
+    generated, _ = model.generate_trace(demo.instruction, frames[0], generator=torch.Generator().manual_seed(0))
+    assert [s.caption for s in generated.stages] == captions
+
+
+def test_bad_input_is_named(demos, tmp_path):
+    lines = demos.with_name("traces.jsonl").read_text().splitlines()
+    short = tmp_path / "short.jsonl"
+    short.write_text("\n".join(lines[:2]) + "\n")
+    with pytest.raises(DataError, match=r"no trace for demo\(s\) \['demo_2'\]"):
+        load_episodes(config(demos, tmp_path, **{"data.traces": str(short)}).data)
+    with pytest.raises(ValueError, match="unknown field 'optim.learning_rate'"):
+        apply_overrides(TrainConfig(), ["optim.learning_rate=1"])
+
+    @dataclass
+    class NaNAtStep3(LossWeights):
+        calls = 0
+
+        def total(self, losses):
+            NaNAtStep3.calls += 1
+            t = losses["text"] + losses["flow"] + losses["action"]
+            return t * float("nan") if NaNAtStep3.calls == 4 else t
+
+    cfg = config(demos, tmp_path / "nan", max_steps=10, save_every=2)
+    cfg.loss = NaNAtStep3()
+    with pytest.raises(TrainingError, match=r"non-finite loss at step 3 .* on samples \['demo_\d@"):
+        train(cfg, progress=False)
+    assert ckpt.last_checkpoint(tmp_path / "nan").name == "000002"  # the last good one is kept
+
+
+def test_image_conventions_convert_both_ways():
+    frames = np.arange(2 * 4 * 4 * 3, dtype=np.uint8).reshape(2, 4, 4, 3)
+    assert np.array_equal(convert_frames(frames, "raw", "upright"), frames[:, ::-1])
+    assert np.array_equal(convert_frames(frames, "raw", "openvla"), frames[:, ::-1, ::-1])
+    assert np.array_equal(convert_frames(frames, "openvla", "upright"), frames[:, :, ::-1])
+    for a in ("raw", "upright", "openvla"):
+        for b in ("raw", "upright", "openvla"):
+            assert np.array_equal(convert_frames(convert_frames(frames, a, b), b, a), frames)
