@@ -50,7 +50,7 @@ def _reference_samples(dataset, plans, demos_path: str, limit: int) -> list:
     keys = {k: camera_source(demos_path, k) for k in ("image", *dataset.obs_keys)}
     samples = []
     for plan in plans:
-        ep = dataset.episodes[plan.index]
+        ep = dataset.episodes[plan.episode]
         demo = read_demos(demos_path, keys=sorted(set(keys.values())), ids=[ep.demo_id])[0]
         frames = {k: convert_frames(demo.obs[src], ep.convention, dataset.cfg.image_convention) for k, src in keys.items()}
         keyframes = [None if k is None else frames["image"][k] for k in ep.keyframes]
@@ -88,7 +88,7 @@ def bench_train(demos: str, pairs: int = 6, memory_demos: int = 500) -> list[tup
     model.train()
     opt = make_optimizer(model, cfg.optim)
     rows_per_batch = min(cfg.batch_size, len(dataset))
-    plans = [dataset.plan(i) for i in range(rows_per_batch)]
+    plans = [dataset.plan(int(i)) for i in np.linspace(0, len(dataset) - 1, rows_per_batch)]
     packed = collate([dataset.row(p) for p in plans], model.token_dim)
     unpacked = collate([dataset.row(p, [t]) for p in plans for t in p.steps], model.token_dim)
     reference = _reference_samples(dataset, plans, demos, limit=32)

@@ -63,28 +63,51 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     import ivlr_gym
+    from ivlr_gym.evaluation import comparison_table
 
-    policy = load_policy(args.policy, args.checkpoint, parse_env_kwargs(args.policy_kwarg, "--policy-kwarg"))
+    kwargs = parse_env_kwargs(args.policy_kwarg, "--policy-kwarg")
+    policies = [load_policy(args.policy, ckpt, kwargs) for ckpt in (args.checkpoint or [None])]
+    hint = _env_hint(policies)
+    env_id = args.env or (hint or {}).get("id") or DEFAULT_ENV
+    env_kwargs = {**((hint or {}).get("kwargs", {}) if hint and hint.get("id") == env_id else {}), **parse_env_kwargs(args.env_kwarg)}
     tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
-    result = ivlr_gym.evaluate(
-        policy,
-        args.env,
-        episodes=args.episodes,
-        tasks=tasks,
-        seed=args.seed,
-        out_dir=args.out,
-        video=args.video,
-        storyboard=args.storyboard,
-        workers=args.workers,
-        shard=args.shard,
-        on_error=args.on_error,
-        progress=not args.no_progress,
-        env_kwargs=parse_env_kwargs(args.env_kwarg),
-    )
-    print(result.table())
+    results = []
+    for policy in policies:
+        name = getattr(policy, "name", type(policy).__name__)
+        out = args.out if args.out is None or len(policies) == 1 else f"{args.out}/{name}"
+        result = ivlr_gym.evaluate(
+            policy,
+            env_id,
+            episodes=args.episodes,
+            tasks=tasks,
+            seed=args.seed,
+            out_dir=out,
+            video=args.video,
+            storyboard=args.storyboard,
+            workers=args.workers,
+            shard=args.shard,
+            on_error=args.on_error,
+            progress=not args.no_progress,
+            env_kwargs=env_kwargs,
+        )
+        results.append(result)
+        print(result.table())
+        print()
+    print(comparison_table(results))
     if args.json:
-        result.to_json(args.json)
+        json_path = args.json
+        for i, result in enumerate(results):
+            result.to_json(json_path if len(results) == 1 else f"{json_path}.{i}.json")
     return 0
+
+
+def _env_hint(policies: list[Any]) -> dict[str, Any] | None:
+    """The env the (first) policy's checkpoint was trained for, if it says."""
+    for policy in policies:
+        hint = getattr(getattr(policy, "model", None), "env_hint", None)
+        if hint:
+            return hint
+    return None
 
 
 def _cmd_merge(args: argparse.Namespace) -> int:
@@ -212,9 +235,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("list-envs", help="print every registered env id").set_defaults(fn=_cmd_list)
 
     ev = sub.add_parser("eval", help="evaluate a policy on a suite's protocol")
-    ev.add_argument("--env", default=DEFAULT_ENV, help=f"env id (default {DEFAULT_ENV})")
+    ev.add_argument(
+        "--env", default=None,
+        help=f"env id (default: the one the checkpoint was trained for, else {DEFAULT_ENV})",
+    )  # fmt: skip
     ev.add_argument("--policy", default=DEFAULT_POLICY, help=f"{sorted(POLICIES)} or module:Class")
-    ev.add_argument("--checkpoint", default=None, help="policy folder for from_pretrained (e.g. --policy ivlr)")
+    ev.add_argument(
+        "--checkpoint", action="append", default=None,
+        help="policy folder for from_pretrained (e.g. --policy ivlr); repeat it to compare checkpoints",
+    )  # fmt: skip
     ev.add_argument(
         "--policy-kwarg", action="append", metavar="KEY=VALUE", help="passed to the policy (repeatable)"
     )

@@ -46,8 +46,12 @@ class IVLRPolicy(ChunkedPolicy):
 
     @classmethod
     def from_pretrained(cls, folder: str | os.PathLike, variant: str | None = None, **kwargs) -> "IVLRPolicy":
+        """Load a ``save_pretrained`` folder, a training checkpoint or a training run's folder
+        (its best evaluated model, else its last checkpoint)."""
         from ivlr_gym.model.ivlr import IVLRModel
+        from ivlr_gym.training.checkpoint import resolve_model_dir
 
+        folder = resolve_model_dir(folder)
         policy = cls(IVLRModel.from_pretrained(folder, variant=variant), **kwargs)
         policy.checkpoint = str(Path(folder).resolve())  # recorded by evaluate() in config.json
         return policy

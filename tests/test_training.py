@@ -57,13 +57,14 @@ def metrics(out) -> list[dict]:
 
 
 def fixed_batch_losses(cfg, model) -> dict[str, float]:
-    """Losses of one fixed batch (every demo's epoch-0 row) — deterministic, unlike the
-    training batches, whose noise hides a trend over a few dozen steps."""
+    """Losses of one fixed batch (the first epoch-0 row of every demo) — deterministic, unlike
+    the training batches, whose noise hides a trend over a few dozen steps."""
     from ivlr_gym.training.loop import build_dataset
 
     episodes = load_episodes(cfg.data)
     data = build_dataset(cfg, model, episodes, progress=False)
-    batch = data.collate([data[i] for i in range(len(data))])
+    firsts = np.unique(data.episode_of, return_index=True)[1]
+    batch = data.collate([data[int(i)] for i in firsts])
     model.eval()
     with torch.no_grad():
         return {k: float(v) for k, v in model(batch).items()}
@@ -87,7 +88,7 @@ def test_loss_falls_and_checkpoints_load(demos, tmp_path):
 
 
 def test_resume_continues_the_same_run(demos, tmp_path):
-    """Interrupted after step 3 (mid-epoch: 3 demos in batches of 2), then resumed."""
+    """Interrupted after step 3 (mid-epoch), then resumed."""
     run = dict(max_steps=6, save_every=4, batch_size=2)
     whole = train(config(demos, tmp_path / "whole", **run), progress=False)
     cut = tmp_path / "cut"

@@ -80,6 +80,38 @@ def _num(x: float | None, fmt: str) -> str:
     return "–" if x is None else format(x, fmt)
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate (sound at 0 and n successes, unlike the
+    normal approximation)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def comparison_table(results: Iterable["EvalResult"]) -> str:
+    """Markdown, one row per policy: successes / episodes, rate with its 95 % Wilson interval,
+    grasp rate, mean episode length, trace-generation seconds, policy ms per step."""
+    lines = [
+        "| Policy | Success | Rate (%) | 95 % CI (%) | Grasp (%) | Mean length | Trace (s) | Policy (ms/step) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for res in results:
+        k, n = sum(r.success for r in res.records), len(res.records)
+        lo, hi = wilson_interval(k, n)
+        grasps = [r.grasp for r in res.records if r.grasp is not None]
+        lines.append(
+            f"| {res.policy_name} | {k}/{n} | {_pct(k / n if n else None)} | {100 * lo:.1f}–{100 * hi:.1f} "
+            f"| {_pct(sum(grasps) / len(grasps) if grasps else None)} | {_num(_mean(r.length for r in res.records), '.1f')} "
+            f"| {_num(_mean(r.trace_seconds for r in res.records), '.2f')} "
+            f"| {_num(_mean(r.policy_ms_per_step for r in res.records), '.2f')} |"
+        )
+    return "\n".join(lines)
+
+
 @dataclass
 class EvalResult:
     """Per-task and per-suite success over a set of episode records."""

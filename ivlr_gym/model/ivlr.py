@@ -135,6 +135,9 @@ class IVLRModel(GenerationMixin, nn.Module):
             pad=tokenizer.pad_token_id,
         )
         self.layout = RowLayout(config.uses_trace, config.uses_captions, config.uses_keyframes, self.n_img)
+        self.env_hint: dict | None = None
+        """``{"id": env id, "kwargs": make kwargs}`` of the env the model was trained for (saved
+        with it), so an evaluation renders what training saw (e.g. 64 px frames)."""
 
     # ---- small pieces -------------------------------------------------------------------
     @property
@@ -353,9 +356,9 @@ class IVLRModel(GenerationMixin, nn.Module):
         its weights and tokenizer; the trace tokens are added and the embeddings resized."""
         return load_backbone(cls, path, config, codec)
 
-    def save_pretrained(self, folder: str | os.PathLike) -> Path:
+    def save_pretrained(self, folder: str | os.PathLike, state_dict: dict | None = None) -> Path:
         """config.json + model.safetensors (codec and normalisation statistics included) + tokenizer."""
-        return save_pretrained(self, folder)
+        return save_pretrained(self, folder, state_dict)
 
     @classmethod
     def from_pretrained(cls, folder: str | os.PathLike, variant: str | None = None) -> "IVLRModel":

@@ -37,7 +37,9 @@ class CheckpointError(IVLRError, ValueError):
     """A checkpoint folder that cannot be loaded (missing file, corrupt weights, mismatch)."""
 
 
-def save_pretrained(model: "IVLRModel", folder: str | os.PathLike) -> Path:
+def save_pretrained(model: "IVLRModel", folder: str | os.PathLike, state_dict: dict | None = None) -> Path:
+    """``state_dict``: the full weights when the module holds only a shard (FSDP), as
+    ``accelerator.get_state_dict`` gathers them."""
     from safetensors.torch import save_file
 
     folder = Path(folder)
@@ -48,12 +50,14 @@ def save_pretrained(model: "IVLRModel", folder: str | os.PathLike) -> Path:
         "codec": model.codec.config_dict(),
         "action_mean": model.action_mean.tolist(),
         "action_std": model.action_std.tolist(),
+        "env": model.env_hint,
         "format": FORMAT,
     }
     (folder / CONFIG_FILE).write_text(json.dumps(meta, indent=2, default=str))
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    source = model.state_dict() if state_dict is None else state_dict
+    state = {k: v.detach().cpu().contiguous() for k, v in source.items()}
     if model.tied_lm_head:  # safetensors stores no shared tensors; it is re-tied on load
-        state.pop("lm_head.weight")
+        state.pop("lm_head.weight", None)
     save_file(state, str(folder / WEIGHTS_FILE), metadata={"format": "pt"})
     model.tokenizer.save_pretrained(str(folder))
     return folder
@@ -102,6 +106,7 @@ def load_pretrained(cls: type["IVLRModel"], folder: str | os.PathLike, variant: 
         raise CheckpointError(f"{folder / WEIGHTS_FILE} is not a readable safetensors file: {exc}") from exc
     check_state(model, state, folder / WEIGHTS_FILE)
     model.load_state_dict(state, strict=not model.tied_lm_head)
+    model.env_hint = meta.get("env")
     model.eval()
     return model
 

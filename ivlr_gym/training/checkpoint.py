@@ -38,6 +38,16 @@ def last_checkpoint(out_dir: str | Path) -> Path | None:
     return link.resolve()
 
 
+def resolve_model_dir(folder: str | Path) -> Path:
+    """The ``save_pretrained`` folder meant by ``folder``: itself, a training checkpoint's
+    ``pretrained_model/``, or for a run folder its ``best/`` (else ``checkpoints/last``)."""
+    folder = Path(folder)
+    for candidate in (folder, folder / MODEL_DIR, folder / BEST, folder / CHECKPOINTS / LAST / MODEL_DIR):
+        if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
+            return candidate
+    return folder  # loading it raises the error that names what is missing
+
+
 def save_checkpoint(accelerator, model, out_dir: str | Path, step: int, state: dict[str, Any], keep: int = 2) -> Path:
     """Write checkpoint ``step`` (every process must call it) and point ``last`` at it."""
     root = checkpoints_dir(out_dir)
@@ -48,8 +58,9 @@ def save_checkpoint(accelerator, model, out_dir: str | Path, step: int, state: d
         tmp.mkdir(parents=True)
     accelerator.wait_for_everyone()
     accelerator.save_state(str(tmp / STATE_DIR))
+    weights = accelerator.get_state_dict(model)  # gathers FSDP shards (a collective: every process)
     if accelerator.is_main_process:
-        accelerator.unwrap_model(model).save_pretrained(tmp / MODEL_DIR)
+        accelerator.unwrap_model(model).save_pretrained(tmp / MODEL_DIR, state_dict=weights)
         (tmp / STATE_DIR / STATE_FILE).write_text(json.dumps(state, indent=2))
         if final.exists():
             shutil.rmtree(final)

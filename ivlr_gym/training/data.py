@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -53,15 +54,26 @@ class DataError(DemoFormatError):
 
 
 # ---- conventions ---------------------------------------------------------------------------
+ROBOSUITE_CONVENTIONS = {"opengl": "raw", "opencv": "upright"}
+"""robosuite's ``macros.IMAGE_CONVENTION``, which LIBERO's dataset script stores as the file
+attribute ``macros_image_convention``: OpenGL rows are bottom-up, OpenCV rows top-down."""
+
+
 def image_convention_of(demo: Demo) -> str:
-    """How a demo's frames are oriented: recorded by the collector, else inferred — ivlr-gym
-    collections are upright (ManiSkill renders upright; the LIBERO adapter's default), an
-    original LIBERO file (no ivlr-gym attributes) holds MuJoCo's raw bottom-up rows."""
+    """How a demo's frames are oriented: recorded by the collector (ivlr-gym) or by LIBERO's
+    dataset script (``macros_image_convention``), else inferred — ivlr-gym collections are
+    upright (ManiSkill renders upright; so does the LIBERO adapter by default), a LIBERO file
+    without the attribute holds MuJoCo's raw bottom-up rows (robosuite's default)."""
     recorded = demo.metadata.get("image_convention")
     if recorded is not None:
         if recorded not in IMAGE_CONVENTIONS:
             raise DataError(f"demo {demo.demo_id!r} records image_convention={recorded!r}; known: {IMAGE_CONVENTIONS}")
         return recorded
+    macro = demo.metadata.get("hdf5_attrs", {}).get("data", {}).get("macros_image_convention")
+    if macro is not None:
+        if macro not in ROBOSUITE_CONVENTIONS:
+            raise DataError(f"demo {demo.demo_id!r}: unknown macros_image_convention {macro!r}; known: {sorted(ROBOSUITE_CONVENTIONS)}")
+        return ROBOSUITE_CONVENTIONS[macro]
     if demo.metadata.get("collector") or demo.metadata.get("source", {}).get("format") == "maniskill":
         return "upright"
     return "raw"
@@ -91,6 +103,9 @@ class Episode:
     states: np.ndarray
     """(L, S) float32 with L ∈ {T, T + 1}; row t is the state before action t."""
     convention: str
+    env_id: str = ""
+    image_size: int | None = None
+    """Frame size the collector rendered at, when it recorded one."""
     captions: list[str] = field(default_factory=list)
     keyframes: list[int | None] = field(default_factory=list)
     """Frame index of each stage's keyframe in the third-person camera (None: none)."""
@@ -134,7 +149,11 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
     episodes = []
     for demo in demos:
         states = np.concatenate([demo.obs[k] for k in STATE_SOURCES], axis=-1).astype(np.float32)
-        ep = Episode(demo.demo_id, demo.instruction, demo.actions, states, image_convention_of(demo))
+        size = demo.metadata.get("image_size")
+        ep = Episode(
+            demo.demo_id, demo.instruction, demo.actions, states, image_convention_of(demo), demo.env_id,
+            int(size) if size is not None else None,
+        )
         for rec in traces.get(demo.demo_id, {}).get("stages", []):
             k = rec.get("keyframe_index")
             if k is not None and not 0 <= int(k) < ep.num_frames:
@@ -345,14 +364,18 @@ class RowPlan:
     """One row before it is built: which episode, whether its trace is a reasoning target,
     the stages as the row carries them (masked, perturbed, with flow noise) and query steps."""
 
-    index: int
+    episode: int
+    """Index of the episode in the dataset."""
     reasoning: bool
     stages: list[StageInput]
     steps: list[int]
 
 
 class RowDataset(torch.utils.data.Dataset):
-    """Item ``i`` = one row of episode ``i`` (see the module docstring); ``collate`` batches them."""
+    """Rows of the episodes (see the module docstring); ``collate`` batches them.
+
+    An epoch holds ``ceil(T / queries_per_row)`` rows of every episode of T steps, so it
+    covers each action sample once in expectation, as an epoch over samples would."""
 
     def __init__(
         self,
@@ -381,9 +404,11 @@ class RowDataset(torch.utils.data.Dataset):
         missing = [k for k in ("image", *self.obs_keys) if k not in latents]
         if missing:
             raise ValueError(f"RowDataset needs latent caches of {missing}")
+        rows = [math.ceil(len(e.actions) / cfg.queries_per_row) for e in self.episodes]
+        self.episode_of = np.repeat(np.arange(len(self.episodes)), rows)
 
     def __len__(self) -> int:
-        return len(self.episodes)
+        return len(self.episode_of)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -392,11 +417,12 @@ class RowDataset(torch.utils.data.Dataset):
         """What row ``index`` holds this epoch: its trace as the row will carry it and the
         timesteps of its queries — drawn from ``(seed, epoch, index)`` alone."""
         rng = np.random.default_rng([self.seed, self.epoch, int(index)])
-        ep = self.episodes[index]
+        episode = int(self.episode_of[index])
+        ep = self.episodes[episode]
         lay, aug = self.layout, self.aug
         image = self.latents["image"]
         reasoning = lay.uses_trace and bool(ep.captions) and rng.random() < self.cfg.reasoning_fraction
-        captions = self.caption_ids[index]
+        captions = self.caption_ids[episode]
         present = [k is not None for k in ep.keyframes]
         if not reasoning and aug.context_mask and rng.random() < aug.mask_prob:
             captions = augment.mask_tokens(captions, aug.text_mask_rate, rng, self.special.mask)
@@ -414,11 +440,11 @@ class RowDataset(torch.utils.data.Dataset):
                     tokens = augment.perturb_latents(tokens, aug.trace_noise_std, rng)
             stages.append(StageInput(caption, tokens, noise))
         steps = stratified_steps(len(ep.actions), self.cfg.queries_per_row, rng)
-        return RowPlan(index, reasoning, stages, steps)
+        return RowPlan(episode, reasoning, stages, steps)
 
     def row(self, plan: RowPlan, steps: Sequence[int] | None = None) -> RowBuilder:
         """The row of ``plan``, with its queries at ``steps`` (default: the plan's)."""
-        ep = self.episodes[plan.index]
+        ep = self.episodes[plan.episode]
         image = self.latents["image"]
         row = RowBuilder(self.special, self.layout)
         obs0 = image.frame(ep.demo_id, 0) if self.layout.uses_trace else None
@@ -433,7 +459,7 @@ class RowDataset(torch.utils.data.Dataset):
         return self.row(plan), self.sample_id(plan)
 
     def sample_id(self, plan: RowPlan) -> str:
-        return f"{self.episodes[plan.index].demo_id}@{','.join(map(str, plan.steps))}"
+        return f"{self.episodes[plan.episode].demo_id}@{','.join(map(str, plan.steps))}"
 
     def collate(self, items: Sequence[tuple[RowBuilder, str]]) -> PackedBatch:
         return collate([r for r, _ in items], self.token_dim, [s for _, s in items])

@@ -79,7 +79,27 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     info["codec"] = fit_codec(model, cfg.data, episodes, cfg.seed, progress)
     model.set_action_stats(*normalisation_stats([e.actions for e in episodes]))
     model.set_state_stats(*normalisation_stats([e.states for e in episodes]))
+    model.env_hint = env_hint(cfg, episodes)
     return model, info
+
+
+def env_hint(cfg: TrainConfig, episodes) -> dict[str, Any] | None:
+    """The env the model is trained for: the evaluation env of the config, else the harness env
+    the demos were collected in (at the frame size they were rendered at)."""
+    from ivlr_gym.registration import ENV_IDS
+
+    if cfg.eval.env:
+        return {"id": cfg.eval.env, "kwargs": dict(cfg.eval.env_kwargs)}
+    ids = {e.env_id for e in episodes}
+    if len(ids) != 1 or next(iter(ids)) not in ENV_IDS:
+        return None
+    kwargs: dict[str, Any] = {}
+    sizes = {e.image_size for e in episodes}
+    if len(sizes) == 1 and None not in sizes:
+        kwargs["image_size"] = sizes.pop()
+    if next(iter(ids)).startswith("IVLR-Libero"):
+        kwargs["image_convention"] = cfg.data.image_convention
+    return {"id": ids.pop(), "kwargs": kwargs}
 
 
 def build_dataset(cfg: TrainConfig, model, episodes, progress: bool = True) -> RowDataset:
@@ -132,7 +152,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, until: 
     would, without changing the schedule: a time-boxed run resumes into the same curve.
     """
     from accelerate import Accelerator
-    from accelerate.utils import set_seed
+    from accelerate.utils import DistributedType, set_seed
     from tqdm.auto import tqdm
 
     if cfg.threads:
@@ -151,6 +171,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, until: 
         project_dir=str(out),
     )
     main = accelerator.is_main_process
+    if cfg.eval.env and accelerator.distributed_type == DistributedType.FSDP:
+        raise TrainingError(
+            "eval.env plays episodes with the whole model on the main process, which FSDP shards; set "
+            "eval.env to null and evaluate the saved checkpoints with `ivlr-gym eval --policy ivlr --checkpoint DIR`"
+        )
     set_seed(cfg.seed)
 
     last = ckpt.last_checkpoint(out) if resume else None
