@@ -3,7 +3,8 @@
 #   * learning rates 5e-4 (all groups) with a 200-step warm-up: Appendix B's 1e-5 / 2.5e-5 / 1e-4
 #     fine-tune a pretrained 1.5 B model; a randomly initialised 3 M model needs larger steps;
 #   * a few thousand steps instead of 40-100 k (what two cores allow);
-#   * eval every 500 steps with 10 episodes instead of every 100 (an episode costs seconds here).
+#   * eval every 500 steps with 10 episodes instead of every 100 (an episode costs seconds here);
+#     the best of these evaluations is what `best/` keeps and what ships.
 out_dir: runs/stackcube/full
 seed: 0
 batch_size: 32
@@ -30,6 +31,7 @@ optim:
   warmup_steps: 200
 eval:
   env: IVLR-ManiSkill-StackCube-v0
-  env_kwargs: {image_size: 64}
+  env_kwargs: {image_size: 64}   # the demos' frame size
   episodes: 10
   every: 500
+  seed: 1000                     # episodes apart from the demos (seed 1) and the report (seed 0)

@@ -189,3 +189,27 @@ def test_image_conventions_convert_both_ways():
     for a in ("raw", "upright", "openvla"):
         for b in ("raw", "upright", "openvla"):
             assert np.array_equal(convert_frames(convert_frames(frames, a, b), b, a), frames)
+
+
+def test_two_process_ddp_on_the_cpu_and_resume_on_one(demos, tmp_path):
+    """The multi-process path (torchrun → accelerate's gloo DDP on a CPU-only machine): both
+    ranks train, rank 0 writes; a run resumed with another world size warns and continues."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "ddp"
+    overrides = [
+        f"out_dir={out}", f"data.demos={demos}", "data.codec_fit_steps=30", "data.codec_fit_frames=300",
+        "max_steps=3", "save_every=3", "log_every=1", "batch_size=2", "model.overrides.observation_keys=[image, wrist_image]",
+    ]  # fmt: skip
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun), "--nproc_per_node", "2", "-m", "ivlr_gym.cli", "train", "--no-progress"]
+    subprocess.run(cmd + [a for o in overrides for a in ("--set", o)], check=True, timeout=600)
+    state = ckpt.read_state(ckpt.last_checkpoint(out))
+    assert state["world_size"] == 2 and state["step"] == 3
+    assert (ckpt.last_checkpoint(out) / ckpt.STATE_DIR / "random_states_1.pkl").is_file()
+    assert [r["step"] for r in metrics(out)] == [1, 2, 3]  # only rank 0 logs
+    cfg = apply_overrides(TrainConfig(), overrides + ["max_steps=4"])
+    with pytest.warns(UserWarning, match="world size 1"):
+        assert train(cfg, resume=True, progress=False).step == 4

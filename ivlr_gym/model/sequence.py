@@ -156,7 +156,7 @@ class RowBuilder:
         if predict:
             if self._last_shared < 0:
                 raise ValueError("a predicted token cannot open the sequence")
-            self._set_target(self._last_shared, ids[0])
+            self._pending_target.append((self._last_shared, ids[0]))  # written by columns()
         targets = np.full(len(ids), IGNORE)
         if predict:
             targets[:-1] = ids[1:]
@@ -164,10 +164,6 @@ class RowBuilder:
             len(ids), kind=KIND_TEXT, token=ids, position=self._shared_positions(len(ids)), target=targets
         )
         self._last_shared = start + len(ids) - 1
-
-    def _set_target(self, index: int, token: int) -> None:
-        """Targets of earlier positions are written when the row is finished."""
-        self._pending_target.append((index, token))
 
     def _image_block(self, tokens, tau: float, segment: int, positions: np.ndarray, noisy: bool = False) -> tuple[int, int]:
         """Timestep token + one block; returns (start of the block tokens, image index)."""

@@ -165,6 +165,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, until: 
     if mp == "auto":
         mp = "bf16" if torch.cuda.is_available() else "no"
     accelerator = Accelerator(
+        cpu=not torch.cuda.is_available(),  # CPU-only: torchrun/accelerate launch give multi-process gloo DDP
         mixed_precision=mp,
         gradient_accumulation_steps=cfg.optim.grad_accum,
         log_with="tensorboard",
@@ -334,7 +335,9 @@ class _Evaluator:
         finally:
             model.train()
         rate = float(np.mean([r.success for r in result.records]))
-        record = {"step": step, "success": rate, "episodes": len(result.records)}
+        grasps = [r.grasp for r in result.records if r.grasp is not None]
+        record = {"step": step, "success": rate, "episodes": len(result.records),
+                  "grasp": float(np.mean(grasps)) if grasps else None}  # fmt: skip
         accelerator.log({"eval/success": rate}, step=step)
         _append_jsonl(Path(self.cfg.out_dir) / "eval.jsonl", record)
         if best is None or rate > best["success"]:

@@ -1,0 +1,47 @@
+"""The checkpoints the repository ships load, act in the real env through ivlr_gym.evaluate,
+and are what the README's main job evaluates."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ivlr_gym
+from policies import IVLRPolicy
+
+pytestmark = pytest.mark.maniskill
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = {"full": ROOT / "checkpoints/stackcube/full", "no_trace": ROOT / "checkpoints/stackcube/no_trace"}
+
+
+@pytest.mark.parametrize("variant", sorted(SHIPPED))
+def test_shipped_checkpoint_loads_and_acts(variant, tmp_path):
+    folder = SHIPPED[variant]
+    size = sum(f.stat().st_size for f in folder.iterdir())
+    assert size <= 25 * 2**20, f"{folder} is {size / 2**20:.1f} MB"
+    policy = IVLRPolicy.from_pretrained(folder, variant=variant)
+    hint = policy.model.env_hint
+    assert hint["id"] == "IVLR-ManiSkill-StackCube-v0" and hint["kwargs"]["image_size"] == 64
+    result = ivlr_gym.evaluate(policy, hint["id"], episodes=1, seed=7, env_kwargs=hint["kwargs"],
+                               out_dir=tmp_path / variant, storyboard=True, progress=False)  # fmt: skip
+    (record,) = result.records
+    assert record.error is None and 0 < record.length <= 200
+    if variant == "full":  # the trace it generated at reset is in the storyboard
+        assert record.storyboard and (tmp_path / variant / record.storyboard).is_file()
+        assert record.trace_seconds is not None and record.trace_seconds > 0
+    assert np.isfinite(policy.model.action_mean.numpy()).all()
+
+
+def test_cli_evaluates_both_shipped_checkpoints_side_by_side(tmp_path, capsys):
+    """What `bash scripts/run.sh` runs, on one episode each: the env comes from the checkpoint."""
+    from ivlr_gym.cli import main
+
+    args = ["eval", "--policy", "ivlr", "--episodes", "1", "--no-progress", "--out", str(tmp_path)]
+    for folder in SHIPPED.values():
+        args += ["--checkpoint", str(folder)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "| IVLR-full | " in out and "| IVLR-no_trace | " in out and "95 % CI" in out
+    assert (tmp_path / "IVLR-full" / "episodes.jsonl").is_file()
+    assert (tmp_path / "IVLR-no_trace" / "episodes.jsonl").is_file()
