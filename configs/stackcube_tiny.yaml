@@ -12,7 +12,7 @@ max_steps: 3000
 save_every: 500
 log_every: 10
 data:
-  demos: demos/stackcube_64.hdf5
+  demos: demos/stackcube/stackcube_64.hdf5
   queries_per_row: 8
   reasoning_fraction: 0.5
   codec_fit_steps: 1000

@@ -90,7 +90,7 @@ def bench_train(demos: str, pairs: int = 6, memory_demos: int = 500) -> list[tup
     rows_per_batch = min(cfg.batch_size, len(dataset))
     plans = [dataset.plan(int(i)) for i in np.linspace(0, len(dataset) - 1, rows_per_batch)]
     packed = collate([dataset.row(p) for p in plans], model.token_dim)
-    unpacked = collate([dataset.row(p, [t]) for p in plans for t in p.steps], model.token_dim)
+    unpacked = collate([dataset.row(p, [j]) for p in plans for j in range(len(p.steps))], model.token_dim)
     reference = _reference_samples(dataset, plans, demos, limit=32)
     weights = cfg.loss
 

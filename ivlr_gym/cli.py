@@ -268,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
     bn.add_argument("what", choices=["env", "model", "collect", "train"])
-    bn.add_argument("--demos", default="demos/stackcube_64.hdf5", help="train: demo file with traces.jsonl beside it")
+    bn.add_argument("--demos", default="demos/stackcube/stackcube_64.hdf5", help="train: demo file with traces.jsonl beside it")
     bn.add_argument("--pairs", type=int, default=6, help="train: timing pairs per ratio")
     bn.add_argument(
         "--memory-demos", type=int, default=500, help="train: demos of the peak-memory run (0: skip it)"

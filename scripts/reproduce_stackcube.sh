@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 N_DEMOS=${N_DEMOS:-200}
-DEMOS=demos/stackcube_64.hdf5
+DEMOS=demos/stackcube/stackcube_64.hdf5
 .venv/bin/ivlr-gym collect --env IVLR-ManiSkill-StackCube-v0 -n "$N_DEMOS" --seed 1 --image-size 64 --out "$DEMOS" --no-progress
 .venv/bin/ivlr-gym traces build "$DEMOS"
 for variant in full no_trace; do

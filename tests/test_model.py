@@ -213,13 +213,13 @@ def test_variants_ignore_what_they_should(variant, change):
 def test_save_load_same_outputs_and_action_stats(tmp_path):
     m = tiny()
     m.set_action_stats(np.arange(7) * 0.1, np.full(7, 2.0))
-    m.set_state_stats(np.arange(8) * 0.1, np.full(8, 3.0))
+    m.set_state_stats(np.arange(11) * 0.1, np.full(11, 3.0))
     m.save_pretrained(tmp_path / "ckpt")
     loaded = IVLRModel.from_pretrained(tmp_path / "ckpt")
     o0, k1, o = rng_images(3, 4)
     ctx = Context(INSTR, o0, ["grasp the bowl"], [k1], o, np.ones(8))
     np.testing.assert_allclose(loaded.decode_actions_uncached(ctx), m.decode_actions_uncached(ctx), atol=1e-6)
-    assert loaded.action_std.tolist() == [2.0] * 7 and loaded.state_std.tolist() == [3.0] * 8
+    assert loaded.action_std.tolist() == [2.0] * 7 and loaded.state_std.tolist() == [3.0] * 11
     assert loaded.tokenizer("grasp the bowl").input_ids == m.tokenizer("grasp the bowl").input_ids
 
 
@@ -345,3 +345,23 @@ def test_inputs_follow_the_model_dtype():
     trace, _ = m.generate_trace(INSTR, o0)
     assert all(s.keyframe.dtype == np.uint8 for s in trace.stages)
     assert all(torch.isfinite(v) for v in m.compute_losses([sample(0)]).values())
+
+
+def test_state_rotation_is_continuous_where_axis_angle_flips():
+    """A top-down gripper sits near a rotation angle of π, where axis-angle jumps between
+    n·θ and −n·θ' for nearly the same orientation; the model's rot6d features do not."""
+    from scipy.spatial.transform import Rotation
+
+    from ivlr_gym.model.ivlr import axis_angle_to_rot6d
+
+    m = tiny()
+    near_pi = np.array([2.540, 1.844, 0.004]), np.array([-2.542, -1.843, 0.008])  # seen in StackCube demos
+    r0, r1 = (Rotation.from_rotvec(v) for v in near_pi)
+    assert (r0.inv() * r1).magnitude() < 0.02  # about one degree apart
+    states = np.array([[0.1, 0.0, 0.1, *near_pi[0], 0.02, 0.02], [0.1, 0.0, 0.1, *near_pi[1], 0.02, 0.02]])
+    feats = m.state_features(states).numpy()
+    assert np.abs(feats[0] - feats[1]).max() < 0.02 and np.abs(states[0] - states[1]).max() > 5
+    rvs = Rotation.random(5, random_state=0).as_rotvec()
+    want = Rotation.from_rotvec(rvs).as_matrix()[:, :, :2].transpose(0, 2, 1).reshape(-1, 6)
+    np.testing.assert_allclose(axis_angle_to_rot6d(torch.tensor(rvs)).numpy(), want, atol=1e-6)
+    assert m.state_in.in_features == 11 and tiny(state_rotation="raw").state_in.in_features == 8

@@ -61,6 +61,10 @@ class IVLRConfig:
     """K: actions decoded per [ACT] query; the policy re-decodes every K steps."""
     action_dim: int = 7
     state_dim: int = 8
+    state_rotation: str = "rot6d"
+    """How the model reads the state's axis-angle (entries 3:6 of the harness state): ``rot6d``
+    (two columns of the rotation matrix — continuous; axis-angle jumps between ±axis as a
+    top-down gripper's rotation angle crosses π, which it does constantly) or ``raw``."""
     observation_keys: tuple[str, ...] = ("image",)
     """Cameras of the live observation o_t, one image block each (``image``, ``wrist_image``);
     o_0 and the keyframes are always the third-person ``image``."""
@@ -79,6 +83,10 @@ class IVLRConfig:
             raise ValueError(
                 f"IVLRConfig.observation_keys={self.observation_keys!r} must include 'image' (e.g. ('image', 'wrist_image'))"
             )
+        if self.state_rotation not in ("rot6d", "raw"):
+            raise ValueError(f"IVLRConfig.state_rotation={self.state_rotation!r}; choose 'rot6d' or 'raw'")
+        if self.state_rotation == "rot6d" and self.state_dim < 6:
+            raise ValueError(f"state_rotation='rot6d' reads entries 3:6 of the state, but state_dim={self.state_dim}")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"IVLRConfig.sampler={self.sampler!r}; choose 'euler' or 'heun'")
         for name in ("image_size", "patch_size", "max_caption_tokens", "max_stages", "chunk_size", "flow_steps"):

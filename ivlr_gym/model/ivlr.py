@@ -109,7 +109,7 @@ class IVLRModel(GenerationMixin, nn.Module):
         self.patch_in = nn.Linear(self.token_dim, d)
         self.patch_pos = nn.Parameter(torch.randn(self.n_img, d) * 0.02)
         self.time_in = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
-        self.state_in = nn.Linear(config.state_dim, d)
+        self.state_in = nn.Linear(self.state_features_dim, d)
         self.act_query = nn.Parameter(torch.randn(d) * 0.02)
         self.lm_head = nn.Linear(d, vocab, bias=False)
         self.tied_lm_head = bool(getattr(backbone.config, "tie_word_embeddings", False))
@@ -123,8 +123,8 @@ class IVLRModel(GenerationMixin, nn.Module):
         )
         self.register_buffer("action_mean", torch.zeros(config.action_dim))
         self.register_buffer("action_std", torch.ones(config.action_dim))
-        self.register_buffer("state_mean", torch.zeros(config.state_dim))
-        self.register_buffer("state_std", torch.ones(config.state_dim))
+        self.register_buffer("state_mean", torch.zeros(self.state_features_dim))
+        self.register_buffer("state_std", torch.ones(self.state_features_dim))
         eoc, img, eot = tokenizer.convert_tokens_to_ids(list(TRACE_TOKENS))
         self.special = SpecialIds(
             bos=tokenizer.bos_token_id,
@@ -179,8 +179,20 @@ class IVLRModel(GenerationMixin, nn.Module):
         self.action_mean.copy_(torch.as_tensor(np.asarray(mean, dtype=np.float32)))
         self.action_std.copy_(torch.as_tensor(np.asarray(std, dtype=np.float32)).clamp_min(1e-6))
 
+    @property
+    def state_features_dim(self) -> int:
+        return self.config.state_dim + (3 if self.config.state_rotation == "rot6d" else 0)
+
+    def state_features(self, states: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """(..., state_dim) harness states → what ``state_in`` reads: with ``rot6d`` the
+        axis-angle (3:6) becomes the first two columns of its rotation matrix."""
+        x = torch.as_tensor(np.asarray(states, dtype=np.float32) if not torch.is_tensor(states) else states)
+        if self.config.state_rotation == "raw":
+            return x
+        return torch.cat([x[..., :3], axis_angle_to_rot6d(x[..., 3:6]), x[..., 6:]], dim=-1)
+
     def set_state_stats(self, mean: Sequence[float], std: Sequence[float]) -> None:
-        """μ/σ of the training proprioception; the state input is normalised with them."""
+        """μ/σ of the training state features (:meth:`state_features`); the input is normalised with them."""
         self.state_mean.copy_(torch.as_tensor(np.asarray(mean, dtype=np.float32)))
         self.state_std.copy_(torch.as_tensor(np.asarray(std, dtype=np.float32)).clamp_min(1e-6))
 
@@ -241,7 +253,7 @@ class IVLRModel(GenerationMixin, nn.Module):
             h[time] = self.time_tokens(batch.tau[time])
         state = kind == KIND_STATE
         if state.any():
-            normed = (batch.states.to(self.dtype) - self.state_mean) / self.state_std
+            normed = (self.state_features(batch.states.float()).to(self.dtype) - self.state_mean) / self.state_std
             h[state] = self.state_in(normed)
         act = kind == KIND_ACT
         h[act] = self.act_query.expand(int(act.sum()), -1)
@@ -375,6 +387,20 @@ def sample_flow_noise(shape, generator: torch.Generator | None, time_shift: floa
     x0 = torch.randn(tuple(shape), generator=generator)
     tau = shift_time(torch.sigmoid(torch.randn(1, generator=generator)), time_shift)
     return x0, float(tau)
+
+
+def axis_angle_to_rot6d(rotvec: torch.Tensor) -> torch.Tensor:
+    """(..., 3) axis-angle → (..., 6): the first two columns of the rotation matrix (Rodrigues),
+    a continuous representation of rotations (Zhou et al., 2019)."""
+    theta = rotvec.norm(dim=-1, keepdim=True)
+    axis = rotvec / theta.clamp_min(1e-8)
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*rotvec.shape[:-1], 3, 3)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(k)
+    rot = eye + s * k + (1 - c) * (k @ k)
+    return rot[..., :, :2].transpose(-1, -2).reshape(*rotvec.shape[:-1], 6)
 
 
 def pad_chunk(actions: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:

@@ -44,12 +44,18 @@ class AugmentConfig:
     """In a masked row, the probability that one caption token becomes ``[MASK]``."""
     keyframe_mask_rate: float = 0.3
     """In a masked row, the probability that one keyframe is dropped."""
+    obs_shift: int = 1
+    """Random shift of each live observation by up to this many latent cells in x and y
+    (edges replicated; 0: off) — the random-crop augmentation of image BC, applied to cached
+    latents. One cell of the tiny codec is 4 px of a 64 px frame."""
 
     def __post_init__(self) -> None:
         for name in ("trace_noise_prob", "mask_prob", "text_mask_rate", "keyframe_mask_rate"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"AugmentConfig.{name} must be in [0, 1], got {value}")
+        if self.obs_shift < 0:
+            raise ValueError(f"AugmentConfig.obs_shift must be >= 0, got {self.obs_shift}")
         if self.trace_noise_std < 0:
             raise ValueError(f"AugmentConfig.trace_noise_std must be >= 0, got {self.trace_noise_std}")
 
@@ -117,3 +123,19 @@ def perturb_latents(tokens: np.ndarray, max_std: float, rng: np.random.Generator
     """Trace noise: tokens + σ·ε, σ ~ U(0, max_std), ε ~ N(0, I) (float32)."""
     sigma = rng.uniform(0.0, max_std)
     return np.asarray(tokens, dtype=np.float32) + sigma * rng.standard_normal(np.shape(tokens)).astype(np.float32)
+
+
+def shift_latent_tokens(tokens: np.ndarray, grid: int, patch: int, max_shift: int, rng: np.random.Generator) -> np.ndarray:
+    """Shift patchified latent tokens (grid², C·patch²) by a random (dy, dx) ∈ [−s, s]² latent
+    cells, replicating the edges, and patchify again."""
+    if max_shift == 0:
+        return tokens
+    size = grid * patch
+    channels = tokens.shape[-1] // (patch * patch)
+    lat = np.asarray(tokens, dtype=np.float32).reshape(grid, grid, channels, patch, patch)
+    lat = lat.transpose(2, 0, 3, 1, 4).reshape(channels, size, size)
+    padded = np.pad(lat, ((0, 0), (max_shift, max_shift), (max_shift, max_shift)), mode="edge")
+    dy, dx = rng.integers(0, 2 * max_shift + 1, size=2)
+    lat = padded[:, dy : dy + size, dx : dx + size]
+    out = lat.reshape(channels, grid, patch, grid, patch).transpose(1, 3, 0, 2, 4)
+    return out.reshape(grid * grid, channels * patch * patch)

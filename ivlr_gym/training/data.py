@@ -369,6 +369,8 @@ class RowPlan:
     reasoning: bool
     stages: list[StageInput]
     steps: list[int]
+    shifts: list[list[int]] | None = None
+    """Per query and camera, the seed of its random latent shift (None: no shift)."""
 
 
 class RowDataset(torch.utils.data.Dataset):
@@ -399,6 +401,7 @@ class RowDataset(torch.utils.data.Dataset):
         self.obs_keys = tuple(mc.observation_keys)
         self.chunk = mc.chunk_size
         self.time_shift = mc.time_shift
+        self.grid, self.patch = model.grid, mc.patch_size
         self.instruction_ids = {e.instruction: model.tokens(e.instruction) for e in self.episodes}
         self.caption_ids = [[model.tokens(c) if mc.uses_captions else [] for c in e.captions] for e in self.episodes]
         missing = [k for k in ("image", *self.obs_keys) if k not in latents]
@@ -440,17 +443,27 @@ class RowDataset(torch.utils.data.Dataset):
                     tokens = augment.perturb_latents(tokens, aug.trace_noise_std, rng)
             stages.append(StageInput(caption, tokens, noise))
         steps = stratified_steps(len(ep.actions), self.cfg.queries_per_row, rng)
-        return RowPlan(episode, reasoning, stages, steps)
+        shifts = None
+        if aug.obs_shift:  # one seed per query camera, so a query's frames are shifted the same way in any row
+            shifts = rng.integers(0, 2**31, size=(len(steps), len(self.obs_keys))).tolist()
+        return RowPlan(episode, reasoning, stages, steps, shifts)
 
-    def row(self, plan: RowPlan, steps: Sequence[int] | None = None) -> RowBuilder:
-        """The row of ``plan``, with its queries at ``steps`` (default: the plan's)."""
+    def row(self, plan: RowPlan, queries: Sequence[int] | None = None) -> RowBuilder:
+        """The row of ``plan`` with the plan's queries (or those of the given indices)."""
         ep = self.episodes[plan.episode]
         image = self.latents["image"]
         row = RowBuilder(self.special, self.layout)
         obs0 = image.frame(ep.demo_id, 0) if self.layout.uses_trace else None
         row.prefix(self.instruction_ids[ep.instruction], obs0, plan.stages, predict=plan.reasoning)
-        for t in plan.steps if steps is None else steps:
-            row.query([self.latents[k].frame(ep.demo_id, t) for k in self.obs_keys], ep.states[t])
+        for j in range(len(plan.steps)) if queries is None else queries:
+            t = plan.steps[j]
+            frames = [self.latents[k].frame(ep.demo_id, t) for k in self.obs_keys]
+            if plan.shifts is not None:
+                frames = [
+                    augment.shift_latent_tokens(f, self.grid, self.patch, self.aug.obs_shift, np.random.default_rng(seed))
+                    for f, seed in zip(frames, plan.shifts[j])
+                ]
+            row.query(frames, ep.states[t])
             row.action_target(*pad_chunk(ep.actions[t : t + self.chunk], self.chunk))
         return row
 

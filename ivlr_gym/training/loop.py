@@ -78,7 +78,7 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
         model = IVLRModel(config, build_word_tokenizer(texts))
     info["codec"] = fit_codec(model, cfg.data, episodes, cfg.seed, progress)
     model.set_action_stats(*normalisation_stats([e.actions for e in episodes]))
-    model.set_state_stats(*normalisation_stats([e.states for e in episodes]))
+    model.set_state_stats(*normalisation_stats([model.state_features(e.states).numpy() for e in episodes]))
     model.env_hint = env_hint(cfg, episodes)
     return model, info
 
@@ -135,6 +135,11 @@ def update(model, batch, optimizer, accelerator, cfg: TrainConfig, step: int) ->
         if accelerator.sync_gradients and cfg.optim.grad_clip > 0:
             trainable = [p for p in model.parameters() if p.requires_grad]
             grad_norm = accelerator.clip_grad_norm_(trainable, cfg.optim.grad_clip)
+            if not torch.isfinite(grad_norm):
+                raise TrainingError(
+                    f"non-finite gradient norm at step {step} on samples {batch.sample_ids[:8]} (the loss was "
+                    f"{float(total.detach()):.4g}); the last good checkpoint is {ckpt.last_checkpoint(cfg.out_dir)}"
+                )
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
     out = {k: float(v.detach()) for k, v in losses.items()}
@@ -151,15 +156,23 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, until: 
     ``until`` stops (with a checkpoint) once that many steps are done, as an interruption
     would, without changing the schedule: a time-boxed run resumes into the same curve.
     """
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    before = torch.are_deterministic_algorithms_enabled()
+    if cfg.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # what deterministic cuBLAS needs
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        return _train(cfg, resume, progress, until)
+    finally:
+        torch.use_deterministic_algorithms(before)
+
+
+def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) -> TrainResult:
     from accelerate import Accelerator
     from accelerate.utils import DistributedType, set_seed
     from tqdm.auto import tqdm
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if cfg.deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # what deterministic cuBLAS needs
-        torch.use_deterministic_algorithms(True, warn_only=True)
     out = Path(cfg.out_dir)
     mp = cfg.mixed_precision
     if mp == "auto":
@@ -261,8 +274,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, until: 
     finally:
         bar.close()
         stop.restore()
-        if cfg.deterministic:
-            torch.use_deterministic_algorithms(False)
         if evaluator is not None:
             evaluator.close()
         accelerator.end_training()

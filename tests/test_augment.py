@@ -1,0 +1,122 @@
+"""Trace augmentation and the masking the stress tests reuse: stage order kept, rates hit,
+identity when off; the latent shift is a shift."""
+
+import numpy as np
+import pytest
+import torch
+
+from ivlr_gym.model.config import preset
+from ivlr_gym.model.ivlr import IVLRModel
+from ivlr_gym.model.sequence import KIND_TEXT
+from ivlr_gym.model.tokenizer import MASK_TOKEN, build_word_tokenizer
+from ivlr_gym.trace import Stage, Trace
+from ivlr_gym.training.augment import (
+    AugmentConfig,
+    choose,
+    mask_keyframes,
+    mask_tokens,
+    mask_trace,
+    perturb_latents,
+    shift_latent_tokens,
+)
+from ivlr_gym.training.config import DataConfig
+from ivlr_gym.training.data import Episode, RowDataset
+
+
+def test_bernoulli_and_exact_rates():
+    rng = np.random.default_rng(0)
+    flags = np.concatenate([choose(50, 0.3, rng) for _ in range(400)])
+    assert flags.mean() == pytest.approx(0.3, abs=0.01)
+    assert choose(20, 0.3, rng, exact=True).sum() == 6 and choose(7, 0.0, rng).sum() == 0
+    with pytest.raises(ValueError, match="mask rate"):
+        choose(3, 1.5, rng)
+
+
+def test_masking_keeps_order_and_counts():
+    rng = np.random.default_rng(1)
+    stages = [list(range(10 * i, 10 * i + n)) for i, n in enumerate((3, 5, 4))]
+    masked = mask_tokens(stages, 0.5, rng, -1, exact=True)
+    assert [len(s) for s in masked] == [3, 5, 4]
+    assert sum(t == -1 for s in masked for t in s) == 6
+    for orig, new in zip(stages, masked):  # every kept token is where it was
+        assert all(n in (-1, o) for o, n in zip(orig, new))
+    keep = mask_keyframes([True, False, True, True], 1 / 3, rng, exact=True)
+    assert keep[1] is False and sum(keep) == 2
+    assert mask_tokens(stages, 0.0, rng, -1) == stages and mask_keyframes([True, True], 0.0, rng) == [True, True]
+
+
+def test_mask_trace_for_the_stress_test():
+    kf = np.zeros((8, 8, 3), np.uint8)
+    trace = Trace([Stage("grasp the red cube", kf), Stage("lift the red cube", kf), Stage("place it on green", kf)])
+    out = mask_trace(trace, 0.3, 1 / 3, np.random.default_rng(0))
+    words = [w for s in out.stages for w in s.caption.split()]
+    assert len(out) == 3 and len(words) == 12 and words.count(MASK_TOKEN) == round(0.3 * 12)
+    assert sum(s.keyframe is None for s in out.stages) == 1
+    for a, b in zip(trace.stages, out.stages):  # stage order: unmasked words stay in place
+        assert all(w in (MASK_TOKEN, v) for v, w in zip(a.caption.split(), b.caption.split()))
+    tok = build_word_tokenizer(["grasp the red cube"])
+    assert tok(f"grasp {MASK_TOKEN} red", add_special_tokens=False).input_ids[1] == tok.convert_tokens_to_ids(MASK_TOKEN)
+
+
+def test_latent_shift_moves_the_latent_and_is_off_at_zero():
+    torch.manual_seed(0)
+    model = IVLRModel(preset("tiny"), build_word_tokenizer(["a"]))
+    latent = torch.randn(1, 4, 16, 16)
+    tokens = model.patchify(latent)[0].numpy()
+    rng = np.random.default_rng(3)
+    assert shift_latent_tokens(tokens, model.grid, 4, 0, rng) is tokens
+    seen = set()
+    for _ in range(30):
+        seed = int(rng.integers(1 << 30))
+        dy, dx = np.random.default_rng(seed).integers(0, 3, size=2)
+        out = shift_latent_tokens(tokens, model.grid, 4, 1, np.random.default_rng(seed))
+        back = model.unpatchify(torch.from_numpy(out)[None])[0].numpy()
+        padded = np.pad(latent[0].numpy(), ((0, 0), (1, 1), (1, 1)), mode="edge")
+        np.testing.assert_allclose(back, padded[:, dy : dy + 16, dx : dx + 16], atol=1e-6)
+        seen.add((int(dy), int(dx)))
+    assert len(seen) == 9
+    noisy = perturb_latents(tokens, 0.5, np.random.default_rng(0))
+    assert 0 < np.abs(noisy - tokens).std() < 0.5
+
+
+class _Cache:
+    def __init__(self, n_img, dim):
+        self.tokens = np.random.default_rng(0).normal(size=(40, n_img, dim)).astype(np.float16)
+
+    def frame(self, demo_id, t):
+        return self.tokens[t]
+
+
+def _dataset(aug: AugmentConfig, reasoning: float = 0.0):
+    texts = ["stack the cube", "grasp the red cube", "lift the red cube", "place the red cube"]
+    model = IVLRModel(preset("tiny", observation_keys=("image",)), build_word_tokenizer(texts))
+    ep = Episode("d0", texts[0], np.zeros((30, 7), np.float32), np.zeros((31, 8), np.float32), "upright",
+                 captions=texts[1:], keyframes=[10, 20, 30])  # fmt: skip
+    cache = _Cache(model.n_img, model.token_dim)
+    cfg = DataConfig(demos="unused.hdf5", reasoning_fraction=reasoning)
+    return model, RowDataset(model, [ep] * 200, {"image": cache}, cfg, aug, seed=0)
+
+
+def test_row_augmentation_rates_and_identity_when_off():
+    model, data = _dataset(AugmentConfig(mask_prob=0.5, text_mask_rate=0.3, keyframe_mask_rate=0.3))
+    ids = model.special
+    masked_tokens = total_tokens = dropped = keyframes = 0
+    for i in range(len(data)):
+        plan = data.plan(i)
+        masked_tokens += sum(t == ids.mask for s in plan.stages for t in s.caption_ids)
+        total_tokens += sum(len(s.caption_ids) for s in plan.stages)
+        dropped += sum(s.keyframe is None for s in plan.stages)
+        keyframes += len(plan.stages)
+        cols = data.row(plan).columns()
+        text = cols["token"][cols["kind"] == KIND_TEXT].tolist()
+        assert text.count(ids.eoc) + text.count(ids.img) == 3  # three stages, in place, always
+    assert masked_tokens / total_tokens == pytest.approx(0.5 * 0.3, abs=0.03)
+    assert dropped / keyframes == pytest.approx(0.5 * 0.3, abs=0.03)
+    off = AugmentConfig(trace_noise=False, context_mask=False, obs_shift=0)
+    model, data = _dataset(off)
+    for i in range(0, len(data), 17):
+        plan = data.plan(i)
+        assert [list(s.caption_ids) for s in plan.stages] == data.caption_ids[0]
+        for s, k in zip(plan.stages, (10, 20, 30)):
+            np.testing.assert_array_equal(s.keyframe, data.latents["image"].frame("d0", k))
+        assert plan.shifts is None
