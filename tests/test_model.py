@@ -285,8 +285,12 @@ def test_policy_acts_on_the_trace_in_obs_and_renders_on_decode_steps():
     from policies import IVLRPolicy
     from wrappers import TraceWrapper
 
+    from conftest import ListTraceGenerator
+
     policy = IVLRPolicy(tiny(chunk_size=4))
-    env = TraceWrapper(FakeSuiteEnv(success_at=99, max_episode_steps=50), policy, max_stages=3, keyframe_size=32)
+    generated, _ = policy.model.generate_trace(INSTR, rng_images(1)[0])  # its own traces are valid obs too
+    Trace.from_obs(generated.to_obs(3, (64, 64)))
+    env = TraceWrapper(FakeSuiteEnv(success_at=99, max_episode_steps=50), ListTraceGenerator(2), max_stages=3, keyframe_size=32)
     policy.reset(seed=0)
     obs, info = env.reset(seed=0)
     assert Trace.from_obs(obs).stages[0].caption == info["trace"].stages[0].caption

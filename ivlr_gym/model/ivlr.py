@@ -73,6 +73,26 @@ class TraceSample(Context):
     """Whether the trace is a reasoning target (L_text, L_flow) or only context."""
 
 
+class LatentEncoder(nn.Module):
+    """The semantic image path: (N, C, H, W) latents → (N, tokens, d) per-patch features."""
+
+    def __init__(self, channels: int, width: int, patch: int, out_dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(channels, width, 3, padding=1),
+            nn.GELU(),
+            nn.Conv2d(width, width, 3, padding=1),
+            nn.GELU(),
+            nn.Conv2d(width, width, patch, stride=patch),
+            nn.GELU(),
+        )
+        self.out = nn.Linear(width, out_dim)
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        x = self.net(latents)  # (N, width, grid, grid)
+        return self.out(x.flatten(2).transpose(1, 2))
+
+
 class IVLRModel(GenerationMixin, nn.Module):
     """Backbone (transformers' Qwen2) + latent patch I/O + LM, flow and action heads."""
 
@@ -107,6 +127,8 @@ class IVLRModel(GenerationMixin, nn.Module):
         self.token_dim = self.codec.latent_channels * p * p
         vocab = backbone.get_input_embeddings().num_embeddings
         self.patch_in = nn.Linear(self.token_dim, d)
+        width = config.image_encoder_width
+        self.image_encoder = LatentEncoder(self.codec.latent_channels, width, p, d) if width else None
         self.patch_pos = nn.Parameter(torch.randn(self.n_img, d) * 0.02)
         self.time_in = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.state_in = nn.Linear(self.state_features_dim, d)
@@ -246,8 +268,11 @@ class IVLRModel(GenerationMixin, nn.Module):
         h[text] = self.backbone.get_input_embeddings()(batch.token[text])
         image = kind == KIND_IMAGE
         if image.any():
-            flat = batch.images.reshape(-1, self.token_dim).to(self.dtype)
-            h[image] = self.patch_in(flat[batch.image[image]]) + self.patch_pos[batch.patch[image]]
+            images = batch.images.to(self.dtype)
+            tokens = self.patch_in(images.reshape(-1, self.token_dim))
+            if self.image_encoder is not None:  # the semantic path, once per image of the batch
+                tokens = tokens + self.image_encoder(self.unpatchify(images)).reshape(tokens.shape)
+            h[image] = tokens[batch.image[image]] + self.patch_pos[batch.patch[image]]
         time = kind == KIND_TIME
         if time.any():
             h[time] = self.time_tokens(batch.tau[time])

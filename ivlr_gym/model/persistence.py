@@ -177,6 +177,7 @@ def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> 
         "heads": sum(  # the LM head is not counted again when tied to the input embedding
             p.numel()
             for m in (model.flow_head, model.action_head, model.patch_in, model.time_in, model.state_in)
+            + ((model.image_encoder,) if model.image_encoder is not None else ())
             + (() if model.tied_lm_head else (model.lm_head,))
             for p in m.parameters()
         ),
