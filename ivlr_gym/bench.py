@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Any, Callable
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -265,6 +266,69 @@ def _first_state(env: Any, task_id: int) -> np.ndarray:
     return np.stack([env.unwrapped.backend.get_sim_state()])
 
 
+def bench_latency(
+    presets: Sequence[str] = ("tiny",), devices: Sequence[str] | None = None, checkpoint: str | None = None, repeats: int = 3
+) -> list[tuple[str, dict[str, float]]]:
+    """The paper's latency paragraph (§4.5: ≈ 10 s trace generation, then 10 Hz): per preset
+    and device, the seconds to generate a full trace, the time to the first action (trace +
+    prefix cache + first decode), and closed-loop actions/s from the cached prefix (K actions
+    per decode). Medians over ``repeats``; random weights unless ``checkpoint`` is given (the
+    timings depend on shapes and stage count, not on the values)."""
+    import torch
+
+    from ivlr_gym.model.config import preset as make_preset
+    from ivlr_gym.model.ivlr import IVLRModel
+    from ivlr_gym.model.sequence import Context
+    from ivlr_gym.model.tokenizer import build_word_tokenizer
+
+    devices = list(devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"]))
+    instruction = "pick up the red cube and stack it on top of the green cube"
+    rows = []
+    for name in [checkpoint] if checkpoint else presets:
+        if checkpoint:
+            model = IVLRModel.from_pretrained(checkpoint)
+            label = f"checkpoint {Path(checkpoint).name} ({model.config.variant})"
+        else:
+            torch.manual_seed(0)
+            tok = build_word_tokenizer([instruction, "grasp lift place the red cube on green"])
+            model = IVLRModel(make_preset(name), tok)
+            label = f"{name} preset, random weights"
+        model.eval()
+        size = model.config.image_size
+        for device in devices:
+            model.to(device)
+            sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+            ctx = _bench_model_inputs(instruction, 1, size)
+            gen, first, decode, stages = [], [], [], []
+            for r in range(repeats + 1):  # the first round warms up (allocators, kernels)
+                sync()
+                t0 = time.perf_counter()
+                trace, _ = model.generate_trace(instruction, ctx.obs0, generator=torch.Generator().manual_seed(r))
+                sync()
+                t1 = time.perf_counter()
+                context = Context(instruction, ctx.obs0, [s.caption for s in trace.stages], [s.keyframe for s in trace.stages])
+                cache = model.build_prefix(context)
+                model.decode_actions(cache, ctx.obs, ctx.state)
+                sync()
+                t2 = time.perf_counter()
+                for _ in range(5):
+                    model.decode_actions(cache, ctx.obs, ctx.state)
+                sync()
+                t3 = time.perf_counter()
+                if r:
+                    gen.append(t1 - t0)
+                    first.append(t2 - t0)
+                    decode.append((t3 - t2) / 5)
+                    stages.append(len(trace))
+            med = lambda xs: float(np.median(xs))  # noqa: E731
+            rows.append((f"latency, {label}, {device}", {
+                "trace_s": med(gen), "stages": med(stages), "first_action_s": med(first),
+                "decode_ms": 1e3 * med(decode), "ratio": model.config.chunk_size / med(decode),
+            }))  # fmt: skip
+        model.to("cpu")
+    return rows
+
+
 def _print_rows(rows: list[tuple[str, dict[str, float]]]) -> None:
     print("| benchmark | measurements | ratio |")
     print("|---|---|---|")
@@ -281,6 +345,12 @@ def main(what: str, args: Any) -> int:
         from ivlr_gym.bench_train import bench_train
 
         _print_rows(bench_train(args.demos, pairs=args.pairs, memory_demos=args.memory_demos))
+        return 0
+    if what == "latency":
+        presets = args.preset.split(",") if getattr(args, "preset", None) else ["tiny"]
+        rows = bench_latency(presets, checkpoint=getattr(args, "checkpoint", None))
+        print("ratio = closed-loop actions/s from the cached trace")
+        _print_rows(rows)
         return 0
     if what == "collect":
         _print_rows([("LIBERO-Long task 0 demos/hour, both cameras 128 px (deferred vs live)", bench_collect())])

@@ -89,6 +89,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             on_error=args.on_error,
             progress=not args.no_progress,
             env_kwargs=env_kwargs,
+            stress=args.stress,
         )
         results.append(result)
         print(result.table())
@@ -259,6 +260,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", default=None, help="also write the result as JSON here")
     ev.add_argument("--no-progress", action="store_true")
     ev.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="passed to gym.make (repeatable)")
+    ev.add_argument(
+        "--stress", action="append", metavar="KIND[:K=V,...]",
+        help="stress wrapper (repeatable): ee_perturbation, trace_mask, stale_trace, e.g. trace_mask:rate=0.3,mode=visual",
+    )  # fmt: skip
     ev.set_defaults(fn=_cmd_eval)
 
     mg = sub.add_parser("merge", help="merge shard result folders")
@@ -267,7 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     mg.set_defaults(fn=_cmd_merge)
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    bn.add_argument("what", choices=["env", "model", "collect", "train"])
+    bn.add_argument("what", choices=["env", "model", "collect", "train", "latency"])
+    bn.add_argument("--preset", default=None, help="latency: comma-separated presets (default tiny; showo2-1.5b is slow on a CPU)")
+    bn.add_argument("--checkpoint", default=None, help="latency: time this checkpoint instead of a preset")
     bn.add_argument("--demos", default="demos/stackcube/stackcube_64.hdf5", help="train: demo file with traces.jsonl beside it")
     bn.add_argument("--pairs", type=int, default=6, help="train: timing pairs per ratio")
     bn.add_argument(

@@ -7,9 +7,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 OUT="${IVLR_OUT:-runs/default}"
+SHIPPED=checkpoints/pushcube   # see the README for why PushCube and not StackCube
 if [ "$#" -gt 0 ]; then
   exec .venv/bin/ivlr-gym eval --out "$OUT" "$@"
 fi
 exec .venv/bin/ivlr-gym eval --policy ivlr \
-  --checkpoint checkpoints/stackcube/full --checkpoint checkpoints/stackcube/no_trace \
+  --checkpoint $SHIPPED/full --checkpoint $SHIPPED/no_trace \
   --episodes "${IVLR_EPISODES:-20}" --storyboard --out "$OUT"

@@ -369,3 +369,12 @@ def test_state_rotation_is_continuous_where_axis_angle_flips():
     want = Rotation.from_rotvec(rvs).as_matrix()[:, :, :2].transpose(0, 2, 1).reshape(-1, 6)
     np.testing.assert_allclose(axis_angle_to_rot6d(torch.tensor(rvs)).numpy(), want, atol=1e-6)
     assert m.state_in.in_features == 11 and tiny(state_rotation="raw").state_in.in_features == 8
+
+
+def test_latency_bench_reports_trace_first_action_and_rate():
+    from ivlr_gym.bench import bench_latency
+
+    (name, row), = bench_latency(("tiny",), devices=["cpu"], repeats=1)
+    assert "tiny" in name and "cpu" in name
+    assert 0 < row["trace_s"] < row["first_action_s"] and row["decode_ms"] > 0
+    assert row["stages"] >= 1 and np.isclose(row["ratio"], 8 / (row["decode_ms"] / 1e3))

@@ -12,7 +12,8 @@ from policies import IVLRPolicy
 pytestmark = pytest.mark.maniskill
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = {"full": ROOT / "checkpoints/stackcube/full", "no_trace": ROOT / "checkpoints/stackcube/no_trace"}
+TASK, ENV = "pushcube", "IVLR-ManiSkill-PushCube-v0"  # what scripts/run.sh evaluates
+SHIPPED = {v: ROOT / "checkpoints" / TASK / v for v in ("full", "no_trace")}
 
 
 @pytest.mark.parametrize("variant", sorted(SHIPPED))
@@ -22,11 +23,11 @@ def test_shipped_checkpoint_loads_and_acts(variant, tmp_path):
     assert size <= 25 * 2**20, f"{folder} is {size / 2**20:.1f} MB"
     policy = IVLRPolicy.from_pretrained(folder, variant=variant)
     hint = policy.model.env_hint
-    assert hint["id"] == "IVLR-ManiSkill-StackCube-v0" and hint["kwargs"]["image_size"] == 64
+    assert hint["id"] == ENV and hint["kwargs"]["image_size"] == 64
     result = ivlr_gym.evaluate(policy, hint["id"], episodes=1, seed=7, env_kwargs=hint["kwargs"],
                                out_dir=tmp_path / variant, storyboard=True, progress=False)  # fmt: skip
     (record,) = result.records
-    assert record.error is None and 0 < record.length <= 200
+    assert record.error is None and 0 < record.length <= 100  # ManiSkill's PushCube budget
     if variant == "full":  # the trace it generated at reset is in the storyboard
         assert record.storyboard and (tmp_path / variant / record.storyboard).is_file()
         assert record.trace_seconds is not None and record.trace_seconds > 0

@@ -1,5 +1,6 @@
-"""Gymnasium wrappers over ivlr-gym envs: the trace reset hook (stress tests, replanning later)."""
+"""Gymnasium wrappers over ivlr-gym envs: the trace reset hook and the stress tests."""
 
+from wrappers.stress import EEPerturbation, StaleTrace, StressSpec, TraceMask
 from wrappers.trace import TraceWrapper, find_trace_wrapper, trace_spaces
 
-__all__ = ["TraceWrapper", "find_trace_wrapper", "trace_spaces"]
+__all__ = ["EEPerturbation", "StaleTrace", "StressSpec", "TraceMask", "TraceWrapper", "find_trace_wrapper", "trace_spaces"]

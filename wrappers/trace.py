@@ -113,6 +113,12 @@ class TraceWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._trace = trace
         self._arrays = trace.to_obs(self.max_stages, self.keyframe_size)
 
+    def trace_obs(self) -> dict[str, np.ndarray]:
+        """The observation entries of the cached trace (fresh arrays)."""
+        if self._arrays is None:
+            raise RuntimeError("call reset() first: no trace is cached yet")
+        return {key: value.copy() for key, value in self._arrays.items()}
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         start = time.perf_counter()
@@ -134,12 +140,7 @@ class TraceWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._with_trace(obs), reward, terminated, truncated, info
 
     def _with_trace(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        if self._arrays is None:
-            raise RuntimeError("call reset() before step(): no trace is cached yet")
-        out = dict(obs)
-        for key, value in self._arrays.items():
-            out[key] = value.copy()  # a fresh array per step: callers may write into obs
-        return out
+        return {**obs, **self.trace_obs()}  # fresh arrays per step: callers may write into obs
 
 
 def find_trace_wrapper(env: gym.Env) -> TraceWrapper | None:

@@ -41,6 +41,16 @@ class EpisodeSpec:
     seed: int
 
 
+@dataclass
+class ObjectLayout:
+    """Task objects a stress test may move (name → position), the other objects a moved one must
+    stay clear of (goal markers, fixtures), and the reachable table region (xy low, xy high)."""
+
+    movable: dict[str, np.ndarray]
+    obstacles: dict[str, np.ndarray]
+    region: tuple[np.ndarray, np.ndarray]
+
+
 def episode_seed(base_seed: int, task_id: int, episode: int) -> int:
     """A seed that depends only on the episode's identity, never on how many resets ran."""
     return int(np.random.SeedSequence([base_seed, task_id, episode]).generate_state(1)[0])
@@ -119,6 +129,25 @@ class SuiteEnv(gym.Env):
     def privileged_state(self) -> dict[str, Any]:
         """Object poses, gripper state and goal/eval predicates — for oracles and annotators."""
         raise NotImplementedError
+
+    def movable_objects(self) -> dict[str, np.ndarray]:
+        """Position (3,) of every task object :meth:`set_object_pose` may move (stress tests)."""
+        raise NotImplementedError(f"{type(self).__name__} does not expose movable objects")
+
+    def set_object_pose(self, name: str, pos, quat_wxyz=None) -> None:
+        """Teleport a task object (at rest) to ``pos``; the next observation shows it there."""
+        raise NotImplementedError(f"{type(self).__name__} cannot move objects")
+
+    def object_layout(self) -> "ObjectLayout":
+        """Where task objects are and may go — what the stale-trace stress test needs."""
+        raise NotImplementedError(f"{type(self).__name__} does not describe its object layout")
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """A fresh observation of the current state (after a wrapper changed the scene between
+        steps); cameras render only if the current step asked for images."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before observe()")
+        return self._observation()
 
     def perturb_eef(self, delta_xyz) -> np.ndarray:
         """Displace the end effector by ``delta_xyz`` metres (stress test); returns the achieved

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ivlr_gym.contract import quat_to_axis_angle
-from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv
+from ivlr_gym.envs.base import EpisodeSpec, ObjectLayout, SuiteEnv
 from ivlr_gym.envs.renderers import ensure_mujoco_gl
 
 
@@ -260,8 +260,23 @@ class LiberoEnv(SuiteEnv):
         self.restore_state(state)
         return self._render()
 
+    def movable_objects(self) -> dict[str, np.ndarray]:
+        inner = self.backend.env
+        data = inner.sim.data
+        return {name: np.array(data.body_xpos[inner.obj_body_id[name]]) for name in inner.objects_dict}
+
+    def object_layout(self, margin: float = 0.05) -> ObjectLayout:
+        """Movable objects, the fixtures (cabinets, racks, stoves …) as obstacles, and as the
+        reachable region the box the movable objects span, widened by ``margin``."""
+        inner = self.backend.env
+        data = inner.sim.data
+        movable = self.movable_objects()
+        obstacles = {n: np.array(data.body_xpos[b]) for n, b in inner.obj_body_id.items() if n not in movable}
+        xy = np.stack([p[:2] for p in movable.values()]) if movable else np.zeros((1, 2))
+        return ObjectLayout(movable, obstacles, (xy.min(0) - margin, xy.max(0) + margin))
+
     def set_object_pose(self, name: str, pos, quat_wxyz=None) -> None:
-        """Teleport a movable object (free joint) — for oracles and tests."""
+        """Teleport a movable object (free joint) — for oracles, tests and the stale-trace stress."""
         inner = self.backend.env
         if name not in inner.objects_dict:
             raise KeyError(f"{name!r} is not a movable object here; objects: {sorted(inner.objects_dict)}")

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from ivlr_gym.contract import axis_angle_to_euler_xyz, quat_to_axis_angle
-from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv
+from ivlr_gym.envs.base import EpisodeSpec, ObjectLayout, SuiteEnv
 from ivlr_gym.envs.renderers import vulkan_error
 
 INSTRUCTIONS = {
@@ -215,6 +215,43 @@ class ManiSkillEnv(SuiteEnv):
             "evaluate": evaluation,
             "success": bool(evaluation.get("success", False)),
         }
+
+    _FIXTURES = ("ground", "table-workspace")
+
+    def movable_objects(self) -> dict[str, np.ndarray]:
+        """The task's dynamic actors (cubes, pegs, …): kinematic goal markers and the scene's
+        fixtures stay where the task put them."""
+        return {
+            name: to_numpy(a.pose.p).reshape(-1)[:3]
+            for name, a in self._ms.scene.actors.items()
+            if a.px_body_type == "dynamic" and name not in self._FIXTURES
+        }
+
+    TABLE_REGION = (np.array([-0.1, -0.1]), np.array([0.1, 0.1]))
+    """xy square where ManiSkill's tabletop tasks (PushCube, PickCube, StackCube, …) spawn objects."""
+
+    def object_layout(self) -> ObjectLayout:
+        movable = self.movable_objects()
+        obstacles = {
+            name: to_numpy(a.pose.p).reshape(-1)[:3]
+            for name, a in self._ms.scene.actors.items()
+            if name not in movable and name not in self._FIXTURES
+        }
+        return ObjectLayout(movable, obstacles, self.TABLE_REGION)
+
+    def set_object_pose(self, name: str, pos, quat_wxyz=None) -> None:
+        import torch
+        from mani_skill.utils.structs.pose import Pose
+
+        movable = self.movable_objects()
+        if name not in movable:
+            raise KeyError(f"{name!r} is not a movable object here; objects: {sorted(movable)}")
+        actor = self._ms.scene.actors[name]
+        q = to_numpy(actor.pose.q).reshape(-1) if quat_wxyz is None else np.asarray(quat_wxyz, np.float32)
+        p = torch.as_tensor(np.asarray(pos, np.float32).reshape(1, 3))
+        actor.set_pose(Pose.create_from_pq(p, torch.as_tensor(q.reshape(1, 4))))
+        actor.set_linear_velocity(torch.zeros(1, 3))
+        actor.set_angular_velocity(torch.zeros(1, 3))
 
     def close(self) -> None:
         if getattr(self, "_ms", None) is not None:

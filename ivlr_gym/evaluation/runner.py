@@ -38,6 +38,8 @@ class EvalOptions:
     on_error: str = "raise"
     """``raise``: stop at the first exception (records so far are kept); ``record``: record
     it as a failed episode and go on. A worker process that dies is always recorded."""
+    stress: tuple = ()
+    """:class:`wrappers.stress.StressSpec` s applied outside the trace wrapper, in order."""
 
 
 def parse_shard(shard: str | tuple[int, int] | None) -> tuple[int, int] | None:
@@ -80,13 +82,16 @@ def _env_id(env: gym.Env) -> str:
     return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
 
 
-def prepare_env(env: gym.Env, policy: Any) -> gym.Env:
-    """Attach the policy's trace generator when the env has none; bind privileged policies."""
+def prepare_env(env: gym.Env, policy: Any, stress: tuple = ()) -> gym.Env:
+    """Attach the policy's trace generator when the env has none, then the stress wrappers
+    (which need the trace below them); bind privileged policies."""
     from wrappers.trace import TraceWrapper, find_trace_wrapper
 
     if find_trace_wrapper(env) is None and hasattr(policy, "generate_trace"):
         opts = {k: getattr(policy, k) for k in ("max_stages", "keyframe_size") if hasattr(policy, k)}
         env = TraceWrapper(env, policy, **opts)  # the trace in obs at the policy's own resolution
+    for spec in stress:
+        env = spec.wrap(env)
     if hasattr(policy, "bind"):
         policy.bind(env)
     return env
@@ -127,6 +132,8 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions,
         wall_seconds=time.perf_counter() - start,
         finished_at=time.time(),
     )
+    if info.get("stress"):
+        record.extra["stress"] = info["stress"]
     if opts.out_dir is not None:
         stem = Path(opts.out_dir) / f"task{spec.task_id:02d}_ep{spec.episode:03d}"
         if opts.video and frames:
@@ -174,9 +181,10 @@ class _Writer:
             os.fsync(fh.fileno())
 
 
-def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int) -> dict[str, Any]:
+def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int, stress: tuple = ()) -> dict[str, Any]:
     """What must match for two runs to share an out_dir: env id and its plain make kwargs,
-    policy name and checkpoint (when the policy has one), base seed."""
+    policy name and checkpoint (when the policy has one), base seed, every stress wrapper with
+    all its parameters."""
     kwargs = {}
     if env.spec is not None:
         for k, v in env.spec.kwargs.items():
@@ -188,6 +196,7 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int) -> di
         "policy": policy_name(policy),
         "checkpoint": getattr(policy, "checkpoint", None),
         "seed": seed,
+        "stress": [s.describe() for s in stress],
     }
 
 
@@ -195,7 +204,7 @@ def _check_config(out_dir: Path, config: dict[str, Any]) -> None:
     path = out_dir / "config.json"
     if path.exists():
         old = json.loads(path.read_text())
-        clash = {k: (old.get(k), v) for k, v in config.items() if k in old and old[k] != v}
+        clash = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
         if clash:
             raise ValueError(
                 f"{out_dir} holds results of another evaluation (differs in {clash}); "
@@ -219,6 +228,7 @@ def evaluate(
     progress: bool = True,
     on_error: str = "raise",
     env_kwargs: dict[str, Any] | None = None,
+    stress: Any = None,
 ) -> EvalResult:
     """Evaluate ``policy`` on ``env`` (an IVLR env or its id) with the suite's protocol.
 
@@ -230,6 +240,8 @@ def evaluate(
         workers: simulator processes (>1 rebuilds the env from ``env.spec`` in each).
         shard: ``"i/n"`` runs every n-th episode starting at i (merge with ``merge_results``).
         on_error: ``"raise"`` or ``"record"`` (exceptions become failed episodes).
+        stress: stress wrappers (:class:`wrappers.stress.StressSpec`, its text form such as
+            ``"trace_mask:rate=0.3,mode=visual"``, or a list of them) applied to every episode.
     Returns:
         An :class:`EvalResult` over every episode of this evaluation (resumed ones included).
     """
@@ -248,12 +260,12 @@ def evaluate(
     sh = parse_shard(shard)
     if sh is not None:
         specs = specs[sh[0] :: sh[1]]
-    opts = EvalOptions(str(out_dir) if out_dir else None, video, storyboard, on_error)
+    opts = EvalOptions(str(out_dir) if out_dir else None, video, storyboard, on_error, stress_specs(stress))
     done: dict[tuple, EpisodeRecord] = {}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        _check_config(out, evaluation_identity(env, env_id, policy, seed))
+        _check_config(out, evaluation_identity(env, env_id, policy, seed, opts.stress))
         # episodes that errored or whose worker died are run again; the newest record wins
         done = {r.key: r for r in read_records(out) if r.error is None}
     records: list[EpisodeRecord] = []
@@ -278,7 +290,7 @@ def evaluate(
 
     try:
         if todo and workers <= 1:
-            env = prepare_env(env, policy)
+            env = prepare_env(env, policy, opts.stress)
             for spec in todo:
                 try:
                     rec = run_episode(env, policy, spec, opts, env_id)
@@ -300,6 +312,16 @@ def evaluate(
     return EvalResult(records, policy_name(policy))
 
 
+def stress_specs(stress: Any) -> tuple:
+    """``None``, one spec (or its text form) or a list of them → a tuple of StressSpecs."""
+    from wrappers.stress import StressSpec
+
+    if stress is None:
+        return ()
+    items = [stress] if isinstance(stress, (str, StressSpec)) else list(stress)
+    return tuple(s if isinstance(s, StressSpec) else StressSpec.parse(s) for s in items)
+
+
 def _describe(exc: BaseException) -> str:
     return "".join(traceback.format_exception_only(type(exc), exc)).strip()
 
@@ -316,7 +338,7 @@ def _worker_main(env_id, env_spec, policy, rebind, opts, tasks, results) -> None
         env = gym.make(env_spec)
         if rebind:
             find_trace_wrapper(env).trace_generator = policy
-        env = prepare_env(env, policy)
+        env = prepare_env(env, policy, opts.stress)
     except Exception as exc:  # the same failure would repeat in every worker: stop the run
         results.put(("fatal", (_describe(exc), traceback.format_exc())))
         return

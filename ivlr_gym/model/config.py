@@ -58,9 +58,9 @@ class IVLRConfig:
     image_encoder_width: int = 32
     """Channels of the semantic image path: two 3 × 3 convolutions and a patch-sized strided
     one over each image's latent grid, added to the linear patch projection — Show-o2's
-    dual-path image embedding, scaled down (0: linear patches only). Measured here: with linear
-    patches alone the StackCube policy could not locate the cubes (teacher-forced actions fit,
-    closed-loop reaching missed the cube by ~6 cm on training episodes)."""
+    dual-path image embedding, scaled down (0: linear patches only). Added because with linear
+    patches alone a StackCube policy fitted its teacher-forced actions yet, in closed loop on
+    its own training episodes, reached 7-8 cm beside the cube."""
     max_caption_tokens: int = 24
     max_stages: int = 8
     chunk_size: int = 8

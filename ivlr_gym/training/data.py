@@ -311,11 +311,14 @@ def fit_codec(model: "IVLRModel", cfg: DataConfig, episodes: Sequence[Episode], 
     """
     from safetensors.torch import load_file, save_file
 
-    from ivlr_gym.model.codec import ConvAutoencoder
+    from ivlr_gym.model.codec import ConvAutoencoder, build_codec
 
     codec = model.codec
     if not isinstance(codec, ConvAutoencoder):
         return {"fitted": False, "reason": f"{type(codec).__name__} is a pretrained codec"}
+    with torch.random.fork_rng(devices=[]):  # its init from the seed alone: every variant gets the same codec
+        torch.manual_seed(seed)
+        codec.load_state_dict(build_codec(codec.config_dict()).state_dict())
     path = Path(cfg.demos)
     key = {
         "codec": codec.config_dict(),

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Regenerate a shipped checkpoint pair from nothing, with fixed seeds: expert demos, pseudo-traces,
+# then the full and no-trace models trained with the identical recipe and data, then the
+# 50-episode report. Each step resumes where an interrupted run stopped. Hours on two CPU cores.
+#   bash scripts/reproduce.sh            # PushCube, what ships (94 demos)
+#   bash scripts/reproduce.sh stackcube  # the StackCube attempt the README reports (142 demos)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+TASK=${1:-pushcube}
+case "$TASK" in
+  pushcube) ENV=IVLR-ManiSkill-PushCube-v0; N_DEMOS=${N_DEMOS:-94} ;;
+  stackcube) ENV=IVLR-ManiSkill-StackCube-v0; N_DEMOS=${N_DEMOS:-142} ;;
+  *) echo "unknown task '$TASK' (pushcube or stackcube)" >&2; exit 2 ;;
+esac
+DEMOS=demos/$TASK/${TASK}_64.hdf5
+.venv/bin/ivlr-gym collect --env "$ENV" -n "$N_DEMOS" --seed 1 --image-size 64 --out "$DEMOS" --no-progress
+.venv/bin/ivlr-gym traces build "$DEMOS"
+for variant in full no_trace; do
+  .venv/bin/ivlr-gym train --config "configs/${TASK}_tiny.yaml" --set data.demos="$DEMOS" \
+    --set model.variant="$variant" --set out_dir="runs/$TASK/$variant" --resume --no-progress
+  rm -rf "checkpoints/$TASK/$variant"
+  mkdir -p "checkpoints/$TASK"
+  cp -rL "runs/$TASK/$variant/best" "checkpoints/$TASK/$variant"
+done
+.venv/bin/ivlr-gym eval --policy ivlr --checkpoint "checkpoints/$TASK/full" \
+  --checkpoint "checkpoints/$TASK/no_trace" --episodes 50 --seed 0 --out "runs/$TASK/eval50"
