@@ -120,9 +120,27 @@ def make_env(
         return env
     from wrappers.trace import TraceWrapper  # call-time import keeps the layers one-directional
 
+    return TraceWrapper(env, trace_generator, **trace_options(trace_generator, max_stages, keyframe_size))
+
+
+def trace_options(generator: Any, max_stages: int | None, keyframe_size: tuple[int, int] | int | None) -> dict[str, Any]:
+    """The trace wrapper's ``max_stages``/``keyframe_size``: what the generator declares (an
+    IVLR policy: its model's stage count and image size), else what was passed, else the
+    wrapper's defaults (8 stages, 64 px). Passing a value the generator contradicts is an error:
+    keyframes stored at another size than the generator works at would be resampled silently."""
+    given = {"max_stages": max_stages, "keyframe_size": keyframe_size}
     opts: dict[str, Any] = {}
-    if max_stages is not None:
-        opts["max_stages"] = max_stages
-    if keyframe_size is not None:
-        opts["keyframe_size"] = keyframe_size
-    return TraceWrapper(env, trace_generator, **opts)
+    for name, value in given.items():
+        declared = getattr(generator, name, None)
+        if declared is not None and value is not None and _as_size(declared) != _as_size(value):
+            raise ValueError(
+                f"{name}={value!r} contradicts the trace generator's own {name}={declared!r}; "
+                f"leave {name} out to use the generator's"
+            )
+        if declared is not None or value is not None:
+            opts[name] = declared if declared is not None else value
+    return opts
+
+
+def _as_size(v: Any) -> Any:
+    return (v, v) if isinstance(v, int) else tuple(v)

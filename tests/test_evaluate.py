@@ -67,6 +67,25 @@ def test_shards_merge_to_the_full_run(pick_env, tmp_path):
     assert len(EvalResult.load(tmp_path / "all").records) == 3
     with pytest.raises(ValueError, match="i/n"):
         ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=1, shard="2", progress=False)
+    ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=3, out_dir=tmp_path / "s9", shard="1/2", seed=5, progress=False)
+    with pytest.raises(ValueError, match=r"different evaluations \(seed: 0 vs 5\)"):
+        merge_results([tmp_path / "s0", tmp_path / "s9"])
+
+
+def test_another_trace_generator_is_another_evaluation(tmp_path):
+    """Objects among the make kwargs (a trace generator) count in the evaluation identity."""
+    from conftest import ListTraceGenerator
+
+    class OtherGenerator(ListTraceGenerator):
+        pass
+
+    kwargs = dict(FAST, step_budget=2)
+    with gym.make(ENV, trace_generator=ListTraceGenerator(1), **kwargs) as env:
+        ivlr_gym.evaluate(CountingPolicy(), env, episodes=1, out_dir=tmp_path, progress=False)
+        ivlr_gym.evaluate(CountingPolicy(), env, episodes=1, out_dir=tmp_path, progress=False)  # same: resumes
+    with gym.make(ENV, trace_generator=OtherGenerator(1), **kwargs) as env:
+        with pytest.raises(ValueError, match="trace_generator.*OtherGenerator"):
+            ivlr_gym.evaluate(CountingPolicy(), env, episodes=1, out_dir=tmp_path, progress=False)
 
 
 def test_policy_exception_raises_or_is_recorded(pick_env, tmp_path):

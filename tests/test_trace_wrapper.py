@@ -138,3 +138,18 @@ def test_evaluate_attaches_the_policys_generator(fake_env):
     assert policy.seen_stage_masks[0][:3] == [1, 1, 0]
     # render on demand: with chunks of 3, images were rendered at reset and after steps 3 only
     assert fake_env.renders == 2 * 2
+
+
+def test_trace_options_follow_what_the_generator_declares():
+    from ivlr_gym.registration import trace_options
+
+    class Declares(ListTraceGenerator):
+        keyframe_size, max_stages = (48, 48), 6
+
+    assert trace_options(Declares(), None, None) == {"max_stages": 6, "keyframe_size": (48, 48)}
+    assert trace_options(Declares(), 6, 48) == {"max_stages": 6, "keyframe_size": (48, 48)}
+    assert trace_options(ListTraceGenerator(), None, 32) == {"keyframe_size": 32}
+    with pytest.raises(ValueError, match="keyframe_size=64 contradicts the trace generator's own keyframe_size=\\(48, 48\\)"):
+        trace_options(Declares(), None, 64)
+    with pytest.raises(ValueError, match="max_stages=8 contradicts"):
+        trace_options(Declares(), 8, None)

@@ -206,9 +206,24 @@ class EvalResult:
         return cls(read_records(folder), policy_name)
 
 
+def _check_same_evaluation(folders: list[Path]) -> None:
+    """Shards merge only if their ``config.json`` (the evaluation identity) agree."""
+    configs = [(f, json.loads((f / "config.json").read_text())) for f in folders if (f / "config.json").is_file()]
+    if not configs:
+        return
+    first, ref = configs[0]
+    for folder, cfg in configs[1:]:
+        diff = sorted(k for k in set(ref) | set(cfg) if ref.get(k) != cfg.get(k))
+        if diff:
+            detail = "; ".join(f"{k}: {ref.get(k)!r} vs {cfg.get(k)!r}" for k in diff)
+            raise ValueError(f"cannot merge {folder} into {first}: they are different evaluations ({detail})")
+
+
 def merge_results(folders: Iterable[str | os.PathLike], out: str | os.PathLike | None = None) -> EvalResult:
     """Join the episode files of several shards: one record per episode key, a finished
     episode over an errored one, otherwise the later record (a rerun's)."""
+    folders = [Path(f) for f in folders]
+    _check_same_evaluation(folders)
     seen: dict[tuple, EpisodeRecord] = {}
     for folder in folders:
         for rec in read_records(folder):

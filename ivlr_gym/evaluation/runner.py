@@ -188,8 +188,8 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int, stres
     kwargs = {}
     if env.spec is not None:
         for k, v in env.spec.kwargs.items():
-            if k not in ("kind", "key") and isinstance(v, (str, int, float, bool, type(None), list, tuple)):
-                kwargs[k] = list(v) if isinstance(v, tuple) else v
+            if k not in ("kind", "key"):
+                kwargs[k] = describe_value(v)
     return {
         "env_id": env_id,
         "env_kwargs": kwargs,
@@ -198,6 +198,24 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int, stres
         "seed": seed,
         "stress": [s.describe() for s in stress],
     }
+
+
+def describe_value(v: Any) -> Any:
+    """A JSON-able stand-in for a make kwarg: plain values as they are, an object (a trace
+    generator) by its class and, when it has one, its checkpoint — so an evaluation with another
+    generator never resumes into this one's folder."""
+    if isinstance(v, (str, int, float, bool, type(None))):
+        return v
+    if isinstance(v, (list, tuple)):
+        return [describe_value(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): describe_value(x) for k, x in v.items()}
+    cls = type(v)
+    out = {"class": f"{cls.__module__}.{cls.__qualname__}"}
+    for attr in ("name", "checkpoint"):
+        if isinstance(getattr(v, attr, None), str):
+            out[attr] = getattr(v, attr)
+    return out
 
 
 def _check_config(out_dir: Path, config: dict[str, Any]) -> None:
