@@ -44,20 +44,28 @@ INSTRUCTIONS = {
     "PullCubeTool-v1": "use the L-shaped tool to pull the cube closer",
     "PlaceSphere-v1": "pick up the sphere and place it into the shallow bin",
 }
-MAX_EPISODE_STEPS = {
-    # ManiSkill's registered budgets are tuned for RL with joint control; end-effector control
-    # along motion-planned paths needs longer. These budgets cover the scripted expert's paths.
-    "StackCube-v1": 200,
-    "StackPyramid-v1": 450,
-    "PickCube-v1": 150,
+BASELINE_EPISODE_STEPS = {
+    # ManiSkill's own imitation-learning baselines (examples/baselines/diffusion_policy/
+    # baselines.sh, the --max_episode_steps of each task): the protocol others report against.
+    "PickCube-v1": 100,
     "PushCube-v1": 100,
+    "StackCube-v1": 200,
+    "PegInsertionSide-v1": 300,
+}
+EXPERT_EPISODE_STEPS = {
+    # Tasks without a baseline budget: ManiSkill's registered budgets are tuned for RL with joint
+    # control, and end-effector control along motion-planned paths needs longer; these cover the
+    # scripted expert's paths.
+    "StackPyramid-v1": 450,
     "PullCube-v1": 100,
     "PlugCharger-v1": 300,
-    "PegInsertionSide-v1": 350,
     "LiftPegUpright-v1": 260,
     "PullCubeTool-v1": 350,
     "PlaceSphere-v1": 150,
 }
+MAX_EPISODE_STEPS = {**EXPERT_EPISODE_STEPS, **BASELINE_EPISODE_STEPS}
+"""Default step budget of each task (``step_budget=`` overrides it)."""
+
 POS_SCALE = 0.1
 """Metres per unit of normalised Δposition in ``pd_ee_delta_pose``."""
 ROT_SCALE = 0.1
@@ -128,8 +136,12 @@ class ManiSkillEnv(SuiteEnv):
     @staticmethod
     def _registered_budget(task: str) -> int:
         import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
 
-        return int(gym.spec(task).max_episode_steps or 200)
+        steps = gym.spec(task).max_episode_steps
+        if not steps:
+            raise ValueError(f"ManiSkill registers no step budget for {task}; pass step_budget=N to gym.make")
+        return int(steps)
 
     def _backend_make_kwargs(self) -> dict[str, Any]:
         h, w = self.image_size
