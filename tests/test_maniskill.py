@@ -115,3 +115,10 @@ def test_episode_depends_on_its_seed_alone(stackcube_env):
     again = rollout(11)
     np.testing.assert_array_equal(first[0], again[0])
     np.testing.assert_array_equal(first[1], again[1])
+
+
+def test_a_task_without_a_known_instruction_needs_one():
+    from ivlr_gym.envs.maniskill import ManiSkillEnv
+
+    with pytest.raises(ValueError, match="no instruction known for ManiSkill task 'PushT-v1'; pass instruction="):
+        ManiSkillEnv("PushT-v1")

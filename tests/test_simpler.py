@@ -61,3 +61,20 @@ def test_bridge_metrics_read_success_and_grasp():
 def test_protocol_table():
     assert {k: v[2] for k, v in simpler.SIMPLER_TASKS.items()} == {"Spoon": 60, "Carrot": 60, "Stack": 60, "Eggplant": 120}
     assert all(f"IVLR-SimplerWidowX-{t}-v0" in ivlr_gym.ENV_IDS for t in simpler.SIMPLER_TASKS)
+
+
+def test_state_is_the_end_effector_in_the_robot_base_frame():
+    """What SimplerEnv's policies read: a robot base 1 m along x and turned 90° about z sees a
+    TCP at world (1, 1, 0.5), unrotated, at (1, 0, 0.5) turned −90° about z."""
+    import torch
+    from mani_skill.utils.structs.pose import Pose
+
+    from ivlr_gym.envs.maniskill import pose_in_frame
+
+    half = np.sqrt(0.5)
+    base = Pose.create_from_pq(torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([[half, 0.0, 0.0, half]]))
+    tcp = Pose.create_from_pq(torch.tensor([[1.0, 1.0, 0.5]]), torch.tensor([[1.0, 0.0, 0.0, 0.0]]))
+    p, q = pose_in_frame(tcp, base)
+    np.testing.assert_allclose(p, [1.0, 0.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(np.abs(q), [half, 0.0, 0.0, half], atol=1e-6)
+    assert q[0] * q[3] < 0  # −90°, not +90°

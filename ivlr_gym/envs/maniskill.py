@@ -85,6 +85,13 @@ def to_numpy(x: Any) -> np.ndarray:
     return x[0] if x.ndim > 0 and x.shape[0] == 1 else x
 
 
+def pose_in_frame(pose: Any, frame: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Position (3,) and wxyz quaternion (4,) of a ManiSkill ``pose`` expressed in ``frame``
+    (both world-frame poses of one env): ``frame⁻¹ · pose``."""
+    rel = frame.inv() * pose
+    return to_numpy(rel.p).reshape(-1)[:3], to_numpy(rel.q).reshape(-1)[:4]
+
+
 def harness_to_backend_action(action: np.ndarray) -> np.ndarray:
     """Harness action → ManiSkill ``pd_ee_delta_pose`` normalised action (see module docstring)."""
     out = np.array(action, dtype=np.float32, copy=True)
@@ -120,8 +127,15 @@ class ManiSkillEnv(SuiteEnv):
         step_budget: int | None = None,
         render_mode: str | None = "rgb_array",
         deterministic_reset: bool = True,
+        instruction: str | None = None,
         **backend_kwargs: Any,
     ) -> None:
+        """``instruction``: the task's language instruction (required for a task outside
+        :data:`INSTRUCTIONS`: a task id is not an instruction a language-conditioned policy
+        was trained on)."""
+        if instruction is None and task not in INSTRUCTIONS:
+            raise ValueError(f"no instruction known for ManiSkill task {task!r}; pass instruction='...' to gym.make")
+        self._task_instruction = instruction or INSTRUCTIONS.get(task, "")
         self.backend_id = task
         self.deterministic_reset = deterministic_reset
         self.suite = f"ManiSkill-{task.split('-v')[0]}"
@@ -174,7 +188,7 @@ class ManiSkillEnv(SuiteEnv):
         return self._ms
 
     def _instruction(self, task_id: int) -> str:
-        return INSTRUCTIONS.get(self.backend_id, self.backend_id)
+        return self._task_instruction
 
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ivlr_gym.contract import axis_angle_to_euler_xyz
-from ivlr_gym.envs.maniskill import ManiSkillEnv, grasp_flag, to_numpy
+from ivlr_gym.envs.maniskill import ManiSkillEnv, grasp_flag, pose_in_frame, to_numpy
 from ivlr_gym.errors import MissingAssetsError
 from ivlr_gym.trace import resize_image
 
@@ -107,7 +107,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
     ) -> None:
         if task not in SIMPLER_TASKS:
             raise ValueError(f"unknown SimplerEnv-WidowX task {task!r}; known: {sorted(SIMPLER_TASKS)}")
-        backend_id, self._task_instruction, budget = SIMPLER_TASKS[task]
+        backend_id, instruction, budget = SIMPLER_TASKS[task]
         check_assets()
         super().__init__(
             backend_id,
@@ -116,6 +116,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
             wrist=False,
             step_budget=step_budget or budget,
             render_mode=render_mode,
+            instruction=instruction,
             **backend_kwargs,
         )
         self.suite = f"SimplerWidowX-{task}"
@@ -124,9 +125,6 @@ class SimplerWidowXEnv(ManiSkillEnv):
         return dict(
             obs_mode="state_dict", control_mode=self.control_mode, sim_backend="physx_cpu", render_mode=None
         )
-
-    def _instruction(self, task_id: int) -> str:
-        return self._task_instruction
 
     def _reset_backend(self, episode) -> None:
         # Bridge twins enumerate their official setups by episode_id (object positions ×
@@ -142,8 +140,10 @@ class SimplerWidowXEnv(ManiSkillEnv):
     def _proprio(self) -> np.ndarray:
         from ivlr_gym.contract import quat_to_axis_angle
 
-        pose = self._ms.agent.ee_pose_at_robot_base if hasattr(self._ms.agent, "ee_pose_at_robot_base") else self._ms.agent.tcp.pose
-        p, q_wxyz = to_numpy(pose.p), to_numpy(pose.q)
+        # SimplerEnv's policies read the end-effector pose in the robot's base frame (its
+        # ``ee_pose_at_robot_base``; ManiSkill 3.0.1's WidowX has no such property, so it is
+        # computed here from the TCP and root poses, never the world-frame TCP pose).
+        p, q_wxyz = pose_in_frame(self._ms.agent.tcp.pose, self._ms.agent.robot.pose)
         qpos = to_numpy(self._ms.agent.robot.get_qpos())
         return np.concatenate([p, quat_to_axis_angle(np.r_[q_wxyz[1:], q_wxyz[0]]), qpos[-2:]])
 
