@@ -1,5 +1,6 @@
 """ManiSkill3 adapter on the real simulator (CPU PhysX, lavapipe Vulkan)."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -122,3 +123,51 @@ def test_a_task_without_a_known_instruction_needs_one():
 
     with pytest.raises(ValueError, match="no instruction known for ManiSkill task 'PushT-v1'; pass instruction="):
         ManiSkillEnv("PushT-v1")
+
+
+def _make_and_reset(queue):
+    try:
+        env = gym.make("IVLR-ManiSkill-PushCube-v0", image_size=32, wrist=False)
+        env.reset(seed=0)
+        queue.put("ok")
+    except Exception as exc:  # noqa: BLE001  (reported to the parent)
+        queue.put(f"{type(exc).__name__}: {exc}")
+
+
+ASYNC_SCRIPT = """
+import gymnasium as gym, numpy as np, ivlr_gym
+envs = gym.make_vec("IVLR-ManiSkill-PushCube-v0", num_envs=2, vectorization_mode="async", image_size=32, wrist=False)
+obs, info = envs.reset(seed=[0, 1])
+assert obs["image"].shape == (2, 32, 32, 3) and obs["state"].shape == (2, 8)
+obs, *_ = envs.step(np.zeros((2, 7), np.float32))
+envs.close()
+print("ok", obs["image"].std() > 1)
+"""
+
+
+def test_async_vector_env_works_with_the_default_fork_context():
+    """The parent only reads spaces (the simulator starts on first use), so workers forked from
+    it can create their own. A fresh interpreter: this test process has run SAPIEN already."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", ASYNC_SCRIPT], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0 and out.stdout.split()[-2:] == ["ok", "True"], out.stderr[-2000:]
+
+
+def test_a_fork_of_a_process_that_ran_sapien_fails_fast_naming_spawn(stackcube_env):
+    import multiprocessing as mp
+    import time
+
+    stackcube_env.reset(seed=0)  # this process has a SAPIEN scene now
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_make_and_reset, args=(queue,))
+    start = time.perf_counter()
+    child.start()
+    try:
+        message = queue.get(timeout=60)
+    finally:
+        child.kill()
+    assert "forked from one that had already created a ManiSkill" in message and "'spawn'" in message
+    assert time.perf_counter() - start < 30

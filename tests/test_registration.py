@@ -89,5 +89,6 @@ def test_missing_vulkan_names_setup_command(monkeypatch):
         raise RuntimeError("Failed to find a supported physical device (vulkan)")
 
     monkeypatch.setattr(gym, "make", no_device)
+    env = ManiSkillEnv("StackCube-v1")  # the simulator starts on first use
     with pytest.raises(SetupError, match="Mesa >= 25 lavapipe.*scripts/setup.sh"):
-        ManiSkillEnv("StackCube-v1")
+        env.reset(seed=0)

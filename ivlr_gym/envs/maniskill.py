@@ -24,6 +24,8 @@ camera frames are captured only when the observation is requested
 
 from __future__ import annotations
 
+import os
+
 from typing import Any
 
 import numpy as np
@@ -85,6 +87,23 @@ def to_numpy(x: Any) -> np.ndarray:
     return x[0] if x.ndim > 0 and x.shape[0] == 1 else x
 
 
+_SAPIEN_PID: int | None = None
+"""The process that created a SAPIEN scene here (a fork of it inherits that state)."""
+
+
+def check_not_forked_from_sapien() -> None:
+    """SAPIEN hangs for good creating a scene in a process forked from one that had created
+    scenes (gymnasium's default ``fork`` context); fail at once with the fix instead."""
+    if _SAPIEN_PID is not None and _SAPIEN_PID != os.getpid():
+        raise RuntimeError(
+            "this process was forked from one that had already created a ManiSkill (SAPIEN) env, "
+            "and SAPIEN hangs in such a child. Start workers with spawn: gym.make_vec(id, n, "
+            "vectorization_mode='async', vector_kwargs={'context': 'spawn'}), "
+            "AsyncVectorEnv(fns, context='spawn') or multiprocessing.get_context('spawn'); or "
+            "create no ManiSkill env in the parent before forking"
+        )
+
+
 def pose_in_frame(pose: Any, frame: Any) -> tuple[np.ndarray, np.ndarray]:
     """Position (3,) and wxyz quaternion (4,) of a ManiSkill ``pose`` expressed in ``frame``
     (both world-frame poses of one env): ``frame⁻¹ · pose``."""
@@ -142,7 +161,8 @@ class ManiSkillEnv(SuiteEnv):
         self.has_wrist = wrist
         budget = step_budget or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
         super().__init__([task.split("-v")[0]], task_id, image_size, budget, render_mode)
-        self._ms = self._make_backend(task, backend_kwargs)
+        self._backend_kwargs = backend_kwargs
+        self._backend_env = None  # built on first use: see ``_ms``
         self._info_raw: dict[str, Any] = {}
         self._obs_raw: dict[str, Any] = {}
 
@@ -168,9 +188,20 @@ class ManiSkillEnv(SuiteEnv):
             sensor_configs=dict(width=w, height=h),
         )
 
+    @property
+    def _ms(self):
+        """The ManiSkill env, created on first use — not in ``__init__``, so a process that only
+        reads an env's spaces (``gym.vector.AsyncVectorEnv``'s parent) never starts SAPIEN, and
+        its forked workers can."""
+        if self._backend_env is None:
+            self._backend_env = self._make_backend(self.backend_id, self._backend_kwargs)
+        return self._backend_env
+
     def _make_backend(self, task: str, extra: dict[str, Any]):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+        check_not_forked_from_sapien()
 
         kwargs = self._backend_make_kwargs()
         kwargs.update(extra)
@@ -180,6 +211,8 @@ class ManiSkillEnv(SuiteEnv):
             if any(word in str(exc).lower() for word in ("vulkan", "render", "device")):
                 raise vulkan_error(exc) from exc
             raise
+        global _SAPIEN_PID
+        _SAPIEN_PID = os.getpid()
         return env.unwrapped
 
     @property
@@ -280,6 +313,6 @@ class ManiSkillEnv(SuiteEnv):
         actor.set_angular_velocity(torch.zeros(1, 3))
 
     def close(self) -> None:
-        if getattr(self, "_ms", None) is not None:
-            self._ms.close()
-            self._ms = None
+        if getattr(self, "_backend_env", None) is not None:
+            self._backend_env.close()
+            self._backend_env = None
