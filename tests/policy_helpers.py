@@ -67,3 +67,23 @@ class FlakyPolicy(CountingPolicy):
         if self.fail:
             raise RuntimeError("transient failure")
         return super().predict_chunk(obs)
+
+
+class HangsOnEpisode(RandomPolicy):
+    """Blocks forever (a stand-in for a hung simulator step) in the episode whose seed is ``hang_seed``."""
+
+    def __init__(self, hang_seed: int):
+        super().__init__(0)
+        self.hang_seed = hang_seed
+        self.current = None
+
+    def _reset_episode(self, seed):
+        super()._reset_episode(seed)
+        self.current = seed
+
+    def predict_chunk(self, obs):
+        if self.current == self.hang_seed:
+            import time
+
+            time.sleep(3600)
+        return super().predict_chunk(obs)

@@ -8,7 +8,7 @@ import pytest
 import ivlr_gym
 from ivlr_gym.envs.base import episode_seed
 from ivlr_gym.evaluation import EvaluationError, EvalResult, merge_results, read_records
-from policy_helpers import CountingPolicy, CrashOnEpisode, ImageChecker, RaisesPolicy
+from policy_helpers import CountingPolicy, CrashOnEpisode, HangsOnEpisode, ImageChecker, RaisesPolicy
 
 pytestmark = pytest.mark.maniskill
 ENV = "IVLR-ManiSkill-PickCube-v0"
@@ -111,6 +111,26 @@ def test_worker_crash_is_a_failed_episode_not_a_lost_run(tmp_path):
     assert "worker process died (exit code 3)" in by_episode[1].error
     assert all(by_episode[e].error is None and by_episode[e].length == 12 for e in (0, 2, 3))
     assert len(read_records(tmp_path)) == 4
+
+
+def test_a_worker_dying_right_after_its_report_costs_no_episode(tmp_path, monkeypatch):
+    """Its report counts, and the next episode goes to a fresh worker instead of the dead one."""
+    from ivlr_gym.evaluation.runner import DIE_AFTER_REPORT_ENV
+
+    monkeypatch.setenv(DIE_AFTER_REPORT_ENV, "0")
+    result = ivlr_gym.evaluate(CountingPolicy(), ENV, episodes=4, workers=2, out_dir=tmp_path, progress=False, env_kwargs=FAST)
+    assert sorted(r.episode for r in result.records) == [0, 1, 2, 3]
+    assert all(r.error is None and r.length == 12 for r in result.records), [r.error for r in result.records]
+    assert len(read_records(tmp_path)) == 4
+
+
+def test_a_hung_episode_times_out_and_the_run_goes_on(tmp_path):
+    result = ivlr_gym.evaluate(HangsOnEpisode(episode_seed(0, 0, 1)), ENV, episodes=3, out_dir=tmp_path,
+                               episode_timeout=20, progress=False, env_kwargs=FAST)  # fmt: skip
+    by_episode = {r.episode: r for r in result.records}
+    assert sorted(by_episode) == [0, 1, 2]
+    assert "episode timed out after 20 s (worker killed)" in by_episode[1].error
+    assert by_episode[0].error is None and by_episode[2].error is None and by_episode[2].length == 12
 
 
 def test_worker_exception_raises_with_traceback():

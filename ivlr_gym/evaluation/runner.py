@@ -6,6 +6,7 @@ seed, so a rerun (or another shard, or a worker process) reproduces the same epi
 
 from __future__ import annotations
 
+import collections
 import json
 import multiprocessing as mp
 import os
@@ -40,6 +41,9 @@ class EvalOptions:
     it as a failed episode and go on. A worker process that dies is always recorded."""
     stress: tuple = ()
     """:class:`wrappers.stress.StressSpec` s applied outside the trace wrapper, in order."""
+    episode_timeout: float | None = None
+    """Seconds one episode may run in a worker before the worker is killed and the episode
+    recorded failed (None: no limit)."""
 
 
 def parse_shard(shard: str | tuple[int, int] | None) -> tuple[int, int] | None:
@@ -247,6 +251,7 @@ def evaluate(
     on_error: str = "raise",
     env_kwargs: dict[str, Any] | None = None,
     stress: Any = None,
+    episode_timeout: float | None = None,
 ) -> EvalResult:
     """Evaluate ``policy`` on ``env`` (an IVLR env or its id) with the suite's protocol.
 
@@ -260,6 +265,10 @@ def evaluate(
         on_error: ``"raise"`` or ``"record"`` (exceptions become failed episodes).
         stress: stress wrappers (:class:`wrappers.stress.StressSpec`, its text form such as
             ``"trace_mask:rate=0.3,mode=visual"``, or a list of them) applied to every episode.
+        episode_timeout: seconds an episode may take; a stuck one (a hung simulator step) is
+            killed with its worker and recorded failed, and the run goes on. Setting it runs the
+            episodes in worker processes (one when ``workers`` is 1): in-process they cannot be
+            interrupted.
     Returns:
         An :class:`EvalResult` over every episode of this evaluation (resumed ones included).
     """
@@ -278,7 +287,9 @@ def evaluate(
     sh = parse_shard(shard)
     if sh is not None:
         specs = specs[sh[0] :: sh[1]]
-    opts = EvalOptions(str(out_dir) if out_dir else None, video, storyboard, on_error, stress_specs(stress))
+    if episode_timeout is not None and episode_timeout <= 0:
+        raise ValueError(f"episode_timeout must be > 0 seconds, got {episode_timeout}")
+    opts = EvalOptions(str(out_dir) if out_dir else None, video, storyboard, on_error, stress_specs(stress), episode_timeout)
     done: dict[tuple, EpisodeRecord] = {}
     if out_dir is not None:
         out = Path(out_dir)
@@ -307,7 +318,7 @@ def evaluate(
         bar.set_postfix(success=f"{sum(r.success for r in records) / len(records):.2f}")
 
     try:
-        if todo and workers <= 1:
+        if todo and workers <= 1 and episode_timeout is None:
             env = prepare_env(env, policy, opts.stress)
             for spec in todo:
                 try:
@@ -324,7 +335,7 @@ def evaluate(
 
             wrapper = find_trace_wrapper(env)
             rebind = wrapper is not None and wrapper.trace_generator is policy
-            _run_parallel(env_id, env.spec, policy, rebind, todo, workers, opts, base, finish)
+            WorkerPool(env_id, env.spec, policy, rebind, todo, max(workers, 1), opts, base, finish).run()
     finally:
         bar.close()
     return EvalResult(records, policy_name(policy))
@@ -345,6 +356,10 @@ def _describe(exc: BaseException) -> str:
 
 
 # ---- worker processes ----------------------------------------------------------------------
+DIE_AFTER_REPORT_ENV = "IVLR_EVAL_TEST_DIE_AFTER_REPORT"
+"""Tests only: a worker exits right after reporting the episode with this index."""
+
+
 def _worker_main(env_id, env_spec, policy, rebind, opts, tasks, results) -> None:
     """One simulator per process: rebuild the env from its full spec (kwargs, TimeLimit and
     wrappers included), then run the episodes sent on ``tasks``. With ``rebind`` the policy
@@ -364,11 +379,16 @@ def _worker_main(env_id, env_spec, policy, rebind, opts, tasks, results) -> None
         spec = tasks.get()
         if spec is None:
             break
+        results.put(("begin", (asdict(spec),)))
         try:
             rec = run_episode(env, policy, spec, opts, env_id)
             results.put(("ok", (asdict(spec), asdict(rec))))
         except Exception as exc:
             results.put(("error", (asdict(spec), _describe(exc), traceback.format_exc())))
+        if os.environ.get(DIE_AFTER_REPORT_ENV) == str(spec.episode):  # test hook: die right after reporting
+            results.close()
+            results.join_thread()
+            os._exit(3)
     env.close()
 
 
@@ -377,41 +397,63 @@ class _Slot:
     proc: Any
     tasks: Any
     spec: EpisodeSpec | None = None
+    """The episode this worker holds (sent, not yet reported)."""
+    since: float | None = None
+    """When the worker began running it (its ``begin`` message), for the episode timeout."""
 
 
-def _run_parallel(env_id, env_spec, policy, rebind, todo, workers, opts, base, finish) -> None:
-    """Hand episodes to ``workers`` processes; a process that dies costs only its episode.
+class WorkerPool:
+    """Hands episodes to worker processes and keeps, per slot, which episode it holds and
+    whether the worker began it — so every episode is recorded exactly once: by its worker's
+    report, or as failed when the worker dies while running it or runs past
+    ``opts.episode_timeout`` (the worker is then killed). An episode whose worker died before
+    beginning it never ran: it goes back to the queue (twice at most). A dead worker is replaced
+    while episodes remain; results for episodes no slot holds any more are ignored."""
 
-    Before a dead worker's episode is recorded as failed the result queue is drained, so a
-    result sent just before dying still counts; results for episodes no worker holds any
-    more are ignored rather than trusted.
-    """
-    ctx = mp.get_context("spawn")
-    results = ctx.Queue()
-    pending = list(reversed(todo))
-    slots: dict[int, _Slot] = {}
+    def __init__(self, env_id, env_spec, policy, rebind, todo, workers, opts, base, finish) -> None:
+        self.ctx = mp.get_context("spawn")
+        self.results = self.ctx.Queue()
+        self.args = (env_id, env_spec, policy, rebind, opts)
+        self.env_id, self.opts, self.base, self.finish = env_id, opts, base, finish
+        self.pending = list(reversed(todo))
+        self.slots: dict[int, _Slot] = {}
+        self.workers = min(workers, len(todo))
+        self.unstarted: collections.Counter = collections.Counter()
+        """Per episode, how often a worker died holding it before beginning it."""
 
-    def start(wid: int) -> None:
-        tasks = ctx.Queue()
-        proc = ctx.Process(
-            target=_worker_main, args=(env_id, env_spec, policy, rebind, opts, tasks, results), daemon=True
-        )
+    # ---- slots ------------------------------------------------------------------------------
+    def start(self, wid: int) -> None:
+        tasks = self.ctx.Queue()
+        env_id, env_spec, policy, rebind, opts = self.args
+        proc = self.ctx.Process(target=_worker_main, args=(env_id, env_spec, policy, rebind, opts, tasks, self.results), daemon=True)
         proc.start()
-        slots[wid] = _Slot(proc, tasks)
-        feed(wid)
+        self.slots[wid] = _Slot(proc, tasks)
+        self.assign(wid)
 
-    def feed(wid: int) -> None:
-        slot = slots[wid]
-        slot.spec = pending.pop() if pending else None
+    def assign(self, wid: int) -> None:
+        """Give slot ``wid`` its next episode (None: stop) — or a fresh process if it died."""
+        slot = self.slots[wid]
+        if not slot.proc.is_alive():
+            if self.pending:
+                self.start(wid)
+            return
+        slot.spec = self.pending.pop() if self.pending else None
+        slot.since = None
         slot.tasks.put(slot.spec)
 
-    def holder(spec_dict: dict[str, Any]) -> int | None:
-        for wid, slot in slots.items():
+    def holder(self, spec_dict: dict[str, Any]) -> int | None:
+        for wid, slot in self.slots.items():
             if slot.spec is not None and asdict(slot.spec) == spec_dict:
                 return wid
         return None
 
-    def handle(kind: str, payload: Any) -> None:
+    def fail(self, wid: int, error: str) -> None:
+        slot = self.slots[wid]
+        self.finish(_failed_record(self.env_id, self.base.suite, self.base.task_names, slot.spec, error))
+        slot.spec = None
+
+    # ---- messages -----------------------------------------------------------------------------
+    def handle(self, kind: str, payload: Any) -> None:
         if kind == "fatal":
             message, tb = payload
             raise EvaluationError(
@@ -420,48 +462,76 @@ def _run_parallel(env_id, env_spec, policy, rebind, todo, workers, opts, base, f
                 f"trace_generator= to gym.make, or let evaluate() attach the policy's).\n{tb}"
             )
         spec_dict = payload[0]
-        wid = holder(spec_dict)
-        if wid is None:  # already recorded (its worker was declared dead): ignore
+        wid = self.holder(spec_dict)
+        if wid is None:  # already recorded (its worker was declared dead or timed out)
+            return
+        slot = self.slots[wid]
+        if kind == "begin":
+            slot.since = time.monotonic()
             return
         if kind == "ok":
-            finish(EpisodeRecord.from_dict(payload[1]))
-        elif opts.on_error == "raise":
+            self.finish(EpisodeRecord.from_dict(payload[1]))
+        elif self.opts.on_error == "raise":
             raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{payload[2]}")
         else:
-            finish(_failed_record(env_id, base.suite, base.task_names, EpisodeSpec(**spec_dict), payload[1]))
-        feed(wid)
+            self.finish(_failed_record(self.env_id, self.base.suite, self.base.task_names, EpisodeSpec(**spec_dict), payload[1]))
+        slot.spec = None
+        self.assign(wid)
 
-    def drain() -> None:
+    def drain(self) -> None:
         while True:
             try:
-                handle(*results.get_nowait())
+                self.handle(*self.results.get_nowait())
             except queue_mod.Empty:
                 return
 
-    for wid in range(min(workers, len(todo))):
-        start(wid)
-    try:
-        while any(s.spec is not None for s in slots.values()):
-            try:
-                handle(*results.get(timeout=0.5))
-            except queue_mod.Empty:
-                pass
-            for wid, slot in list(slots.items()):
-                if slot.spec is not None and not slot.proc.is_alive():
-                    time.sleep(0.1)  # let a result the worker sent before dying arrive
-                    drain()
-                    if slot.spec is None or slot.proc is not slots[wid].proc:
-                        continue
-                    err = f"worker process died (exit code {slot.proc.exitcode})"
-                    finish(_failed_record(env_id, base.suite, base.task_names, slot.spec, err))
+    # ---- the loop -----------------------------------------------------------------------------
+    def check_workers(self) -> None:
+        """Record the episode of a worker that died holding it, or that ran past the timeout."""
+        timeout = self.opts.episode_timeout
+        for wid, slot in list(self.slots.items()):
+            if slot.spec is None:
+                continue
+            if not slot.proc.is_alive():
+                time.sleep(0.1)  # let a result the worker sent before dying arrive
+                self.drain()
+                if slot is not self.slots[wid] or slot.spec is None:
+                    continue
+                if slot.since is None and self.unstarted[slot.spec] < 2:
+                    # it died before beginning this episode (e.g. right after its last report):
+                    # the episode never ran, so it goes back to the queue instead of failing
+                    self.unstarted[slot.spec] += 1
+                    self.pending.append(slot.spec)
                     slot.spec = None
-                    if pending:
-                        start(wid)
-    finally:
-        for slot in slots.values():
+                else:
+                    self.fail(wid, f"worker process died (exit code {slot.proc.exitcode})")
+                self.assign(wid)
+            elif timeout is not None and slot.since is not None and time.monotonic() - slot.since > timeout:
+                slot.proc.kill()
+                slot.proc.join(timeout=10)
+                self.drain()  # it may have finished just now
+                if slot is self.slots[wid] and slot.spec is not None:
+                    self.fail(wid, f"episode timed out after {timeout:g} s (worker killed)")
+                    self.assign(wid)
+
+    def run(self) -> None:
+        for wid in range(self.workers):
+            self.start(wid)
+        try:
+            while any(s.spec is not None for s in self.slots.values()):
+                try:
+                    self.handle(*self.results.get(timeout=0.5))
+                except queue_mod.Empty:
+                    pass
+                self.check_workers()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for slot in self.slots.values():
             if slot.proc.is_alive():
                 slot.tasks.put(None)
-        for slot in slots.values():
+        for slot in self.slots.values():
             slot.proc.join(timeout=10)
             if slot.proc.is_alive():
                 slot.proc.terminate()
