@@ -19,12 +19,12 @@ class CountingPolicy(RandomPolicy):
         self.resets += 1
 
 
-class CrashOnEpisode(RandomPolicy):
-    """Kills its worker process in the episode whose seed is ``crash_seed``."""
+class _OnEpisode(RandomPolicy):
+    """Random, except that ``trigger()`` runs in the episode whose seed is ``target_seed``."""
 
-    def __init__(self, crash_seed: int):
+    def __init__(self, target_seed: int):
         super().__init__(0)
-        self.crash_seed = crash_seed
+        self.target_seed = target_seed
         self.current = None
 
     def _reset_episode(self, seed):
@@ -32,10 +32,19 @@ class CrashOnEpisode(RandomPolicy):
         self.current = seed
 
     def predict_chunk(self, obs):
-        if self.current == self.crash_seed:
-            os._exit(3)
+        if self.current == self.target_seed:
+            self.trigger()
         return super().predict_chunk(obs)
 
+    def trigger(self) -> None:
+        raise NotImplementedError
+
+
+class CrashOnEpisode(_OnEpisode):
+    """Kills its worker process in the target episode."""
+
+    def trigger(self) -> None:
+        os._exit(3)
 
 class RaisesPolicy(RandomPolicy):
     def predict_chunk(self, obs):
@@ -69,21 +78,10 @@ class FlakyPolicy(CountingPolicy):
         return super().predict_chunk(obs)
 
 
-class HangsOnEpisode(RandomPolicy):
-    """Blocks forever (a stand-in for a hung simulator step) in the episode whose seed is ``hang_seed``."""
+class HangsOnEpisode(_OnEpisode):
+    """Blocks (a stand-in for a hung simulator step) in the target episode."""
 
-    def __init__(self, hang_seed: int):
-        super().__init__(0)
-        self.hang_seed = hang_seed
-        self.current = None
+    def trigger(self) -> None:
+        import time
 
-    def _reset_episode(self, seed):
-        super()._reset_episode(seed)
-        self.current = seed
-
-    def predict_chunk(self, obs):
-        if self.current == self.hang_seed:
-            import time
-
-            time.sleep(3600)
-        return super().predict_chunk(obs)
+        time.sleep(3600)
