@@ -42,12 +42,7 @@ class _Stress(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, seed=seed, **params)
         gym.Wrapper.__init__(self, env)
         self.seed = int(seed)
-        self.params = params
         self.report: dict[str, Any] = {}
-
-    def describe(self) -> dict[str, Any]:
-        """What the evaluation identity records: kind and every parameter."""
-        return {"kind": self.kind, "seed": self.seed, **self.params}
 
     def _trace_wrapper(self):
         tw = find_trace_wrapper(self.env)
@@ -68,6 +63,10 @@ class _Stress(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _info(self, info: dict[str, Any]) -> dict[str, Any]:
         info.setdefault("stress", {})[self.kind] = dict(self.report)
         return info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, self._info(info)
 
 
 class EEPerturbation(_Stress):
@@ -161,10 +160,6 @@ class TraceMask(_Stress):
         info["trace"], info["trace_unmasked"] = masked, original
         return obs, self._info(info)
 
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, self._info(info)
-
 
 class StaleTrace(_Stress):
     """After the trace is generated, move one task object (``object=None``: one drawn at
@@ -220,12 +215,9 @@ class StaleTrace(_Stress):
             moved = base.movable_objects()[name]
             self.report.update(applied=True, to=moved.tolist(), shift=float(np.linalg.norm(moved[:2] - start[:2])), attempts=attempt + 1)
             obs = self._observe(obs)
-            break  # no spot found: reported as not applied, the episode runs unstressed
+            break
+        # no spot found in 200 tries: reported as not applied, the episode runs unstressed
         return obs, self._info(info)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, self._info(info)
 
 
 STRESS = {cls.kind: cls for cls in (EEPerturbation, TraceMask, StaleTrace)}

@@ -330,7 +330,7 @@ def evaluate(
                 finish(rec)
         elif todo:
             if env.spec is None:
-                raise ValueError("workers > 1 needs an env made with gym.make (it rebuilds env.spec)")
+                raise ValueError("worker processes (workers > 1 or episode_timeout) need an env made with gym.make: they rebuild env.spec")
             from wrappers.trace import find_trace_wrapper
 
             wrapper = find_trace_wrapper(env)
