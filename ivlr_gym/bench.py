@@ -299,6 +299,7 @@ def bench_latency(
             model.to(device)
             sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
             ctx = _bench_model_inputs(instruction, 1, size)
+            live = {key: ctx.obs["image"] for key in model.config.observation_keys}  # every camera the model reads
             gen, first, decode, stages = [], [], [], []
             for r in range(repeats + 1):  # the first round warms up (allocators, kernels)
                 sync()
@@ -308,11 +309,11 @@ def bench_latency(
                 t1 = time.perf_counter()
                 context = Context(instruction, ctx.obs0, [s.caption for s in trace.stages], [s.keyframe for s in trace.stages])
                 cache = model.build_prefix(context)
-                model.decode_actions(cache, ctx.obs, ctx.state)
+                model.decode_actions(cache, live, ctx.state)
                 sync()
                 t2 = time.perf_counter()
                 for _ in range(5):
-                    model.decode_actions(cache, ctx.obs, ctx.state)
+                    model.decode_actions(cache, live, ctx.state)
                 sync()
                 t3 = time.perf_counter()
                 if r:

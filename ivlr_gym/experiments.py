@@ -271,7 +271,7 @@ def bar_chart(cells: Sequence[Cell], path: str | Path, env_id: str | None = None
     rows, settings = _ordered([c.row for c in mine]), _ordered([c.setting for c in mine])
     at = _lookup(mine)
     width = 0.8 / max(len(rows), 1)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(settings)), 4.0))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(settings)) + 2.0, 4.0))
     x = np.arange(len(settings))
     for i, row in enumerate(rows):
         rates, err, pos = [], [[], []], []
@@ -281,15 +281,15 @@ def bar_chart(cells: Sequence[Cell], path: str | Path, env_id: str | None = None
                 continue
             pos.append(x[j] + (i - (len(rows) - 1) / 2) * width)
             rates.append(100 * c.rate)
-            err[0].append(100 * (c.rate - c.low))
-            err[1].append(100 * (c.high - c.rate))
+            err[0].append(100 * max(c.rate - c.low, 0.0))  # never below 0 (float round-off at 0 % and 100 %)
+            err[1].append(100 * max(c.high - c.rate, 0.0))
         ax.bar(pos, rates, width, yerr=err, capsize=3, label=row)
     n = sorted({c.episodes for c in mine})
     ax.set_xticks(x, settings, rotation=15)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
     ax.set_title(f"{_short(env_id)}: success with 95 % Wilson intervals (n = {'/'.join(map(str, n))} per bar)")
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: bars reach 100 %
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -19,7 +19,7 @@ CELL = re.compile(r"^\d+\.\d \[\d+\.\d–\d+\.\d\] n=\d+( \(Δ [+-]\d+\.\d\))?$"
 
 def table_cells(text: str, title: str) -> list[list[str]]:
     """The body cells of the markdown table under ``title``."""
-    block = text.split(title, 1)[1].strip().split("\n\n")[0].splitlines()
+    block = text.split(title, 1)[1].split("\n", 1)[1].strip().split("\n\n")[0].splitlines()
     assert block[0].startswith("| ") and set(block[1]) <= set("|-")
     return [[c.strip() for c in line.strip("|").split("|")] for line in block[2:]]
 
