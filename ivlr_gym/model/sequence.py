@@ -118,7 +118,8 @@ class RowBuilder:
         row continues; every cached position counts as shared)."""
         self.ids = ids
         self.layout = layout
-        self._cols: dict[str, list[np.ndarray]] = {name: [] for name in _COLUMNS}
+        self._cols: dict[str, list[np.ndarray | int | float | bool]] = {name: [] for name in _COLUMNS}
+        self._lengths: list[int] = []
         self.images: list[torch.Tensor | np.ndarray] = []
         self.states: list[np.ndarray] = []
         self.flows: list[tuple[np.ndarray | torch.Tensor, np.ndarray | torch.Tensor, float]] = []
@@ -134,11 +135,17 @@ class RowBuilder:
 
     # ---- low-level pieces ---------------------------------------------------------------
     def _append(self, n: int, **cols: np.ndarray | int | float) -> int:
+        """Append ``n`` positions; a scalar column value is kept as a scalar (spread over its
+        ``n`` positions only in :meth:`columns`: rows are built per sample in the loader)."""
         start = self.length
         for name in _COLUMNS:
             value = cols.get(name, _DEFAULTS[name])
-            arr = np.asarray(value, dtype=_DTYPES[name])
-            self._cols[name].append(np.broadcast_to(arr, (n,)) if arr.ndim == 0 else arr)
+            if not isinstance(value, _SCALARS):
+                value = np.asarray(value, dtype=_DTYPES[name])
+                if value.ndim == 0:
+                    value = value.item()
+            self._cols[name].append(value)
+        self._lengths.append(n)
         self.length += n
         return start
 
@@ -245,12 +252,23 @@ class RowBuilder:
         self.action_pad.append(np.asarray(pad, dtype=bool))
 
     def columns(self) -> dict[str, np.ndarray]:
-        cols = {name: np.concatenate(parts) if parts else np.zeros(0, _DTYPES[name]) for name, parts in self._cols.items()}
+        lengths = np.asarray(self._lengths, dtype=np.int64)
+        part_of = np.repeat(np.arange(len(lengths)), lengths)  # which append each position came from
+        starts = np.cumsum(lengths) - lengths
+        cols = {}
+        for name, parts in self._cols.items():
+            scalars = np.array([0 if isinstance(p, np.ndarray) else p for p in parts], dtype=_DTYPES[name])
+            out = scalars[part_of] if len(parts) else np.zeros(0, _DTYPES[name])
+            for i, p in enumerate(parts):
+                if isinstance(p, np.ndarray):
+                    out[starts[i] : starts[i] + lengths[i]] = p
+            cols[name] = out
         for index, token in self._pending_target:
             cols["target"][index] = token
         return cols
 
 
+_SCALARS = (int, float, bool, np.integer, np.floating, np.bool_)
 _COLUMNS = ("kind", "token", "image", "patch", "tau", "segment", "block", "position", "target", "noisy")
 _DTYPES = {
     "kind": np.int64, "token": np.int64, "image": np.int64, "patch": np.int64, "tau": np.float32,

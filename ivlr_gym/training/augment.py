@@ -134,8 +134,9 @@ def shift_latent_tokens(tokens: np.ndarray, grid: int, patch: int, max_shift: in
     channels = tokens.shape[-1] // (patch * patch)
     lat = np.asarray(tokens, dtype=np.float32).reshape(grid, grid, channels, patch, patch)
     lat = lat.transpose(2, 0, 3, 1, 4).reshape(channels, size, size)
-    padded = np.pad(lat, ((0, 0), (max_shift, max_shift), (max_shift, max_shift)), mode="edge")
-    dy, dx = rng.integers(0, 2 * max_shift + 1, size=2)
-    lat = padded[:, dy : dy + size, dx : dx + size]
+    dy, dx = rng.integers(-max_shift, max_shift + 1, size=2)
+    cells = np.arange(size)
+    rows, cols = np.clip(cells + dy, 0, size - 1), np.clip(cells + dx, 0, size - 1)  # edges replicated
+    lat = lat[:, rows[:, None], cols[None, :]]
     out = lat.reshape(channels, grid, patch, grid, patch).transpose(1, 3, 0, 2, 4)
     return out.reshape(grid * grid, channels * patch * patch)
