@@ -145,8 +145,7 @@ def run_grid(
             for row in rows:
                 policy = row.build()
                 reads_trace = hasattr(policy, "generate_trace")
-                variant = getattr(getattr(policy, "model", None), "config", None)
-                variant = getattr(variant, "variant", None)
+                variant = getattr(getattr(getattr(policy, "model", None), "config", None), "variant", None)
                 for setting in settings:
                     if setting.needs_trace and not reads_trace:
                         continue
@@ -208,12 +207,13 @@ def ablation_table(cells: Sequence[Cell], setting: str = "base") -> str:
     """Table 3: the IVLR trace variants side by side (rows in the paper's order)."""
     ivlr = [c for c in cells if c.kind == "ivlr" and c.setting == setting]
     order = {v: i for i, v in enumerate(TRACE_VARIANTS)}
-    rows = sorted(_ordered([c.row for c in ivlr]), key=lambda r: order.get(next(c.variant for c in ivlr if c.row == r) or "", 99))
+    variant_of = {c.row: c.variant for c in ivlr}
+    rows = sorted(_ordered([c.row for c in ivlr]), key=lambda r: order.get(variant_of[r] or "", 99))
     envs = _ordered([c.env_id for c in ivlr])
     at = _lookup(ivlr)
     lines = ["| Variant | Trace | " + " | ".join(_short(e) for e in envs) + " |", "|---|---" + "|---" * len(envs) + "|"]
     for row in rows:
-        variant = next(c.variant for c in ivlr if c.row == row)
+        variant = variant_of[row]
         trace = {"full": "text + keyframes", "text_only": "text", "vision_only": "keyframes", "no_trace": "none"}.get(variant or "", "?")
         lines.append(f"| {row} | {trace} | " + " | ".join(at[(row, e, setting)].text() if (row, e, setting) in at else "–" for e in envs) + " |")
     missing = [v for v in TRACE_VARIANTS if v not in {c.variant for c in ivlr}]

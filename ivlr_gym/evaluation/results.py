@@ -206,6 +206,11 @@ class EvalResult:
         return cls(read_records(folder), policy_name)
 
 
+def identity_differences(a: dict[str, Any], b: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """Fields where two evaluation identities (``config.json``) differ: field → (a's, b's)."""
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
 def _check_same_evaluation(folders: list[Path]) -> None:
     """Shards merge only if their ``config.json`` (the evaluation identity) agree."""
     configs = [(f, json.loads((f / "config.json").read_text())) for f in folders if (f / "config.json").is_file()]
@@ -213,9 +218,9 @@ def _check_same_evaluation(folders: list[Path]) -> None:
         return
     first, ref = configs[0]
     for folder, cfg in configs[1:]:
-        diff = sorted(k for k in set(ref) | set(cfg) if ref.get(k) != cfg.get(k))
+        diff = identity_differences(ref, cfg)
         if diff:
-            detail = "; ".join(f"{k}: {ref.get(k)!r} vs {cfg.get(k)!r}" for k in diff)
+            detail = "; ".join(f"{k}: {a!r} vs {b!r}" for k, (a, b) in diff.items())
             raise ValueError(f"cannot merge {folder} into {first}: they are different evaluations ({detail})")
 
 

@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv, episode_seed
-from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, read_records
+from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, identity_differences, read_records
 
 DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
 """Trials per task of each suite's official protocol (ManiSkill: 50, like LIBERO)."""
@@ -226,7 +226,7 @@ def _check_config(out_dir: Path, config: dict[str, Any]) -> None:
     path = out_dir / "config.json"
     if path.exists():
         old = json.loads(path.read_text())
-        clash = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
+        clash = identity_differences(old, config)
         if clash:
             raise ValueError(
                 f"{out_dir} holds results of another evaluation (differs in {clash}); "
