@@ -345,7 +345,12 @@ def main(what: str, args: Any) -> int:
     if what == "train":
         from ivlr_gym.bench_train import bench_train
 
-        _print_rows(bench_train(args.demos, pairs=args.pairs, memory_demos=args.memory_demos))
+        _print_rows(bench_train(args.demos or "demos/stackcube/stackcube_64.hdf5", pairs=args.pairs, memory_demos=args.memory_demos))
+        return 0
+    if what == "lerobot":
+        from ivlr_gym.bench_lerobot import bench_lerobot
+
+        _print_rows(bench_lerobot(args.demos or "demos/pushcube/pushcube_64.hdf5", pairs=args.pairs))
         return 0
     if what == "latency":
         presets = args.preset.split(",") if getattr(args, "preset", None) else ["tiny"]

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import sys
+from pathlib import Path
 from typing import Any, Sequence
 
 POLICIES = {
@@ -154,8 +156,31 @@ def _cmd_traces_build(args: argparse.Namespace) -> int:
     report = build_traces(
         args.file, out_jsonl=args.out, captioner=args.captioner, min_interval=args.min_interval,
         camera=args.camera, view_transform=args.view_transform, vlm_path=args.vlm_path,
+        lerobot_mapping=_lerobot_mapping(args.lerobot_mapping),
     )  # fmt: skip
     print(report.summary())
+    return 0
+
+
+def _lerobot_mapping(spec: str | None) -> Any:
+    """``--lerobot-mapping``: a known mapping's name or a JSON file of LeRobotMapping fields."""
+    if spec is None or not spec.endswith(".json"):
+        return spec
+    return json.loads(Path(spec).read_text())
+
+
+def _cmd_convert_lerobot(args: argparse.Namespace) -> int:
+    from ivlr_gym.data.demo import read_demos
+    from ivlr_gym.data.lerobot import write_lerobot
+    from ivlr_gym.data.video import VideoEncoding
+
+    demos = read_demos(args.demos)
+    root = write_lerobot(
+        args.out, demos, fps=args.fps, video=not args.images, encoding=VideoEncoding(codec=args.codec),
+        robot_type=args.robot_type, overwrite=args.overwrite,
+    )  # fmt: skip
+    frames = sum(len(next(iter(d.obs.values()))) for d in demos)
+    print(f"{len(demos)} demos, {frames} frames → {root} (LeRobotDataset v3.0, cameras as {'PNG' if args.images else 'mp4 ' + args.codec})")
     return 0
 
 
@@ -208,8 +233,9 @@ def _add_data_commands(sub: Any) -> None:
     co.set_defaults(fn=_cmd_collect)
 
     def build_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("file", help="demo .hdf5")
-        p.add_argument("--out", default=None, help="output .jsonl (default traces.jsonl beside the file)")
+        p.add_argument("file", help="demo .hdf5 or LeRobotDataset folder")
+        p.add_argument("--out", default=None, help="output .jsonl (default traces.jsonl beside the file, or inside the folder)")
+        p.add_argument("--lerobot-mapping", default=None, help="LeRobotDataset: a known mapping (lerobot-libero, openpi-libero) or a .json of LeRobotMapping fields (default: detected)")
         p.add_argument("--captioner", default=None, help="privileged (default) or vlm (needs --vlm-path)")
         p.add_argument("--vlm-path", default=None, help="local model folder of --captioner vlm (e.g. Qwen2.5-VL)")
         p.add_argument("--min-interval", type=int, default=None, help="UVD minimum stage length (frames)")
@@ -227,6 +253,18 @@ def _add_data_commands(sub: Any) -> None:
     sh.add_argument("--out", required=True, help="PNG path")
     sh.add_argument("--traces", default=None, help="traces .jsonl (default traces.jsonl beside the file)")
     sh.set_defaults(fn=_cmd_traces_show)
+
+    cv = sub.add_parser("convert", help="convert demos to another format")
+    cvs = cv.add_subparsers(dest="convert_command", required=True)
+    lr = cvs.add_parser("lerobot", help="demo .hdf5 (LIBERO/ManiSkill layout) → LeRobotDataset v3.0 folder")
+    lr.add_argument("demos", help="demo .hdf5 (or a LeRobotDataset folder, re-written as v3.0)")
+    lr.add_argument("out", help="output folder")
+    lr.add_argument("--fps", type=int, default=None, help="frames per second (default: the demos' own, else 20)")
+    lr.add_argument("--images", action="store_true", help="store cameras as PNG in the parquet (lossless) instead of mp4")
+    lr.add_argument("--codec", default="libsvtav1", help="video encoder (default libsvtav1, LeRobot's; libx264 also works)")
+    lr.add_argument("--robot-type", default=None, help="info.json robot_type (e.g. panda)")
+    lr.add_argument("--overwrite", action="store_true")
+    lr.set_defaults(fn=_cmd_convert_lerobot)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -272,10 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
     mg.set_defaults(fn=_cmd_merge)
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    bn.add_argument("what", choices=["env", "model", "collect", "train", "latency"])
+    bn.add_argument("what", choices=["env", "model", "collect", "train", "latency", "lerobot"])
     bn.add_argument("--preset", default=None, help="latency: comma-separated presets (default tiny; showo2-1.5b is slow on a CPU)")
     bn.add_argument("--checkpoint", default=None, help="latency: time this checkpoint instead of a preset")
-    bn.add_argument("--demos", default="demos/stackcube/stackcube_64.hdf5", help="train: demo file with traces.jsonl beside it")
+    bn.add_argument(
+        "--demos", default=None,
+        help="train/lerobot: demo file with traces.jsonl beside it (default demos/stackcube/stackcube_64.hdf5 for train, demos/pushcube/pushcube_64.hdf5 for lerobot)",
+    )  # fmt: skip
     bn.add_argument("--pairs", type=int, default=6, help="train: timing pairs per ratio")
     bn.add_argument(
         "--memory-demos", type=int, default=500, help="train: demos of the peak-memory run (0: skip it)"

@@ -307,16 +307,20 @@ def read_demos(
     keys: Sequence[str] | None = None,
     ids: Sequence[str] | None = None,
     instruction: str | None = None,
+    lerobot_mapping: Any = None,
 ) -> list[Demo]:
-    """Read every demo of a LIBERO/robomimic or ManiSkill3 file (the layout is detected).
+    """Read every demo of a LIBERO/robomimic or ManiSkill3 file or a LeRobotDataset folder
+    (the layout is detected).
 
     Args:
-        path: ``.hdf5``/``.h5`` file.
+        path: ``.hdf5``/``.h5`` file, or a LeRobotDataset root (:mod:`ivlr_gym.data.lerobot`).
         keys: observation keys to load (``None``: all). A key also selects everything under
             it (``"sensor_data/base_camera"``); skipping cameras makes reading much faster.
         ids: demo ids to load, in file order (``None``: all).
         instruction: overrides the instruction read from the file (ManiSkill files have none;
             they default to ivlr-gym's instruction for the env id).
+        lerobot_mapping: for a LeRobotDataset, a ``LeRobotMapping``, the name of a known one or
+            a dict (None: detected from the feature names).
 
     Raises:
         FileNotFoundError: ``path`` (or a ManiSkill file's ``.json``) does not exist.
@@ -324,12 +328,17 @@ def read_demos(
             message names the file and the key.
     """
     path = Path(path)
-    with _open(path, "r") as f:
-        kind = _layout(f, path)
-        if kind == "libero":
-            demos = _read_libero(f, path, keys, ids)
-        else:
-            demos = _read_maniskill(f, path, keys, ids)
+    if path.is_dir():
+        from ivlr_gym.data.lerobot import read_lerobot
+
+        demos = read_lerobot(path, keys=keys, ids=ids, mapping=lerobot_mapping)
+    else:
+        with _open(path, "r") as f:
+            kind = _layout(f, path)
+            if kind == "libero":
+                demos = _read_libero(f, path, keys, ids)
+            else:
+                demos = _read_maniskill(f, path, keys, ids)
     if ids is not None:
         missing = sorted(set(ids) - {d.demo_id for d in demos})
         if missing:
@@ -341,8 +350,12 @@ def read_demos(
 
 
 def demo_ids(path: str | Path) -> list[str]:
-    """The demo ids in ``path`` (file order) without loading any array."""
+    """The demo ids in ``path`` (file order, or a LeRobotDataset's) without loading any array."""
     path = Path(path)
+    if path.is_dir():
+        from ivlr_gym.data.lerobot import lerobot_demo_ids
+
+        return lerobot_demo_ids(path)
     with _open(path, "r") as f:
         if _layout(f, path) == "libero":
             data = f["data"]
@@ -350,11 +363,43 @@ def demo_ids(path: str | Path) -> list[str]:
         return [name for name, _ in _maniskill_episodes(path, f)[1]]
 
 
+def demo_obs_keys(path: str | Path, lerobot_mapping: Any = None) -> list[str]:
+    """The observation keys of the first demo in ``path`` (file or LeRobotDataset), no array read."""
+    path = Path(path)
+    if path.is_dir():
+        from ivlr_gym.data.lerobot import lerobot_obs_keys
+
+        return lerobot_obs_keys(path, lerobot_mapping)
+    with _open(path, "r") as f:
+        if _layout(f, path) == "libero":
+            data = f["data"]
+            names = _demo_names(data)
+            return sorted(_leaf_names(data[names[0]]["obs"])) if names else []
+        name = _maniskill_episodes(path, f)[1][0][0]
+        obs = f[name].get("obs")
+        return sorted(_leaf_names(obs)) if obs is not None and hasattr(obs, "visititems") else ["state"]
+
+
+def data_identity(path: str | Path) -> dict[str, Any]:
+    """What makes a demo source's contents what they are, for caches keyed on it."""
+    path = Path(path)
+    if path.is_dir():
+        from ivlr_gym.data.lerobot import source_identity
+
+        return source_identity(path)
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
 def _open(path: Path, mode: str) -> "h5py.File":
     import h5py
 
     if mode == "r" and not path.exists():
         raise FileNotFoundError(f"{path} does not exist; write it with ivlr_gym.data.write_demos")
+    if path.is_dir():
+        raise DemoFormatError(
+            f"{path} is a folder without meta/info.json: neither an HDF5 demo file nor a LeRobotDataset"
+        )
     try:
         return h5py.File(path, mode)
     except OSError as exc:

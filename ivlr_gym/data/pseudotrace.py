@@ -58,8 +58,10 @@ def normalize_view(frames: np.ndarray, transform: str) -> np.ndarray:
 
 
 def default_traces_path(h5_path: str | Path) -> Path:
-    """``traces.jsonl`` beside the HDF5 file."""
-    return Path(h5_path).with_name(TRACES_FILE)
+    """``traces.jsonl`` beside the HDF5 file, or inside a LeRobotDataset folder (which LeRobot
+    ignores: it reads only meta/, data/ and videos/)."""
+    path = Path(h5_path)
+    return path / TRACES_FILE if path.is_dir() else path.with_name(TRACES_FILE)
 
 
 @dataclass
@@ -136,8 +138,10 @@ def build_traces(
     ids: Sequence[str] | None = None,
     filter_config: FilterConfig | None = None,
     vlm_path: str | Path | None = None,
+    lerobot_mapping: Any = None,
 ) -> TraceBuildReport:
-    """Annotate every demo of ``h5_path`` and write ``traces.jsonl`` (overwritten).
+    """Annotate every demo of ``h5_path`` (an HDF5 file or a LeRobotDataset folder) and write
+    ``traces.jsonl`` (overwritten).
 
     Args:
         out_jsonl: default ``traces.jsonl`` beside the HDF5.
@@ -151,6 +155,8 @@ def build_traces(
         view_transform: a :data:`VIEW_TRANSFORMS` entry applied before UVD and captioning.
         vlm_path: local model folder of the ``"vlm"`` captioner
             (:class:`ivlr_gym.data.vlm_captioner.VLMCaptioner`).
+        lerobot_mapping: how a LeRobotDataset's features map to cameras/state/action
+            (:func:`ivlr_gym.data.read_demos`); None detects it.
     """
     if view_transform not in VIEW_TRANSFORMS:
         raise ValueError(f"unknown view transform {view_transform!r}; use one of {VIEW_TRANSFORMS}")
@@ -169,7 +175,7 @@ def build_traces(
     report = TraceBuildReport(out_path=str(out))
     tmp = out.with_suffix(out.suffix + ".partial")
     with tmp.open("w") as f:
-        for demo in read_demos(h5_path, ids=ids):
+        for demo in read_demos(h5_path, ids=ids, lerobot_mapping=lerobot_mapping):
             line = trace_line(demo, cap, embedder, cfg, camera, view_transform, filter_config)
             line["source"] = str(Path(h5_path).name)
             f.write(json.dumps(line) + "\n")
@@ -200,7 +206,7 @@ def read_trace_lines(jsonl: str | Path) -> list[dict[str, Any]]:
 
 
 def load_traces(
-    jsonl: str | Path, h5_path: str | Path, ids: Sequence[str] | None = None
+    jsonl: str | Path, h5_path: str | Path, ids: Sequence[str] | None = None, lerobot_mapping: Any = None
 ) -> list[tuple[Demo, Trace]]:
     """(Demo, Trace) pairs; each stage's keyframe is cut from the demo's (normalised) frames."""
     lines = read_trace_lines(jsonl)
@@ -210,7 +216,7 @@ def load_traces(
         missing = wanted - {line["demo_id"] for line in lines}
         if missing:
             raise TraceFormatError(f"{jsonl} has no trace for demo(s) {sorted(missing)}")
-    demos = {d.demo_id: d for d in read_demos(h5_path, ids=[line["demo_id"] for line in lines])}
+    demos = {d.demo_id: d for d in read_demos(h5_path, ids=[line["demo_id"] for line in lines], lerobot_mapping=lerobot_mapping)}
     out = []
     for line in lines:
         demo = demos[line["demo_id"]]

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 import torch
 
-from ivlr_gym.data.demo import Demo, DemoFormatError, read_demos
+from ivlr_gym.data.demo import Demo, DemoFormatError, data_identity, demo_obs_keys, read_demos
 from ivlr_gym.errors import TraceFormatError
 from ivlr_gym.model.ivlr import pad_chunk
 from ivlr_gym.model.sequence import PackedBatch, RowBuilder, StageInput, collate
@@ -125,9 +125,11 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
     from ivlr_gym.data.pseudotrace import default_traces_path, read_trace_lines
 
     path = Path(cfg.demos)
-    if not path.is_file():
-        raise FileNotFoundError(f"demo file {path} does not exist; collect demos with `ivlr-gym collect`")
-    demos = read_demos(path, keys=_state_keys(path), ids=cfg.demo_ids)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"demos {path} do not exist; collect demos with `ivlr-gym collect` or give a LeRobotDataset folder"
+        )
+    demos = read_demos(path, keys=_state_keys(path, cfg), ids=cfg.demo_ids, lerobot_mapping=cfg.lerobot_mapping)
     if not demos:
         raise DataError(f"{path} holds no demos")
     traces: dict[str, dict] = {}
@@ -167,30 +169,21 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
     return episodes
 
 
-def _state_keys(path: Path) -> list[str]:
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        data = f.get("data")
-        first = next(iter(data), None) if data is not None else None
-        obs = data[first].get("obs") if first is not None else None
-        keys = sorted(obs) if obs is not None else []
+def _state_keys(path: Path, cfg: DataConfig) -> list[str]:
+    keys = demo_obs_keys(path, cfg.lerobot_mapping)
     missing = [k for k in STATE_SOURCES if k not in keys]
     if missing:
         raise DataError(
             f"{path}: demos have no {missing} (obs keys: {keys}); training reads the harness state from "
-            "ee_states + gripper_states — use files written by `ivlr-gym collect` or the original LIBERO HDF5 files"
+            "ee_states + gripper_states — use files written by `ivlr-gym collect`, the original LIBERO HDF5 "
+            "files, or a LeRobotDataset whose mapping has a state_layout"
         )
     return list(STATE_SOURCES)
 
 
-def camera_source(path: str | Path, obs_key: str) -> str:
+def camera_source(path: str | Path, obs_key: str, lerobot_mapping: str | dict | None = None) -> str:
     """The demo-file key holding harness camera ``obs_key`` (see :data:`CAMERA_SOURCES`)."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        first = next(iter(f["data"]))
-        keys = sorted(f["data"][first]["obs"])
+    keys = demo_obs_keys(path, lerobot_mapping)
     for candidate in CAMERA_SOURCES.get(obs_key, (obs_key,)):
         if candidate in keys:
             return candidate
@@ -204,11 +197,6 @@ def normalisation_stats(arrays: Sequence[np.ndarray]) -> tuple[np.ndarray, np.nd
 
 
 # ---- the latent cache ----------------------------------------------------------------------
-def _file_identity(path: Path) -> dict:
-    st = path.stat()
-    return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
-
-
 def module_digest(module: torch.nn.Module) -> str:
     """Hash of a module's parameters and buffers (what makes its outputs what they are)."""
     h = hashlib.sha256()
@@ -252,7 +240,7 @@ class LatentCache:
         from tqdm.auto import tqdm
 
         path = Path(cfg.demos)
-        source = camera_source(path, obs_key)
+        source = camera_source(path, obs_key, cfg.lerobot_mapping)
         key = {
             "codec": model.codec.config_dict(),
             "codec_weights": module_digest(model.codec),
@@ -260,7 +248,7 @@ class LatentCache:
             "patch_size": model.config.patch_size,
             "camera": source,
             "image_convention": cfg.image_convention,
-            "file": _file_identity(path),
+            "file": data_identity(path),
             "demos": hashlib.sha256(" ".join(e.demo_id for e in episodes).encode()).hexdigest()[:16],
         }
         digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -277,7 +265,7 @@ class LatentCache:
         conventions = {e.demo_id: e.convention for e in episodes}
         bar = tqdm(total=total, disable=not progress, desc=f"latents {obs_key}", unit="frame")
         for chunk in _chunks([e.demo_id for e in episodes], 8):
-            for demo in read_demos(path, keys=[source], ids=chunk):
+            for demo in read_demos(path, keys=[source], ids=chunk, lerobot_mapping=cfg.lerobot_mapping):
                 frames = convert_frames(demo.obs[source], conventions[demo.demo_id], cfg.image_convention)
                 for i in range(0, len(frames), batch):
                     out[offset + i : offset + i + len(frames[i : i + batch])] = (
@@ -326,7 +314,7 @@ def fit_codec(model: "IVLRModel", cfg: DataConfig, episodes: Sequence[Episode], 
         "image_size": model.config.image_size,
         "cameras": list(model.config.observation_keys),
         "convention": cfg.image_convention,
-        "file": _file_identity(path),
+        "file": data_identity(path),
         "fit": [cfg.codec_fit_steps, cfg.codec_fit_frames, cfg.codec_fit_batch, cfg.codec_fit_lr, seed],
     }
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -335,12 +323,12 @@ def fit_codec(model: "IVLRModel", cfg: DataConfig, episodes: Sequence[Episode], 
         codec.load_state_dict(load_file(str(cached)))
         return {"fitted": True, "cached": str(cached)}
     rng = np.random.default_rng(seed)
-    sources = [camera_source(path, k) for k in model.config.observation_keys]
+    sources = [camera_source(path, k, cfg.lerobot_mapping) for k in model.config.observation_keys]
     per_demo = max(1, cfg.codec_fit_frames // (len(episodes) * len(sources)))
     conventions = {e.demo_id: e.convention for e in episodes}
     frames = []
     for chunk in _chunks([e.demo_id for e in episodes], 16):
-        for demo in read_demos(path, keys=sources, ids=chunk):
+        for demo in read_demos(path, keys=sources, ids=chunk, lerobot_mapping=cfg.lerobot_mapping):
             for src in sources:
                 cam = demo.obs[src]
                 pick = np.sort(rng.choice(len(cam), size=min(per_demo, len(cam)), replace=False))
