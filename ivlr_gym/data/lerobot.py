@@ -305,9 +305,9 @@ def lerobot_demo_ids(root: str | Path) -> list[str]:
     return [meta.demo_id(i) for i in range(len(meta.episodes))]
 
 
-def lerobot_obs_keys(root: str | Path, mapping: LeRobotMapping | str | None = None) -> list[str]:
+def lerobot_obs_keys(root: "str | Path | LeRobotInfo", mapping: LeRobotMapping | str | dict | None = None) -> list[str]:
     """The Demo observation keys reading this folder gives (no frame decoded)."""
-    meta = read_info(root)
+    meta = root if isinstance(root, LeRobotInfo) else read_info(root)
     if meta.ivlr is not None:
         first = meta.ivlr[0] if meta.ivlr else {"obs": {}, "state": {}}
         return sorted(set(first["obs"].values()) | set(first.get("state", {})))
@@ -426,7 +426,13 @@ def read_lerobot(
         order = sorted(index[d] for d in set(ids))
     else:
         order = list(range(len(meta.episodes)))
-    reader = _Reader(meta, None if meta.ivlr is not None else resolve_mapping(meta, mapping), keys, order)
+    mapping = None if meta.ivlr is not None else resolve_mapping(meta, mapping)
+    if keys is not None:
+        have = lerobot_obs_keys(meta, mapping)
+        unknown = [k for k in keys if k not in have and not any(h.startswith(k + "/") for h in have)]
+        if unknown:
+            raise LeRobotFormatError(f"{meta.root} has no observation(s) {unknown}; keys there: {have}")
+    reader = _Reader(meta, mapping, keys, order)
     try:
         return [reader.demo(i) for i in order]
     finally:
@@ -495,8 +501,10 @@ class _Reader:
 
     def _mapped_demo(self, ep: _Episode) -> Demo:
         m, feats = self.mapping, self.meta.features
-        cams = {f: k for f, k in m.cameras.items() if f in feats and self._wanted(k)}
-        cams = {f: k for f, k in cams.items() if k not in list(cams.values())[: list(cams).index(f)]}  # first of duplicates
+        cams: dict[str, str] = {}
+        for f, k in m.cameras.items():  # several features may name one camera: the first present wins
+            if f in feats and self._wanted(k) and k not in cams.values():
+                cams[f] = k
         vectors = {m.action: None}
         if m.state is not None:
             vectors[m.state] = None
