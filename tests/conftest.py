@@ -26,9 +26,11 @@ class FakeSuiteEnv(SuiteEnv):
     suite = "Fake"
     has_wrist = False
 
-    def __init__(self, success_at: int = 5, max_episode_steps: int = 10, tasks: int = 2):
-        super().__init__([f"task{i}" for i in range(tasks)], None, (16, 16), max_episode_steps)
+    def __init__(self, success_at: int = 5, max_episode_steps: int = 10, tasks: int = 2,
+                 success_until: int | None = None, success_rule: str | None = None):
+        super().__init__([f"task{i}" for i in range(tasks)], None, (16, 16), max_episode_steps, success_rule=success_rule)
         self.success_at = success_at
+        self.success_until = success_until  # success holds on steps [success_at, success_until): done, then undone
         self.renders = 0
 
     def _instruction(self, task_id: int) -> str:
@@ -48,7 +50,7 @@ class FakeSuiteEnv(SuiteEnv):
         return {"image": np.full((16, 16, 3), self.t % 256, np.uint8)}
 
     def _success(self) -> bool:
-        return self.t >= self.success_at
+        return self.t >= self.success_at and (self.success_until is None or self.t < self.success_until)
 
     def _perturb_eef(self, delta: np.ndarray) -> np.ndarray:
         return delta

@@ -6,6 +6,13 @@ must behave the same on every suite: action validation, the step budget, the epi
 identity derived from ``(task_id, episode, seed)``, success/termination semantics and
 render-on-demand.
 
+Success rule (``success_rule=``, one of :data:`SUCCESS_RULES`): ``first`` ends the episode at
+the first successful step (LIBERO's official loop; ManiSkill's envs terminate on success too);
+``end`` runs the whole budget and scores the final step (SimplerEnv's official evaluator);
+``once`` runs the whole budget and scores any step (ManiSkill's ``success_once`` with
+terminations ignored). ``info["success"]`` is the episode's success under the rule so far,
+``info["success_once"]`` whether any step succeeded, ``info["success_now"]`` this step's.
+
 Render on demand: rendering is most of a step's cost on a CPU (≈ 75 ms per LIBERO camera
 against ≈ 15 ms of physics). ``request_images(False)`` makes the following steps skip the
 cameras; their ``image``/``wrist_image`` entries are then all zeros and
@@ -51,6 +58,10 @@ class ObjectLayout:
     region: tuple[np.ndarray, np.ndarray]
 
 
+SUCCESS_RULES = ("first", "end", "once")
+"""See the module docstring."""
+
+
 def episode_seed(base_seed: int, task_id: int, episode: int) -> int:
     """A seed that depends only on the episode's identity, never on how many resets ran."""
     return int(np.random.SeedSequence([base_seed, task_id, episode]).generate_state(1)[0])
@@ -71,6 +82,8 @@ class SuiteEnv(gym.Env):
     """Whether ``info["grasp"]`` is meaningful (SimplerEnv and ManiSkill report grasping)."""
     pos_scale: float = 0.05
     """Metres of end-effector motion per unit of normalised Δposition action."""
+    default_success_rule: str = "first"
+    """The suite's official rule (:data:`SUCCESS_RULES`), used unless ``success_rule`` is given."""
 
     def __init__(
         self,
@@ -79,7 +92,12 @@ class SuiteEnv(gym.Env):
         image_size: tuple[int, int] | int,
         max_episode_steps: int,
         render_mode: str | None = "rgb_array",
+        success_rule: str | None = None,
     ) -> None:
+        rule = success_rule or self.default_success_rule
+        if rule not in SUCCESS_RULES:
+            raise ValueError(f"success_rule={success_rule!r}; choose one of {SUCCESS_RULES} (see ivlr_gym.envs.base)")
+        self.success_rule = rule
         if isinstance(image_size, int):
             image_size = (image_size, image_size)
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -101,6 +119,7 @@ class SuiteEnv(gym.Env):
         self._elapsed = 0
         self._render_next = True
         self._grasped_ever = False
+        self._success_once = False
         self._last_gripper = -1.0
         self._last_images: dict[str, np.ndarray] = {}
         self._instruction_bytes = np.zeros(INSTRUCTION_BYTES, np.uint8)
@@ -185,11 +204,12 @@ class SuiteEnv(gym.Env):
         self._instruction_bytes = encode_text(self.instruction, INSTRUCTION_BYTES)
         self._elapsed = 0
         self._grasped_ever = False
+        self._success_once = False
         self._last_gripper = -1.0
         self._reset_backend(self.episode)
         self._render_next = True
         obs = self._observation()
-        return obs, self._info(success=False)
+        return obs, self._info(success=False, now=False)
 
     def step(self, action):
         if self.episode is None:
@@ -198,12 +218,15 @@ class SuiteEnv(gym.Env):
         self._last_gripper = float(act[6])
         self._backend_step(act)
         self._elapsed += 1
-        success = bool(self._success())
+        now = bool(self._success())
+        self._success_once = self._success_once or now
         grasp = self._grasping()
         self._grasped_ever = self._grasped_ever or grasp
         obs = self._observation()
-        truncated = (not success) and self._elapsed >= self.max_episode_steps
-        return obs, float(success), success, truncated, self._info(success=success)
+        terminated = now and self.success_rule == "first"
+        truncated = (not terminated) and self._elapsed >= self.max_episode_steps
+        success = self._success_once if self.success_rule == "once" else now
+        return obs, float(now), terminated, truncated, self._info(success=success, now=now)
 
     def render(self):
         if "image" not in self._last_images:
@@ -227,10 +250,12 @@ class SuiteEnv(gym.Env):
     def _image_keys(self) -> tuple[str, ...]:
         return ("image", "wrist_image") if self.has_wrist else ("image",)
 
-    def _info(self, success: bool) -> dict[str, Any]:
+    def _info(self, success: bool, now: bool) -> dict[str, Any]:
         assert self.episode is not None
         info = {
             "success": success,
+            "success_once": self._success_once,
+            "success_now": now,
             "task_id": self.episode.task_id,
             "task_name": self.task_name,
             "episode": self.episode.episode,

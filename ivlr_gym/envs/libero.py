@@ -71,6 +71,7 @@ class LiberoEnv(SuiteEnv):
         step_budget: int | None = None,
         settle_steps: int = SETTLE_STEPS,
         render_mode: str | None = "rgb_array",
+        success_rule: str | None = None,
     ) -> None:
         if suite not in LIBERO_SUITES:
             raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(LIBERO_SUITES)}")
@@ -89,6 +90,7 @@ class LiberoEnv(SuiteEnv):
             image_size,
             step_budget or self.spec_suite.max_episode_steps,
             render_mode,
+            success_rule,
         )
         self._sim = None  # libero OffScreenRenderEnv of the loaded task
         self._sim_task: int | None = None

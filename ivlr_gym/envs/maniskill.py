@@ -147,6 +147,7 @@ class ManiSkillEnv(SuiteEnv):
         render_mode: str | None = "rgb_array",
         deterministic_reset: bool = True,
         instruction: str | None = None,
+        success_rule: str | None = None,
         **backend_kwargs: Any,
     ) -> None:
         """``instruction``: the task's language instruction (required for a task outside
@@ -160,7 +161,7 @@ class ManiSkillEnv(SuiteEnv):
         self.suite = f"ManiSkill-{task.split('-v')[0]}"
         self.has_wrist = wrist
         budget = step_budget or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
-        super().__init__([task.split("-v")[0]], task_id, image_size, budget, render_mode)
+        super().__init__([task.split("-v")[0]], task_id, image_size, budget, render_mode, success_rule)
         self._backend_kwargs = backend_kwargs
         self._backend_env = None  # built on first use: see ``_ms``
         self._info_raw: dict[str, Any] = {}

@@ -2,9 +2,10 @@
 
 Protocol: 24 episodes per task (episode i is the twin's official setup ``episode_id`` i),
 60 control steps (eggplant 120) at 5 Hz, success and grasp (``is_src_obj_grasped`` ever true)
-both reported. Like every suite here an episode ends at the first success; SimplerEnv's own
-scripts run the full budget and score the final step — a policy that succeeds and then knocks
-the object off counts as a success here. The tasks need ManiSkill's downloaded
+both reported. Success follows SimplerEnv's own evaluator by default
+(``success_rule="end"``): the episode runs its whole budget and the final step is scored, so a
+policy that succeeds and then knocks the object off fails; ``success_rule="first"`` ends at the
+first success instead, and every record also carries ``success_once``. The tasks need ManiSkill's downloaded
 assets (``bridge_v2_real2sim`` scenes and the ``widowx250s`` robot). Without them
 ``gym.make`` raises :class:`MissingAssetsError` naming the command that fetches them —
 before ManiSkill would prompt on stdin — and removes the empty folder a failed download
@@ -95,6 +96,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
     control_mode = "arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos"
     pos_scale = POS_SCALE
     camera_keys = {"image": "3rd_view_camera"}
+    default_success_rule = "end"  # SimplerEnv's evaluator scores the final step
 
     def __init__(
         self,
@@ -103,6 +105,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
         image_size: int | tuple[int, int] = 128,
         step_budget: int | None = None,
         render_mode: str | None = "rgb_array",
+        success_rule: str | None = None,
         **backend_kwargs: Any,
     ) -> None:
         if task not in SIMPLER_TASKS:
@@ -117,6 +120,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
             step_budget=step_budget or budget,
             render_mode=render_mode,
             instruction=instruction,
+            success_rule=success_rule,
             **backend_kwargs,
         )
         self.suite = f"SimplerWidowX-{task}"

@@ -24,8 +24,14 @@ class EpisodeRecord:
     episode: int
     seed: int
     success: bool
+    """Under the env's ``success_rule`` (``ivlr_gym.envs.base.SUCCESS_RULES``)."""
     length: int
     grasp: bool | None = None
+    success_once: bool | None = None
+    """Some step succeeded (ManiSkill's ``success_once``)."""
+    success_at_end: bool | None = None
+    """The final step succeeded (ManiSkill's ``success_at_end``; SimplerEnv's official score)."""
+    success_rule: str | None = None
     trace_seconds: float | None = None
     policy_ms_per_step: float | None = None
     wall_seconds: float = 0.0
@@ -80,6 +86,19 @@ def _num(x: float | None, fmt: str) -> str:
     return "–" if x is None else format(x, fmt)
 
 
+def _rate(records: list["EpisodeRecord"], attr: str) -> float | None:
+    """Mean of a boolean record field over the records that have it."""
+    vals = [getattr(r, attr) for r in records if getattr(r, attr) is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+RULE_NOTES = {
+    "first": "an episode ends at its first success",
+    "end": "the whole budget runs and the final step is scored",
+    "once": "the whole budget runs and any successful step counts",
+}
+
+
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     """95 % Wilson score interval of a success rate (sound at 0 and n successes, unlike the
     normal approximation)."""
@@ -96,8 +115,8 @@ def comparison_table(results: Iterable["EvalResult"]) -> str:
     """Markdown, one row per policy: successes / episodes, rate with its 95 % Wilson interval,
     grasp rate, mean episode length, trace-generation seconds, policy ms per step."""
     lines = [
-        "| Policy | Success | Rate (%) | 95 % CI (%) | Grasp (%) | Mean length | Trace (s) | Policy (ms/step) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Policy | Success | Rate (%) | 95 % CI (%) | Rule | Grasp (%) | Mean length | Trace (s) | Policy (ms/step) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for res in results:
         k, n = sum(r.success for r in res.records), len(res.records)
@@ -105,7 +124,7 @@ def comparison_table(results: Iterable["EvalResult"]) -> str:
         grasps = [r.grasp for r in res.records if r.grasp is not None]
         lines.append(
             f"| {res.policy_name} | {k}/{n} | {_pct(k / n if n else None)} | {100 * lo:.1f}–{100 * hi:.1f} "
-            f"| {_pct(sum(grasps) / len(grasps) if grasps else None)} | {_num(_mean(r.length for r in res.records), '.1f')} "
+            f"| {res.success_rule or '–'} | {_pct(sum(grasps) / len(grasps) if grasps else None)} | {_num(_mean(r.length for r in res.records), '.1f')} "
             f"| {_num(_mean(r.trace_seconds for r in res.records), '.2f')} "
             f"| {_num(_mean(r.policy_ms_per_step for r in res.records), '.2f')} |"
         )
@@ -136,6 +155,8 @@ class EvalResult:
                     "task_name": recs[0].task_name,
                     "episodes": len(recs),
                     "success": sum(r.success for r in recs) / len(recs),
+                    "success_once": _rate(recs, "success_once"),
+                    "success_at_end": _rate(recs, "success_at_end"),
                     "grasp": sum(grasps) / len(grasps) if grasps else None,
                     "mean_length": _mean(r.length for r in recs),
                     "trace_seconds": _mean(r.trace_seconds for r in recs),
@@ -162,6 +183,12 @@ class EvalResult:
     def success_rate(self) -> float:
         return sum(r.success for r in self.records) / max(len(self.records), 1)
 
+    @property
+    def success_rule(self) -> str | None:
+        """The rule the records were scored by (``mixed`` if they differ)."""
+        rules = {r.success_rule for r in self.records if r.success_rule is not None}
+        return None if not rules else rules.pop() if len(rules) == 1 else "mixed"
+
     def table(self) -> str:
         """Markdown: a paper-style summary row (suites as columns), then the per-task table."""
         suites = self.per_suite()
@@ -172,15 +199,19 @@ class EvalResult:
         if len(names) > 1:
             vals.append(_pct(sum(suites[s]["success"] for s in names) / len(names)))
         lines = [head, sep, f"| {self.policy_name} | " + " | ".join(vals) + " |", ""]
+        rule = self.success_rule
+        if rule is not None:
+            lines += [f"Success rule: `{rule}` ({RULE_NOTES.get(rule, 'episodes scored by different rules')}).", ""]
         lines.append(
-            "| Suite | Task | Episodes | Success (%) | Grasp (%) | Mean length | Trace (s) "
+            "| Suite | Task | Episodes | Success (%) | Once (%) | At end (%) | Grasp (%) | Mean length | Trace (s) "
             "| Policy (ms/step) | Errors |"
         )
-        lines.append("|---|---|---|---|---|---|---|---|---|")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
         for row in self.per_task():
             lines.append(
                 f"| {row['suite']} | {row['task_id']}: {row['task_name']} | {row['episodes']} "
-                f"| {_pct(row['success'])} | {_pct(row['grasp'])} | {_num(row['mean_length'], '.1f')} "
+                f"| {_pct(row['success'])} | {_pct(row['success_once'])} | {_pct(row['success_at_end'])} "
+                f"| {_pct(row['grasp'])} | {_num(row['mean_length'], '.1f')} "
                 f"| {_num(row['trace_seconds'], '.2f')} | {_num(row['policy_ms_per_step'], '.2f')} "
                 f"| {row['errors']} |"
             )
@@ -190,6 +221,7 @@ class EvalResult:
         return {
             "policy": self.policy_name,
             "success": self.success_rate,
+            "success_rule": self.success_rule,
             "suites": self.per_suite(),
             "tasks": self.per_task(),
             "episodes": [asdict(r) for r in self.records],

@@ -131,6 +131,9 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions,
         success=bool(info.get("success", False)),
         length=steps,
         grasp=info.get("grasp"),
+        success_once=bool(info.get("success_once", info.get("success", False))),
+        success_at_end=bool(info.get("success_now", info.get("success", False))),
+        success_rule=getattr(base, "success_rule", None),
         trace_seconds=trace_seconds,
         policy_ms_per_step=1000.0 * policy_seconds / max(steps, 1),
         wall_seconds=time.perf_counter() - start,
@@ -188,13 +191,13 @@ class _Writer:
 def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int, stress: tuple = ()) -> dict[str, Any]:
     """What must match for two runs to share an out_dir: env id and its plain make kwargs,
     policy name and checkpoint (when the policy has one), base seed, every stress wrapper with
-    all its parameters."""
+    all its parameters, and the env's success rule when it is not ``first``."""
     kwargs = {}
     if env.spec is not None:
         for k, v in env.spec.kwargs.items():
             if k not in ("kind", "key"):
                 kwargs[k] = describe_value(v)
-    return {
+    identity = {
         "env_id": env_id,
         "env_kwargs": kwargs,
         "policy": policy_name(policy),
@@ -202,6 +205,10 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int, stres
         "seed": seed,
         "stress": [s.describe() for s in stress],
     }
+    rule = getattr(env.unwrapped, "success_rule", "first")
+    if rule != "first":  # evaluations before the rule existed all ended at the first success
+        identity["success_rule"] = rule
+    return identity
 
 
 def describe_value(v: Any) -> Any:
