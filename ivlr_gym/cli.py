@@ -170,17 +170,20 @@ def _lerobot_mapping(spec: str | None) -> Any:
 
 
 def _cmd_convert_lerobot(args: argparse.Namespace) -> int:
-    from ivlr_gym.data.demo import read_demos
-    from ivlr_gym.data.lerobot import write_lerobot
+    from ivlr_gym.data.demo import demo_ids, read_demos
+    from ivlr_gym.data.lerobot import read_info, write_lerobot
     from ivlr_gym.data.video import VideoEncoding
 
-    demos = read_demos(args.demos)
+    ids = demo_ids(args.demos)
+    chunks = (ids[i : i + 16] for i in range(0, len(ids), 16))  # a few demos in memory at a time
     root = write_lerobot(
-        args.out, demos, fps=args.fps, video=not args.images, encoding=VideoEncoding(codec=args.codec),
-        robot_type=args.robot_type, overwrite=args.overwrite,
+        args.out, (d for chunk in chunks for d in read_demos(args.demos, ids=chunk)), fps=args.fps,
+        video=not args.images, encoding=VideoEncoding(codec=args.codec), robot_type=args.robot_type,
+        overwrite=args.overwrite,
     )  # fmt: skip
-    frames = sum(len(next(iter(d.obs.values()))) for d in demos)
-    print(f"{len(demos)} demos, {frames} frames → {root} (LeRobotDataset v3.0, cameras as {'PNG' if args.images else 'mp4 ' + args.codec})")
+    info = read_info(root).info
+    cams = "PNG" if args.images else f"mp4 {args.codec}"
+    print(f"{info['total_episodes']} demos, {info['total_frames']} frames → {root} (LeRobotDataset v3.0, cameras as {cams})")
     return 0
 
 

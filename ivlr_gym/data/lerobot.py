@@ -40,7 +40,7 @@ import numpy as np
 
 from ivlr_gym.contract import ACTION_DIM
 from ivlr_gym.data.demo import Demo, DemoFormatError
-from ivlr_gym.data.video import VideoEncoding, VideoReader, write_video
+from ivlr_gym.data.video import VideoEncoding, VideoReader, VideoWriter
 
 INFO_PATH = "meta/info.json"
 IVLR_PATH = "meta/ivlr_demos.jsonl"
@@ -658,9 +658,14 @@ def write_lerobot(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     writer = _Writer(tmp, fps, video, encoding)
-    for demo in demos:
-        writer.add(demo)
-    writer.finish(robot_type)
+    try:
+        for demo in demos:
+            writer.add(demo)
+        writer.finish(robot_type)
+    except BaseException:
+        writer.abort()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if root.exists():
         shutil.rmtree(root)
     tmp.replace(root)
@@ -675,7 +680,11 @@ class _Writer:
         self.features: dict[str, dict] | None = None
         self.layout: dict[str, Any] | None = None
         self.columns: dict[str, list] = {}
-        self.frames: dict[str, list[np.ndarray]] = {}
+        self.encoders: dict[str, VideoWriter] = {}
+        """Camera feature → its mp4, fed episode by episode (frames are never all in memory)."""
+        self.image_shape: dict[str, tuple[int, int]] = {}
+        self.image_samples: dict[str, list[np.ndarray]] = {}
+        """Every 10th frame of each camera, for the dataset's image statistics."""
         self.episodes: list[dict] = []
         self.ivlr: list[dict] = []
         self.tasks: dict[str, int] = {}
@@ -751,19 +760,23 @@ class _Writer:
         })
         ep = {"episode_index": idx, "tasks": [demo.instruction], "length": length, "data/chunk_index": 0, "data/file_index": 0,
               "dataset_from_index": self.total, "dataset_to_index": self.total + length}
+        ep.update(_flat_stats(row))
         for k, f in lay["cameras"].items():
             frames = demo.obs[k]
+            self.image_shape[f] = frames.shape[1:3]
+            self.image_samples.setdefault(f, []).append(frames[::10])
+            ep.update({f"stats/{f}/{name}": np.asarray(v).tolist() for name, v in _image_stats(frames).items()})
             if self.video:
-                start = sum(len(x) for x in self.frames.get(f, []))
-                self.frames.setdefault(f, []).append(frames)
+                if f not in self.encoders:
+                    self.encoders[f] = VideoWriter(self.root / V3_VIDEO_PATH.format(video_key=f, chunk_index=0, file_index=0), self.fps, self.encoding)
+                start = self.encoders[f].frames
+                for frame in frames:
+                    self.encoders[f].write(frame)
                 ep.update({f"videos/{f}/chunk_index": 0, f"videos/{f}/file_index": 0,
                            f"videos/{f}/from_timestamp": start / self.fps, f"videos/{f}/to_timestamp": (start + length) / self.fps})
             else:
-                row[f] = frames
+                row[f] = np.array([_png(im) for im in frames], dtype=object)
             lengths[f] = len(frames)
-        ep.update(_flat_stats(row, self.video, lay))
-        if self.video:
-            ep.update({f"stats/{f}/{s}": np.asarray(v).tolist() for k, f in lay["cameras"].items() for s, v in _image_stats(demo.obs[k]).items()})
         for key, arr in row.items():
             self.columns.setdefault(key, []).append(arr)
         self.episodes.append(ep)
@@ -795,7 +808,7 @@ class _Writer:
                 continue
             arr = data[name]
             if ft["dtype"] == "image":
-                col = pa.array([{"bytes": _png(im), "path": None} for im in arr], type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
+                col = pa.array([{"bytes": b, "path": None} for b in arr], type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
             elif tuple(ft["shape"]) == (1,):
                 col = pa.array(arr.reshape(-1).astype(ft["dtype"]))
             else:
@@ -811,16 +824,19 @@ class _Writer:
         with pq.ParquetWriter(path, schema, compression="snappy") as out:  # a row group per episode, like LeRobot
             for ep in self.episodes:
                 out.write_table(table.slice(ep["dataset_from_index"], ep["length"]))
-        for f, chunks in self.frames.items():
-            write_video(self.root / V3_VIDEO_PATH.format(video_key=f, chunk_index=0, file_index=0),
-                        (fr for c in chunks for fr in c), self.fps, self.encoding)
+        for encoder in self.encoders.values():
+            encoder.close()
         self._write_meta(robot_type, data)
+
+    def abort(self) -> None:
+        for encoder in self.encoders.values():
+            encoder.abort()
 
     def _features(self) -> dict[str, dict]:
         lay, feats = self.layout, {}
         first = {k: v[0] for k, v in self.columns.items()}
         for k, f in lay["cameras"].items():
-            h, w = (self.frames[f][0] if self.video else first[f]).shape[1:3]
+            h, w = self.image_shape[f]
             feats[f] = {"dtype": "video" if self.video else "image", "shape": [int(h), int(w), 3], "names": ["height", "width", "channels"]}
             if self.video:
                 feats[f]["info"] = {"video.height": int(h), "video.width": int(w), "video.channels": 3, "video.fps": float(self.fps),
@@ -870,8 +886,7 @@ class _Writer:
         pq.write_table(episodes, path)
         stats = {name: _stats(data[name]) for name, ft in self.features.items() if ft["dtype"] not in ("video", "image") and name in data}
         for k, f in self.layout["cameras"].items():
-            frames = np.concatenate(self.frames[f]) if self.video else data[f]
-            stats[f] = _image_stats(frames)
+            stats[f] = _image_stats(np.concatenate(self.image_samples[f]))
         (meta / "stats.json").write_text(json.dumps(_jsonable(stats), indent=4))
         (meta / "ivlr_demos.jsonl").write_text("".join(json.dumps(r) + "\n" for r in self.ivlr))
 
@@ -926,16 +941,9 @@ def _image_stats(frames: np.ndarray, max_frames: int = 1000) -> dict[str, np.nda
     return out
 
 
-def _flat_stats(row: dict[str, np.ndarray], video: bool, lay: dict) -> dict[str, Any]:
+def _flat_stats(row: dict[str, np.ndarray]) -> dict[str, Any]:
     """Per-episode ``stats/<feature>/<stat>`` columns of the episode table (lists)."""
-    out = {}
-    for name, arr in row.items():
-        if arr.dtype == np.uint8 and arr.ndim == 4:
-            stats = _image_stats(arr)
-        else:
-            stats = _stats(arr)
-        out.update({f"stats/{name}/{s}": np.asarray(v).tolist() for s, v in stats.items()})
-    return out
+    return {f"stats/{name}/{s}": np.asarray(v).tolist() for name, arr in row.items() for s, v in _stats(arr).items()}
 
 
 def _jsonable(stats: dict) -> dict:

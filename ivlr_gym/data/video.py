@@ -63,40 +63,61 @@ def _av():
     return av
 
 
-def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: int, encoding: VideoEncoding = VideoEncoding()) -> int:
-    """Encode uint8 (H, W, 3) frames into ``path``; frame ``i`` gets timestamp ``i / fps``.
+class VideoWriter:
+    """Encode uint8 (H, W, 3) frames one at a time into ``path``; frame ``i`` gets timestamp
+    ``i / fps``. Written to ``<path>.partial`` and renamed by :meth:`close`, so an interrupted
+    encode never leaves a truncated file under the real name."""
 
-    Written to ``<path>.partial`` and renamed when complete. Returns the number of frames.
-    """
-    av = _av()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    n = 0
+    def __init__(self, path: str | Path, fps: int, encoding: VideoEncoding = VideoEncoding()) -> None:
+        self.path, self.fps, self.encoding = Path(path), int(fps), encoding
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(self.path.name + ".partial")
+        self._container = _av().open(str(self._tmp), "w", format="mp4")
+        self._stream = None
+        self.frames = 0
+
+    def write(self, frame: np.ndarray) -> None:
+        av = _av()
+        frame = np.ascontiguousarray(frame)
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[-1] != 3:
+            self.abort()
+            raise VideoError(f"{self.path}: frames must be uint8 (H, W, 3), got {frame.shape} {frame.dtype}")
+        if self._stream is None:
+            stream = self._container.add_stream(self.encoding.codec, rate=self.fps, options=self.encoding.options())
+            stream.width, stream.height = frame.shape[1], frame.shape[0]
+            stream.pix_fmt = self.encoding.pix_fmt
+            stream.codec_context.time_base = Fraction(1, self.fps)
+            self._stream = stream
+        vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
+        vf.pts, vf.time_base = self.frames, Fraction(1, self.fps)
+        self._container.mux(self._stream.encode(vf))
+        self.frames += 1
+
+    def close(self) -> int:
+        """Flush, close and rename into place; returns the number of frames written."""
+        if self._stream is None:
+            self.abort()
+            raise VideoError(f"{self.path}: no frames to write")
+        self._container.mux(self._stream.encode(None))
+        self._container.close()
+        self._tmp.replace(self.path)
+        return self.frames
+
+    def abort(self) -> None:
+        self._container.close()
+        self._tmp.unlink(missing_ok=True)
+
+
+def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: int, encoding: VideoEncoding = VideoEncoding()) -> int:
+    """Encode uint8 (H, W, 3) frames into ``path`` (see :class:`VideoWriter`); returns their number."""
+    writer = VideoWriter(path, fps, encoding)
     try:
-        with av.open(str(tmp), "w", format="mp4") as container:
-            stream = None
-            for frame in frames:
-                frame = np.ascontiguousarray(frame)
-                if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[-1] != 3:
-                    raise VideoError(f"{path}: frames must be uint8 (H, W, 3), got {frame.shape} {frame.dtype}")
-                if stream is None:
-                    stream = container.add_stream(encoding.codec, rate=fps, options=encoding.options())
-                    stream.width, stream.height = frame.shape[1], frame.shape[0]
-                    stream.pix_fmt = encoding.pix_fmt
-                    stream.codec_context.time_base = Fraction(1, fps)
-                vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
-                vf.pts, vf.time_base = n, Fraction(1, fps)
-                container.mux(stream.encode(vf))
-                n += 1
-            if stream is None:
-                raise VideoError(f"{path}: no frames to write")
-            container.mux(stream.encode(None))
-    except Exception:
-        tmp.unlink(missing_ok=True)
+        for frame in frames:
+            writer.write(frame)
+    except BaseException:
+        writer.abort()
         raise
-    tmp.replace(path)
-    return n
+    return writer.close()
 
 
 @dataclass

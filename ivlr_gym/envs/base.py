@@ -220,8 +220,10 @@ class SuiteEnv(gym.Env):
         self._elapsed += 1
         now = bool(self._success())
         self._success_once = self._success_once or now
-        grasp = self._grasping()
-        self._grasped_ever = self._grasped_ever or grasp
+        # the grasp metric is "ever grasped": once true, or while the gripper is commanded open
+        # (fingers opening hold nothing new), the contact pass is skipped
+        if self.has_grasp_metric and not self._grasped_ever and self._last_gripper > 0:
+            self._grasped_ever = bool(self._grasping())
         obs = self._observation()
         terminated = now and self.success_rule == "first"
         truncated = (not terminated) and self._elapsed >= self.max_episode_steps
