@@ -1,6 +1,7 @@
 """Every registered LIBERO suite and ManiSkill task makes, resets and passes check_env."""
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
@@ -35,7 +36,12 @@ def test_maniskill_task(task):
         obs, info = env.reset(seed=0)
         assert obs["image"].shape == (64, 64, 3) and obs["wrist_image"].shape == (64, 64, 3)
         assert not info["success"]
-        assert ("grasp" in info) == env.unwrapped.has_grasp_metric
+        # closing the empty gripper high above the table grasps nothing (a grasp check that
+        # reported the closed gripper itself would fail here; test_maniskill_expert sees real grasps)
+        for _ in range(6):
+            obs, _, _, _, info = env.step(np.array([0, 0, 0.3, 0, 0, 0, 1.0], np.float32))
+        assert obs["state"][6:].max() < 0.03  # the fingers did close
+        assert info.get("grasp", False) is False and ("grasp" in info) == env.unwrapped.has_grasp_metric
         check_env(env.unwrapped, skip_render_check=True)
     finally:
         env.close()
