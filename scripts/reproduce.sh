@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Regenerate a shipped checkpoint pair from nothing, with fixed seeds: expert demos, pseudo-traces,
-# then the full and no-trace models trained with the identical recipe and data, then the
-# 50-episode report. Each step resumes where an interrupted run stopped. Hours on two CPU cores.
+# Regenerate the shipped checkpoints from nothing, with fixed seeds: expert demos, pseudo-traces,
+# then the four variants (full, no_trace, text_only, vision_only) trained with the identical
+# recipe and data, then the 50-episode report. Each step resumes where an interrupted run
+# stopped. Hours on two CPU cores (VARIANTS="full no_trace" for the main pair only).
 #   bash scripts/reproduce.sh            # PushCube, what ships (94 demos)
 #   bash scripts/reproduce.sh stackcube  # the StackCube attempt the README reports (142 demos)
 set -euo pipefail
@@ -16,7 +17,7 @@ esac
 DEMOS=demos/$TASK/${TASK}_64.hdf5
 .venv/bin/ivlr-gym collect --env "$ENV" -n "$N_DEMOS" --seed 1 --image-size 64 --out "$DEMOS" --no-progress
 .venv/bin/ivlr-gym traces build "$DEMOS"
-for variant in full no_trace; do
+for variant in ${VARIANTS:-full no_trace text_only vision_only}; do
   .venv/bin/ivlr-gym train --config "configs/${TASK}_tiny.yaml" --set data.demos="$DEMOS" \
     --set model.variant="$variant" --set out_dir="runs/$TASK/$variant" --resume --no-progress
   rm -rf "checkpoints/$TASK/$variant"
@@ -25,3 +26,5 @@ for variant in full no_trace; do
 done
 .venv/bin/ivlr-gym eval --policy ivlr --checkpoint "checkpoints/$TASK/full" \
   --checkpoint "checkpoints/$TASK/no_trace" --episodes 50 --seed 0 --out "runs/$TASK/eval50"
+# Table 3 (all four variants) and Table 4 (the stress grid) from the shipped checkpoints
+.venv/bin/python examples/compare_baselines.py --episodes 50 --workers 2 --out "runs/$TASK/compare" --no-progress
