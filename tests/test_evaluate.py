@@ -30,7 +30,8 @@ def test_records_seeds_and_table(pick_env, tmp_path):
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 3 and json.loads(lines[0])["env_id"] == ENV
     table = result.table()
-    assert "| CountingPolicy | 0.0 |" in table and "| ManiSkill-PickCube | 0: PickCube | 3 | 0.0 | 0.0 | 12.0 |" in table
+    assert "| CountingPolicy | 0.0 |" in table and "Success rule: `first`" in table
+    assert "| ManiSkill-PickCube | 0: PickCube | 3 | 0.0 | 0.0 | 0.0 | 0.0 | 12.0 |" in table  # success, once, at end, grasp
     assert json.loads(result.to_json())["suites"]["ManiSkill-PickCube"]["episodes"] == 3
 
 
