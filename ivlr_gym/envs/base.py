@@ -145,6 +145,10 @@ class SuiteEnv(gym.Env):
         """The tasks this env covers (one when made with ``task_id``)."""
         return [self.fixed_task_id] if self.fixed_task_id is not None else list(range(self.num_tasks))
 
+    def warm_up(self) -> None:
+        """Start the simulator now instead of at the first reset (evaluation workers call it
+        before their first episode, so start-up is not charged to that episode's timeout)."""
+
     def privileged_state(self) -> dict[str, Any]:
         """Object poses, gripper state and goal/eval predicates — for oracles and annotators."""
         raise NotImplementedError

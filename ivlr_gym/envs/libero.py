@@ -102,6 +102,10 @@ class LiberoEnv(SuiteEnv):
     def _instruction(self, task_id: int) -> str:
         return self._bench.get_task(task_id).language
 
+    def warm_up(self) -> None:
+        if self.fixed_task_id is not None:  # a suite-wide env loads each task at its first reset
+            self._load_task(self.fixed_task_id)
+
     def _load_task(self, task_id: int) -> None:
         if self._sim_task == task_id:
             return

@@ -198,6 +198,9 @@ class ManiSkillEnv(SuiteEnv):
             self._backend_env = self._make_backend(self.backend_id, self._backend_kwargs)
         return self._backend_env
 
+    def warm_up(self) -> None:
+        self._ms  # noqa: B018  (builds the SAPIEN scene)
+
     def _make_backend(self, task: str, extra: dict[str, Any]):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)

@@ -379,6 +379,7 @@ def _worker_main(env_id, env_spec, policy, rebind, opts, tasks, results) -> None
         if rebind:
             find_trace_wrapper(env).trace_generator = policy
         env = prepare_env(env, policy, opts.stress)
+        getattr(env.unwrapped, "warm_up", lambda: None)()  # simulator start-up is not an episode's time
     except Exception as exc:  # the same failure would repeat in every worker: stop the run
         results.put(("fatal", (_describe(exc), traceback.format_exc())))
         return
