@@ -13,10 +13,12 @@ pytestmark = pytest.mark.maniskill
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK, ENV = "pushcube", "IVLR-ManiSkill-PushCube-v0"  # what scripts/run.sh evaluates
-SHIPPED = {v: ROOT / "checkpoints" / TASK / v for v in ("full", "no_trace")}
+VARIANTS = ("full", "no_trace", "text_only", "vision_only")  # Table 3's four rows
+SHIPPED = {v: ROOT / "checkpoints" / TASK / v for v in VARIANTS}
+MAIN_JOB = ("full", "no_trace")
 
 
-@pytest.mark.parametrize("variant", sorted(SHIPPED))
+@pytest.mark.parametrize("variant", VARIANTS)
 def test_shipped_checkpoint_loads_and_acts(variant, tmp_path):
     folder = SHIPPED[variant]
     size = sum(f.stat().st_size for f in folder.iterdir())
@@ -28,7 +30,7 @@ def test_shipped_checkpoint_loads_and_acts(variant, tmp_path):
                                out_dir=tmp_path / variant, storyboard=True, progress=False)  # fmt: skip
     (record,) = result.records
     assert record.error is None and 0 < record.length <= 100  # ManiSkill's PushCube budget
-    if variant == "full":  # the trace it generated at reset is in the storyboard
+    if variant != "no_trace":  # the trace it generated at reset is in the storyboard
         assert record.storyboard and (tmp_path / variant / record.storyboard).is_file()
         assert record.trace_seconds is not None and record.trace_seconds > 0
     assert np.isfinite(policy.model.action_mean.numpy()).all()
@@ -39,8 +41,8 @@ def test_cli_evaluates_both_shipped_checkpoints_side_by_side(tmp_path, capsys):
     from ivlr_gym.cli import main
 
     args = ["eval", "--policy", "ivlr", "--episodes", "1", "--no-progress", "--out", str(tmp_path)]
-    for folder in SHIPPED.values():
-        args += ["--checkpoint", str(folder)]
+    for variant in MAIN_JOB:
+        args += ["--checkpoint", str(SHIPPED[variant])]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "| IVLR-full | " in out and "| IVLR-no_trace | " in out and "95 % CI" in out
