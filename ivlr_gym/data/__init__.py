@@ -4,6 +4,8 @@ The pipeline, one module per step:
 
 * :mod:`ivlr_gym.data.demo` — the in-memory :class:`Demo` and its HDF5 readers/writers
   (LIBERO/robomimic layout; ManiSkill3 trajectory files read-only);
+* :mod:`ivlr_gym.data.lerobot` — LeRobotDataset folders (v2.x and v3.0 read, v3.0 written),
+  with :mod:`ivlr_gym.data.video` for their mp4 cameras;
 * :mod:`ivlr_gym.data.embedders` — frame embedders for UVD (a weight-free default and a
   torchvision encoder loaded from a local file);
 * :mod:`ivlr_gym.data.uvd` — the Universal Visual Decomposer: stage boundaries and keyframes;
@@ -30,6 +32,9 @@ _EXPORTS = {
     "write_demos": "demo",
     "read_demos": "demo",
     "demo_ids": "demo",
+    "LeRobotMapping": "lerobot",
+    "read_lerobot": "lerobot",
+    "write_lerobot": "lerobot",
     "Embedder": "embedders",
     "PooledColorEmbedder": "embedders",
     "TorchvisionEmbedder": "embedders",
