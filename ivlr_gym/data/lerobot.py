@@ -39,7 +39,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ivlr_gym.contract import ACTION_DIM
-from ivlr_gym.data.demo import Demo, DemoFormatError
+from ivlr_gym.data.demo import Demo, DemoFormatError, _json_default
 from ivlr_gym.data.video import VideoEncoding, VideoReader, VideoWriter
 
 INFO_PATH = "meta/info.json"
@@ -948,11 +948,3 @@ def _flat_stats(row: dict[str, np.ndarray]) -> dict[str, Any]:
 
 def _jsonable(stats: dict) -> dict:
     return {k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()}
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON serializable")
