@@ -7,6 +7,7 @@ machine affects both sides alike; the medians over blocks are reported.
 
 from __future__ import annotations
 
+import copy
 import statistics
 import time
 from pathlib import Path
@@ -181,6 +182,19 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
     t_cached, t_full, ratio = paired(cached, uncached, pairs=6)
     rows.append(("cached vs full-context decoding, 8 stages (speed-up)",
                  {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_full, "ratio": ratio}))
+    # the pure cache gain: the full-context pass with o_0 and the keyframes already encoded
+    # (the ratio above also re-encodes them through the codec on every decode)
+    context = model.context_row(ctx8)
+
+    def full_pass_pre_encoded() -> None:
+        row = copy.deepcopy(context)
+        row.query(model.observation_tokens(ctx8.obs), ctx8.state)
+        model._actions_from_hidden(model._run_row(row)[-1])
+
+    with torch.no_grad():
+        t_cached, t_pre, ratio = paired(cached, per_chunk(full_pass_pre_encoded), pairs=6)
+    rows.append(("cached vs full-context decoding, 8 stages, context images pre-encoded (pure cache gain)",
+                 {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_pre, "ratio": ratio}))
     ctx2 = _bench_model_inputs(instruction, 2, size)
     cache2 = model.build_prefix(ctx2)
     two = per_chunk(lambda: model.decode_actions(cache2, ctx2.obs, ctx2.state))
