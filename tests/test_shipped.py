@@ -48,3 +48,14 @@ def test_cli_evaluates_both_shipped_checkpoints_side_by_side(tmp_path, capsys):
     assert "| IVLR-full | " in out and "| IVLR-no_trace | " in out and "95 % CI" in out
     assert (tmp_path / "IVLR-full" / "episodes.jsonl").is_file()
     assert (tmp_path / "IVLR-no_trace" / "episodes.jsonl").is_file()
+
+
+def test_shipped_policy_runs_in_worker_processes():
+    """A trained policy (torch tensors) reaches spawned evaluation workers intact."""
+    folder = SHIPPED["full"]
+    policy = IVLRPolicy.from_pretrained(folder)
+    hint = policy.model.env_hint
+    result = ivlr_gym.evaluate(policy, hint["id"], episodes=2, seed=3, workers=2, env_kwargs=hint["kwargs"],
+                               progress=False, on_error="record")  # fmt: skip
+    assert [r.error for r in result.records] == [None, None] and all(r.length > 0 for r in result.records)
+

@@ -10,6 +10,7 @@ import collections
 import json
 import multiprocessing as mp
 import os
+import pickle
 import queue as queue_mod
 import time
 import traceback
@@ -367,13 +368,16 @@ DIE_AFTER_REPORT_ENV = "IVLR_EVAL_TEST_DIE_AFTER_REPORT"
 """Tests only: a worker exits right after reporting the episode with this index."""
 
 
-def _worker_main(env_id, env_spec, policy, rebind, opts, tasks, results) -> None:
+def _worker_main(env_id, payload, rebind, opts, tasks, results) -> None:
     """One simulator per process: rebuild the env from its full spec (kwargs, TimeLimit and
-    wrappers included), then run the episodes sent on ``tasks``. With ``rebind`` the policy
-    is the env's trace generator, so the unpickled copy in the spec is replaced by it."""
+    wrappers included), then run the episodes sent on ``tasks``. ``payload`` is the pickled
+    (env spec, policy); with ``rebind`` the policy is the env's trace generator, so the copy in
+    the spec is replaced by it."""
     try:
         import ivlr_gym  # noqa: F401  (registers the ids in the fresh interpreter)
         from wrappers.trace import find_trace_wrapper
+
+        env_spec, policy = pickle.loads(payload)
 
         env = gym.make(env_spec)
         if rebind:
@@ -433,7 +437,10 @@ class WorkerPool:
     def start(self, wid: int) -> None:
         tasks = self.ctx.Queue()
         env_id, env_spec, policy, rebind, opts = self.args
-        proc = self.ctx.Process(target=_worker_main, args=(env_id, env_spec, policy, rebind, opts, tasks, self.results), daemon=True)
+        # plain pickle bytes: multiprocessing's pickler would hand torch tensors over as shared
+        # file descriptors, which a spawned worker fails to map ("unable to resize file")
+        payload = pickle.dumps((env_spec, policy))
+        proc = self.ctx.Process(target=_worker_main, args=(env_id, payload, rebind, opts, tasks, self.results), daemon=True)
         proc.start()
         self.slots[wid] = _Slot(proc, tasks)
         self.assign(wid)
