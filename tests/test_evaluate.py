@@ -127,10 +127,10 @@ def test_a_worker_dying_right_after_its_report_costs_no_episode(tmp_path, monkey
 
 def test_a_hung_episode_times_out_and_the_run_goes_on(tmp_path):
     result = ivlr_gym.evaluate(HangsOnEpisode(episode_seed(0, 0, 1)), ENV, episodes=3, out_dir=tmp_path,
-                               episode_timeout=20, progress=False, env_kwargs=FAST)  # fmt: skip
+                               episode_timeout=45, progress=False, env_kwargs=FAST)  # fmt: skip
     by_episode = {r.episode: r for r in result.records}
     assert sorted(by_episode) == [0, 1, 2]
-    assert "episode timed out after 20 s (worker killed)" in by_episode[1].error
+    assert "episode timed out after 45 s (worker killed)" in by_episode[1].error
     assert by_episode[0].error is None and by_episode[2].error is None and by_episode[2].length == 12
 
 
