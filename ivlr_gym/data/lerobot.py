@@ -505,11 +505,8 @@ class _Reader:
         for f, k in m.cameras.items():  # several features may name one camera: the first present wins
             if f in feats and self._wanted(k) and k not in cams.values():
                 cams[f] = k
-        vectors = {m.action: None}
-        if m.state is not None:
-            vectors[m.state] = None
-        vectors.update({f: None for f in m.extra_obs if f in feats})
-        columns = list(vectors) + ["task_index"] * ("task_index" in feats) + [f for f in cams if feats[f]["dtype"] != "video"]
+        columns = [m.action, *([m.state] if m.state is not None else []), *(f for f in m.extra_obs if f in feats),
+                   *(["task_index"] if "task_index" in feats else []), *(f for f in cams if feats[f]["dtype"] != "video")]
         rows = self._rows(ep, list(dict.fromkeys(columns)))
         obs: dict[str, np.ndarray] = {}
         for f, k in cams.items():
