@@ -121,10 +121,9 @@ def comparison_table(results: Iterable["EvalResult"]) -> str:
     for res in results:
         k, n = sum(r.success for r in res.records), len(res.records)
         lo, hi = wilson_interval(k, n)
-        grasps = [r.grasp for r in res.records if r.grasp is not None]
         lines.append(
             f"| {res.policy_name} | {k}/{n} | {_pct(k / n if n else None)} | {100 * lo:.1f}–{100 * hi:.1f} "
-            f"| {res.success_rule or '–'} | {_pct(sum(grasps) / len(grasps) if grasps else None)} | {_num(_mean(r.length for r in res.records), '.1f')} "
+            f"| {res.success_rule or '–'} | {_pct(_rate(res.records, 'grasp'))} | {_num(_mean(r.length for r in res.records), '.1f')} "
             f"| {_num(_mean(r.trace_seconds for r in res.records), '.2f')} "
             f"| {_num(_mean(r.policy_ms_per_step for r in res.records), '.2f')} |"
         )
@@ -147,7 +146,6 @@ class EvalResult:
     def per_task(self) -> list[dict[str, Any]]:
         rows = []
         for (suite, task_id), recs in self._by(lambda r: (r.suite, r.task_id)).items():
-            grasps = [r.grasp for r in recs if r.grasp is not None]
             rows.append(
                 {
                     "suite": suite,
@@ -157,7 +155,7 @@ class EvalResult:
                     "success": sum(r.success for r in recs) / len(recs),
                     "success_once": _rate(recs, "success_once"),
                     "success_at_end": _rate(recs, "success_at_end"),
-                    "grasp": sum(grasps) / len(grasps) if grasps else None,
+                    "grasp": _rate(recs, "grasp"),
                     "mean_length": _mean(r.length for r in recs),
                     "trace_seconds": _mean(r.trace_seconds for r in recs),
                     "policy_ms_per_step": _mean(r.policy_ms_per_step for r in recs),
@@ -170,11 +168,10 @@ class EvalResult:
         """Suite → success (mean over its tasks' episodes), grasp, episode count."""
         out = {}
         for suite, recs in self._by(lambda r: r.suite).items():
-            grasps = [r.grasp for r in recs if r.grasp is not None]
             out[suite] = {
                 "episodes": len(recs),
                 "success": sum(r.success for r in recs) / len(recs),
-                "grasp": sum(grasps) / len(grasps) if grasps else None,
+                "grasp": _rate(recs, "grasp"),
                 "errors": sum(r.error is not None for r in recs),
             }
         return out
