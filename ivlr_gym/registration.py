@@ -2,7 +2,8 @@
 
 Ids are registered with entry-point strings so ``import ivlr_gym`` imports no simulator.
 ``gym.make(id, trace_generator=g, max_stages=..., keyframe_size=...)`` returns the adapter
-already wrapped in :class:`wrappers.TraceWrapper`.
+already wrapped in the trace hook :data:`ivlr_gym.entry_points.TRACE_WRAPPER`
+(:class:`wrappers.TraceWrapper`), which is named by its entry-point string too.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from ivlr_gym.entry_points import TRACE_WRAPPER, load_entry_point
 from ivlr_gym.errors import UnknownEnvError
 
 
@@ -118,9 +120,8 @@ def make_env(
         if max_stages is not None or keyframe_size is not None:
             raise ValueError("max_stages/keyframe_size only apply with a trace_generator")
         return env
-    from wrappers.trace import TraceWrapper  # call-time import keeps the layers one-directional
-
-    return TraceWrapper(env, trace_generator, **trace_options(trace_generator, max_stages, keyframe_size))
+    wrapper = load_entry_point(TRACE_WRAPPER)
+    return wrapper(env, trace_generator, **trace_options(trace_generator, max_stages, keyframe_size))
 
 
 def trace_options(generator: Any, max_stages: int | None, keyframe_size: tuple[int, int] | int | None) -> dict[str, Any]:

@@ -16,8 +16,9 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Protocol, Sequence, runtime_checkable
 
+import gymnasium as gym
 import numpy as np
 
 from ivlr_gym.contract import CAPTION_BYTES, decode_text, encode_text
@@ -33,7 +34,16 @@ RECORD_FIELDS: dict[str, type | tuple[type, ...]] = {
 }
 """The appendix JSON schema: field → accepted Python type(s)."""
 
-OBS_KEYS = ("trace_text", "trace_keyframes", "trace_stage_mask", "trace_keyframe_mask")
+TEXT_KEY = "trace_text"
+"""(S, 128) uint8: each stage's caption, UTF-8, zero padded."""
+KEYFRAMES_KEY = "trace_keyframes"
+"""(S, h, w, 3) uint8: each stage's keyframe (zeros where absent)."""
+STAGE_MASK_KEY = "trace_stage_mask"
+"""(S,) int8: 1 where stage i exists."""
+KEYFRAME_MASK_KEY = "trace_keyframe_mask"
+"""(S,) int8: 1 where stage i has a keyframe."""
+OBS_KEYS = (TEXT_KEY, KEYFRAMES_KEY, STAGE_MASK_KEY, KEYFRAME_MASK_KEY)
+"""Every observation key the trace adds; S = the trace wrapper's ``max_stages``."""
 
 
 @dataclass
@@ -191,12 +201,7 @@ class Trace:
             if stage.keyframe is not None:
                 frames[i] = resize_image(stage.keyframe, (h, w))
                 kf_mask[i] = 1
-        return {
-            "trace_text": text,
-            "trace_keyframes": frames,
-            "trace_stage_mask": stage_mask,
-            "trace_keyframe_mask": kf_mask,
-        }
+        return {TEXT_KEY: text, KEYFRAMES_KEY: frames, STAGE_MASK_KEY: stage_mask, KEYFRAME_MASK_KEY: kf_mask}
 
     @classmethod
     def from_obs(cls, obs: dict[str, np.ndarray], instruction: str = "") -> "Trace":
@@ -208,9 +213,9 @@ class Trace:
                 "wrappers.TraceWrapper or pass trace_generator= to gym.make"
             )
         stages = []
-        for i in np.flatnonzero(np.asarray(obs["trace_stage_mask"])):
-            kf = np.array(obs["trace_keyframes"][i]) if obs["trace_keyframe_mask"][i] else None
-            stages.append(Stage(caption=decode_text(obs["trace_text"][i]), keyframe=kf))
+        for i in np.flatnonzero(np.asarray(obs[STAGE_MASK_KEY])):
+            kf = np.array(obs[KEYFRAMES_KEY][i]) if obs[KEYFRAME_MASK_KEY][i] else None
+            stages.append(Stage(caption=decode_text(obs[TEXT_KEY][i]), keyframe=kf))
         return cls(stages, instruction=instruction)
 
     # ---- storyboard ---------------------------------------------------------------------
@@ -238,6 +243,29 @@ class Trace:
         if path is not None:
             board.save(path)
         return image
+
+
+@runtime_checkable
+class TraceHook(Protocol):
+    """What core code needs of the wrapper that caches an episode's trace
+    (:class:`wrappers.trace.TraceWrapper` is one): checked by shape, never by class, so core
+    does not import the wrapper layer."""
+
+    trace_generator: Any
+
+    @property
+    def trace(self) -> Trace | None: ...
+
+    def set_trace(self, trace: Trace) -> None: ...
+
+
+def find_trace_hook(env: Any) -> TraceHook | None:
+    """The outermost :class:`TraceHook` in ``env``'s wrapper chain, if any."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, TraceHook):
+            return env
+        env = env.env
+    return None
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
