@@ -9,8 +9,6 @@ simulator is imported until an env is made)::
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
 from ivlr_gym.contract import decode_text, encode_text
 from ivlr_gym.errors import (
     IVLRError,
@@ -20,26 +18,17 @@ from ivlr_gym.errors import (
     TraceGeneratorError,
     UnknownEnvError,
 )
+from ivlr_gym.evaluation import EvalConfig, evaluate
 from ivlr_gym.registration import ENV_IDS, list_envs, make, register_envs
 from ivlr_gym.trace import Stage, Trace
-
-if TYPE_CHECKING:
-    from ivlr_gym.evaluation import EvalResult
 
 __version__ = "0.1.0"
 
 register_envs()
 
-
-def evaluate(policy: Any, env: Any, **kwargs: Any) -> "EvalResult":
-    """Run a suite's protocol; see :func:`ivlr_gym.evaluation.evaluate`."""
-    from ivlr_gym.evaluation import evaluate as _evaluate
-
-    return _evaluate(policy, env, **kwargs)
-
-
 __all__ = [
     "ENV_IDS",
+    "EvalConfig",
     "IVLRError",
     "MissingAssetsError",
     "SetupError",

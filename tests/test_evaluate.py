@@ -7,7 +7,7 @@ import pytest
 
 import ivlr_gym
 from ivlr_gym.envs.base import episode_seed
-from ivlr_gym.evaluation import EvaluationError, EvalResult, merge_results, read_records
+from ivlr_gym.evaluation import EvalConfig, EvaluationError, EvalResult, merge_results, read_records
 from policy_helpers import CountingPolicy, CrashOnEpisode, HangsOnEpisode, ImageChecker, RaisesPolicy
 
 pytestmark = pytest.mark.maniskill
@@ -190,3 +190,62 @@ def test_out_dir_of_another_env_configuration_is_refused(tmp_path):
     with pytest.raises(ValueError, match="env_kwargs"):
         ivlr_gym.evaluate(CountingPolicy(), env_b, episodes=1, out_dir=tmp_path, progress=False)
     env_b.close()
+
+
+# ---- EvalConfig: the same options as keywords or as one object --------------------------------
+OLD_CONFIG_JSON = (
+    '{\n  "env_id": "IVLR-ManiSkill-PickCube-v0",\n  "env_kwargs": {\n    "wrist": false,\n'
+    '    "step_budget": 12\n  },\n  "policy": "CountingPolicy",\n  "checkpoint": null,\n  "seed": 4,\n'
+    '  "stress": [\n    {\n      "kind": "ee_perturbation",\n      "distance": 0.03,\n      "first_step": 1,\n'
+    '      "last_fraction": 0.5,\n      "horizontal": false,\n      "seed": 0\n    }\n  ]\n}'
+)
+"""``config.json`` exactly as evaluate() wrote it before EvalConfig existed (same run as below)."""
+
+
+def test_a_folder_written_before_eval_config_still_resumes(pick_env, tmp_path):
+    (tmp_path / "config.json").write_text(OLD_CONFIG_JSON)
+    cfg = EvalConfig(episodes=1, seed=4, out_dir=tmp_path, progress=False)
+    result = ivlr_gym.evaluate(CountingPolicy(), pick_env, config=cfg, stress="ee_perturbation:distance=0.03")
+    assert len(result.records) == 1 and "ee_perturbation" in result.records[0].extra["stress"]
+    assert (tmp_path / "config.json").read_text() == OLD_CONFIG_JSON
+    again = CountingPolicy()  # keywords, no config: the same evaluation, so it resumes
+    ivlr_gym.evaluate(again, pick_env, episodes=1, seed=4, out_dir=tmp_path, progress=False,
+                      stress=["ee_perturbation:distance=0.03"])  # fmt: skip
+    assert again.resets == 0
+
+
+def test_keywords_beside_a_config_override_its_fields(pick_env):
+    cfg = EvalConfig(episodes=3, seed=1, progress=False)
+    result = ivlr_gym.evaluate(CountingPolicy(), pick_env, config=cfg, episodes=1, seed=2)
+    assert [r.seed for r in result.records] == [episode_seed(2, 0, 0)]
+    assert cfg.episodes == 3  # the caller's config is left as it was
+
+
+def test_config_normalises_and_names_the_bad_field():
+    cfg = EvalConfig(tasks=range(2), shard="1/3", out_dir=None, stress="trace_mask:rate=0.3")
+    assert cfg.tasks == (0, 1) and cfg.shard == (1, 3) and cfg.stress[0].describe()["rate"] == 0.3
+    assert EvalConfig.build(cfg) is cfg and EvalConfig.build(cfg, seed=5).shard == (1, 3)
+    bad = [
+        (dict(on_error="ignore"), ValueError, "on_error must be 'raise' or 'record'"),
+        (dict(episode_timeout=0), ValueError, "episode_timeout must be > 0"),
+        (dict(shard="2"), ValueError, "i/n"),
+        (dict(shard=(2, 2)), ValueError, "need 0 <= i < n"),
+        (dict(workers=0), ValueError, "workers must be >= 1"),
+        (dict(episodes=0), ValueError, "episodes must be >= 1"),
+        (dict(tasks=3), TypeError, "tasks must be a list of task ids"),
+        (dict(seed="0"), TypeError, "seed must be an int"),
+        (dict(stress=[{"kind": "trace_mask"}]), TypeError, "neither a stress spec"),
+        (dict(stress="wobble"), ValueError, "unknown stress 'wobble'"),
+    ]
+    for options, error, message in bad:
+        with pytest.raises(error, match=message):
+            EvalConfig(**options)
+    with pytest.raises(TypeError, match="unknown evaluate\\(\\) option 'episdoes'. Did you mean 'episodes'"):
+        EvalConfig.build(episdoes=3)
+    with pytest.raises(TypeError, match="config must be an EvalConfig"):
+        EvalConfig.build({"episodes": 3})
+
+
+def test_env_kwargs_beside_an_env_object_is_an_error(pick_env):
+    with pytest.raises(ValueError, match="env_kwargs .* only apply when env is an id"):
+        ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=1, progress=False, env_kwargs={"wrist": True})

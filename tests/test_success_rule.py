@@ -8,7 +8,7 @@ import pytest
 
 from conftest import FakeSuiteEnv
 from ivlr_gym.envs.simpler import SimplerWidowXEnv
-from ivlr_gym.evaluation import evaluate
+from ivlr_gym.evaluation import EvalConfig, evaluate
 from ivlr_gym.evaluation.runner import evaluation_identity
 from policies import RandomPolicy
 
@@ -60,7 +60,7 @@ def test_real_pushcube_expert_under_each_rule(tmp_path):
         (rec,) = evaluate(ManiSkillExpert(), env, episodes=1, progress=False).records
         lengths[rule] = rec.length
         assert rec.success and rec.success_once and rec.success_rule == rule
-        ident = evaluation_identity(env, "IVLR-ManiSkill-PushCube-v0", ManiSkillExpert(), 0)
+        ident = evaluation_identity(env, "IVLR-ManiSkill-PushCube-v0", ManiSkillExpert(), EvalConfig())
         assert ident.get("success_rule") == (None if rule == "first" else rule)
         env.close()
     assert lengths["first"] < 100 == lengths["once"]

@@ -1,5 +1,6 @@
-"""Evaluation on the suites' official protocols (see ``runner.evaluate``)."""
+"""Evaluation on the suites' official protocols (see ``runner.evaluate``, ``config.EvalConfig``)."""
 
+from ivlr_gym.evaluation.config import EvalConfig, StressTest, parse_shard
 from ivlr_gym.evaluation.results import (
     EpisodeRecord,
     EvalResult,
@@ -8,10 +9,11 @@ from ivlr_gym.evaluation.results import (
     read_records,
     wilson_interval,
 )
-from ivlr_gym.evaluation.runner import EvaluationError, evaluate, parse_shard
+from ivlr_gym.evaluation.runner import EvaluationError, evaluate
 
 __all__ = [
     "EpisodeRecord",
+    "EvalConfig",
     "EvalResult",
     "EvaluationError",
     "comparison_table",
@@ -19,5 +21,6 @@ __all__ = [
     "merge_results",
     "parse_shard",
     "read_records",
+    "StressTest",
     "wilson_interval",
 ]

@@ -16,13 +16,16 @@ import time
 import traceback
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import gymnasium as gym
 import numpy as np
 
+from ivlr_gym.entry_points import TRACE_WRAPPER, load_entry_point
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv, episode_seed
+from ivlr_gym.evaluation.config import EvalConfig, StressTest
 from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, identity_differences, read_records
+from ivlr_gym.trace import find_trace_hook
 
 DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
 """Trials per task of each suite's official protocol (ManiSkill: 50, like LIBERO)."""
@@ -30,37 +33,6 @@ DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
 
 class EvaluationError(RuntimeError):
     """An episode failed with an exception and ``on_error="raise"``."""
-
-
-@dataclass(frozen=True)
-class EvalOptions:
-    out_dir: str | None = None
-    video: bool = False
-    storyboard: bool = False
-    on_error: str = "raise"
-    """``raise``: stop at the first exception (records so far are kept); ``record``: record
-    it as a failed episode and go on. A worker process that dies is always recorded."""
-    stress: tuple = ()
-    """:class:`wrappers.stress.StressSpec` s applied outside the trace wrapper, in order."""
-    episode_timeout: float | None = None
-    """Seconds one episode may run in a worker before the worker is killed and the episode
-    recorded failed (None: no limit)."""
-
-
-def parse_shard(shard: str | tuple[int, int] | None) -> tuple[int, int] | None:
-    """``"i/n"`` → (i, n) with 0 <= i < n."""
-    if shard is None:
-        return None
-    if isinstance(shard, str):
-        try:
-            i, n = (int(x) for x in shard.split("/"))
-        except ValueError:
-            raise ValueError(f"shard must look like 'i/n' (e.g. '0/4'), got {shard!r}") from None
-    else:
-        i, n = shard
-    if not 0 <= i < n:
-        raise ValueError(f"shard {i}/{n}: need 0 <= i < n")
-    return i, n
 
 
 def episode_specs(
@@ -87,14 +59,13 @@ def _env_id(env: gym.Env) -> str:
     return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
 
 
-def prepare_env(env: gym.Env, policy: Any, stress: tuple = ()) -> gym.Env:
+def prepare_env(env: gym.Env, policy: Any, stress: tuple[StressTest, ...] = ()) -> gym.Env:
     """Attach the policy's trace generator when the env has none, then the stress wrappers
     (which need the trace below them); bind privileged policies."""
-    from wrappers.trace import TraceWrapper, find_trace_wrapper
-
-    if find_trace_wrapper(env) is None and hasattr(policy, "generate_trace"):
+    if find_trace_hook(env) is None and hasattr(policy, "generate_trace"):
         opts = {k: getattr(policy, k) for k in ("max_stages", "keyframe_size") if hasattr(policy, k)}
-        env = TraceWrapper(env, policy, **opts)  # the trace in obs at the policy's own resolution
+        wrapper = load_entry_point(TRACE_WRAPPER)
+        env = wrapper(env, policy, **opts)  # the trace in obs at the policy's own resolution
     for spec in stress:
         env = spec.wrap(env)
     if hasattr(policy, "bind"):
@@ -102,7 +73,7 @@ def prepare_env(env: gym.Env, policy: Any, stress: tuple = ()) -> gym.Env:
     return env
 
 
-def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions, env_id: str) -> EpisodeRecord:
+def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig, env_id: str) -> EpisodeRecord:
     """Roll out one episode of the protocol; images are rendered only when someone reads them."""
     base: SuiteEnv = env.unwrapped
     start = time.perf_counter()
@@ -110,17 +81,17 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions,
     obs, info = env.reset(seed=spec.seed, options={"task_id": spec.task_id, "episode": spec.episode})
     trace, trace_seconds = info.get("trace"), info.get("trace_seconds")
     wants = getattr(policy, "needs_images", lambda: True)
-    frames = [_frame(obs)] if opts.video else []
+    frames = [_frame(obs)] if config.video else []
     policy_seconds, steps, done = 0.0, 0, False
     while not done:
         t0 = time.perf_counter()
         action = policy.act(obs)
         policy_seconds += time.perf_counter() - t0
-        base.request_images(opts.video or wants())
+        base.request_images(config.video or wants())
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         done = terminated or truncated
-        if opts.video:
+        if config.video:
             frames.append(_frame(obs))
     record = EpisodeRecord(
         env_id=env_id,
@@ -142,14 +113,14 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, opts: EvalOptions,
     )
     if info.get("stress"):
         record.extra["stress"] = info["stress"]
-    if opts.out_dir is not None:
-        stem = Path(opts.out_dir) / f"task{spec.task_id:02d}_ep{spec.episode:03d}"
-        if opts.video and frames:
+    if config.out_dir is not None:
+        stem = Path(config.out_dir) / f"task{spec.task_id:02d}_ep{spec.episode:03d}"
+        if config.video and frames:
             import imageio.v2 as imageio
 
             imageio.mimsave(f"{stem}.mp4", frames, fps=20, macro_block_size=1)
             record.video = f"{stem.name}.mp4"
-        if opts.storyboard and trace is not None:
+        if config.storyboard and trace is not None:
             trace.storyboard(f"{stem}_trace.png")
             record.storyboard = f"{stem.name}_trace.png"
     return record
@@ -189,10 +160,12 @@ class _Writer:
             os.fsync(fh.fileno())
 
 
-def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int, stress: tuple = ()) -> dict[str, Any]:
+def evaluation_identity(env: gym.Env, env_id: str, policy: Any, config: EvalConfig) -> dict[str, Any]:
     """What must match for two runs to share an out_dir: env id and its plain make kwargs,
-    policy name and checkpoint (when the policy has one), base seed, every stress wrapper with
-    all its parameters, and the env's success rule when it is not ``first``."""
+    policy name and checkpoint (when the policy has one), the config's base seed and every
+    stress wrapper with all its parameters, and the env's success rule when it is not ``first``.
+    The other config fields (episodes, tasks, shard, workers...) choose which episodes run, not
+    what an episode is. Field names and values are those of every ``config.json`` written so far."""
     kwargs = {}
     if env.spec is not None:
         for k, v in env.spec.kwargs.items():
@@ -203,8 +176,8 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, seed: int, stres
         "env_kwargs": kwargs,
         "policy": policy_name(policy),
         "checkpoint": getattr(policy, "checkpoint", None),
-        "seed": seed,
-        "stress": [s.describe() for s in stress],
+        "seed": config.seed,
+        "stress": [s.describe() for s in config.stress],
     }
     rule = getattr(env.unwrapped, "success_rule", "first")
     if rule != "first":  # evaluations before the rule existed all ended at the first success
@@ -244,34 +217,24 @@ def _check_config(out_dir: Path, config: dict[str, Any]) -> None:
         path.write_text(json.dumps(config, indent=2))
 
 
-def evaluate(
-    policy: Any,
-    env: gym.Env | str,
-    episodes: int | None = None,
-    tasks: Iterable[int] | None = None,
-    seed: int = 0,
-    out_dir: str | os.PathLike | None = None,
-    video: bool = False,
-    storyboard: bool = False,
-    workers: int = 1,
-    shard: str | tuple[int, int] | None = None,
-    progress: bool = True,
-    on_error: str = "raise",
-    env_kwargs: dict[str, Any] | None = None,
-    stress: Any = None,
-    episode_timeout: float | None = None,
-) -> EvalResult:
+def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = None, **options: Any) -> EvalResult:
     """Evaluate ``policy`` on ``env`` (an IVLR env or its id) with the suite's protocol.
+
+    Options are the fields of :class:`~ivlr_gym.evaluation.config.EvalConfig`, given as
+    keywords or as ``config=``; keywords beside a config override its fields.
 
     Args:
         episodes: trials per task (default: the suite's protocol, 50 for LIBERO, 24 SimplerEnv).
         tasks: task ids to run (default: every task the env covers).
         seed: base seed; each episode's seed derives from (seed, task_id, episode).
         out_dir: folder for ``episodes.jsonl`` (+ videos/storyboards); an existing one resumes.
+        video, storyboard: write an mp4 / the trace storyboard per episode into ``out_dir``.
         workers: simulator processes (>1 rebuilds the env from ``env.spec`` in each).
         shard: ``"i/n"`` runs every n-th episode starting at i (merge with ``merge_results``).
+        progress: show a progress bar.
         on_error: ``"raise"`` or ``"record"`` (exceptions become failed episodes).
-        stress: stress wrappers (:class:`wrappers.stress.StressSpec`, its text form such as
+        env_kwargs: ``gym.make`` kwargs when ``env`` is an id.
+        stress: stress tests (:class:`wrappers.stress.StressSpec`, its text form such as
             ``"trace_mask:rate=0.3,mode=visual"``, or a list of them) applied to every episode.
         episode_timeout: seconds an episode may take; a stuck one (a hung simulator step) is
             killed with its worker and recorded failed, and the run goes on. Setting it runs the
@@ -279,30 +242,34 @@ def evaluate(
             interrupted.
     Returns:
         An :class:`EvalResult` over every episode of this evaluation (resumed ones included).
+
+    Example:
+        >>> from ivlr_gym.evaluation import EvalConfig
+        >>> cfg = EvalConfig(episodes=2, shard="0/2")
+        >>> cfg.shard
+        (0, 2)
+        >>> # evaluate(policy, "IVLR-ManiSkill-PickCube-v0", config=cfg, seed=3)
     """
-    if on_error not in ("raise", "record"):
-        raise ValueError(f"on_error must be 'raise' or 'record', got {on_error!r}")
+    cfg = EvalConfig.build(config, **options)
     if isinstance(env, str):
         from ivlr_gym.registration import make
 
-        env = make(env, **(env_kwargs or {}))
+        env = make(env, **cfg.env_kwargs)
+    elif cfg.env_kwargs:
+        raise ValueError(f"env_kwargs {sorted(cfg.env_kwargs)} only apply when env is an id; pass them to gym.make instead")
     base = env.unwrapped
     if not isinstance(base, SuiteEnv):
         raise TypeError(f"evaluate() needs an ivlr-gym env, got {type(base).__name__}")
     env_id = _env_id(env)
-    n_episodes = episodes if episodes is not None else default_episodes(base)
-    specs = episode_specs(base, n_episodes, tasks, seed)
-    sh = parse_shard(shard)
-    if sh is not None:
-        specs = specs[sh[0] :: sh[1]]
-    if episode_timeout is not None and episode_timeout <= 0:
-        raise ValueError(f"episode_timeout must be > 0 seconds, got {episode_timeout}")
-    opts = EvalOptions(str(out_dir) if out_dir else None, video, storyboard, on_error, stress_specs(stress), episode_timeout)
+    n_episodes = cfg.episodes if cfg.episodes is not None else default_episodes(base)
+    specs = episode_specs(base, n_episodes, cfg.tasks, cfg.seed)
+    if cfg.shard is not None:
+        specs = specs[cfg.shard[0] :: cfg.shard[1]]
     done: dict[tuple, EpisodeRecord] = {}
-    if out_dir is not None:
-        out = Path(out_dir)
+    if cfg.out_dir is not None:
+        out = Path(cfg.out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        _check_config(out, evaluation_identity(env, env_id, policy, seed, opts.stress))
+        _check_config(out, evaluation_identity(env, env_id, policy, cfg))
         # episodes that errored or whose worker died are run again; the newest record wins
         done = {r.key: r for r in read_records(out) if r.error is None}
     records: list[EpisodeRecord] = []
@@ -313,11 +280,11 @@ def evaluate(
             records.append(rec)
         else:
             todo.append(s)
-    writer = _Writer(opts.out_dir)
+    writer = _Writer(cfg.out_dir)
 
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(specs), initial=len(records), disable=not progress, desc=env_id)
+    bar = tqdm(total=len(specs), initial=len(records), disable=not cfg.progress, desc=env_id)
 
     def finish(rec: EpisodeRecord) -> None:
         writer.write(rec)
@@ -326,37 +293,32 @@ def evaluate(
         bar.set_postfix(success=f"{sum(r.success for r in records) / len(records):.2f}")
 
     try:
-        if todo and workers <= 1 and episode_timeout is None:
-            env = prepare_env(env, policy, opts.stress)
-            for spec in todo:
-                try:
-                    rec = run_episode(env, policy, spec, opts, env_id)
-                except Exception as exc:
-                    if on_error == "raise":
-                        raise
-                    rec = _failed_record(env_id, base.suite, base.task_names, spec, _describe(exc))
-                finish(rec)
+        if todo and cfg.workers == 1 and cfg.episode_timeout is None:
+            _run_in_process(env, policy, todo, cfg, env_id, finish)
         elif todo:
             if env.spec is None:
                 raise ValueError("worker processes (workers > 1 or episode_timeout) need an env made with gym.make: they rebuild env.spec")
-            from wrappers.trace import find_trace_wrapper
-
-            wrapper = find_trace_wrapper(env)
-            rebind = wrapper is not None and wrapper.trace_generator is policy
-            WorkerPool(env_id, env.spec, policy, rebind, todo, max(workers, 1), opts, base, finish).run()
+            hook = find_trace_hook(env)
+            rebind = hook is not None and hook.trace_generator is policy
+            WorkerPool(env_id, env.spec, policy, rebind, todo, cfg, base, finish).run()
     finally:
         bar.close()
     return EvalResult(records, policy_name(policy))
 
 
-def stress_specs(stress: Any) -> tuple:
-    """``None``, one spec (or its text form) or a list of them → a tuple of StressSpecs."""
-    from wrappers.stress import StressSpec
-
-    if stress is None:
-        return ()
-    items = [stress] if isinstance(stress, (str, StressSpec)) else list(stress)
-    return tuple(s if isinstance(s, StressSpec) else StressSpec.parse(s) for s in items)
+def _run_in_process(
+    env: gym.Env, policy: Any, todo: list[EpisodeSpec], cfg: EvalConfig, env_id: str, finish: Callable[[EpisodeRecord], None]
+) -> None:
+    base = env.unwrapped
+    env = prepare_env(env, policy, cfg.stress)
+    for spec in todo:
+        try:
+            rec = run_episode(env, policy, spec, cfg, env_id)
+        except Exception as exc:
+            if cfg.on_error == "raise":
+                raise
+            rec = _failed_record(env_id, base.suite, base.task_names, spec, _describe(exc))
+        finish(rec)
 
 
 def _describe(exc: BaseException) -> str:
@@ -368,21 +330,21 @@ DIE_AFTER_REPORT_ENV = "IVLR_EVAL_TEST_DIE_AFTER_REPORT"
 """Tests only: a worker exits right after reporting the episode with this index."""
 
 
-def _worker_main(env_id, payload, rebind, opts, tasks, results) -> None:
+def _worker_main(env_id: str, payload: bytes, rebind: bool, tasks: Any, results: Any) -> None:
     """One simulator per process: rebuild the env from its full spec (kwargs, TimeLimit and
     wrappers included), then run the episodes sent on ``tasks``. ``payload`` is the pickled
-    (env spec, policy); with ``rebind`` the policy is the env's trace generator, so the copy in
-    the spec is replaced by it."""
+    (env spec, policy, config); with ``rebind`` the policy is the env's trace generator, so the
+    copy in the spec is replaced by it."""
     try:
-        import ivlr_gym  # noqa: F401  (registers the ids in the fresh interpreter)
-        from wrappers.trace import find_trace_wrapper
+        from ivlr_gym.registration import register_envs
 
-        env_spec, policy = pickle.loads(payload)
+        register_envs()  # the ids, in this fresh interpreter
+        env_spec, policy, config = pickle.loads(payload)
 
         env = gym.make(env_spec)
         if rebind:
-            find_trace_wrapper(env).trace_generator = policy
-        env = prepare_env(env, policy, opts.stress)
+            find_trace_hook(env).trace_generator = policy
+        env = prepare_env(env, policy, config.stress)
         getattr(env.unwrapped, "warm_up", lambda: None)()  # simulator start-up is not an episode's time
     except Exception as exc:  # the same failure would repeat in every worker: stop the run
         results.put(("fatal", (_describe(exc), traceback.format_exc())))
@@ -393,7 +355,7 @@ def _worker_main(env_id, payload, rebind, opts, tasks, results) -> None:
             break
         results.put(("begin", (asdict(spec),)))
         try:
-            rec = run_episode(env, policy, spec, opts, env_id)
+            rec = run_episode(env, policy, spec, config, env_id)
             results.put(("ok", (asdict(spec), asdict(rec))))
         except Exception as exc:
             results.put(("error", (asdict(spec), _describe(exc), traceback.format_exc())))
@@ -418,29 +380,39 @@ class WorkerPool:
     """Hands episodes to worker processes and keeps, per slot, which episode it holds and
     whether the worker began it — so every episode is recorded exactly once: by its worker's
     report, or as failed when the worker dies while running it or runs past
-    ``opts.episode_timeout`` (the worker is then killed). An episode whose worker died before
+    ``config.episode_timeout`` (the worker is then killed). An episode whose worker died before
     beginning it never ran: it goes back to the queue (twice at most). A dead worker is replaced
     while episodes remain; results for episodes no slot holds any more are ignored."""
 
-    def __init__(self, env_id, env_spec, policy, rebind, todo, workers, opts, base, finish) -> None:
+    def __init__(
+        self,
+        env_id: str,
+        env_spec: Any,
+        policy: Any,
+        rebind: bool,
+        todo: list[EpisodeSpec],
+        config: EvalConfig,
+        base: SuiteEnv,
+        finish: Callable[[EpisodeRecord], None],
+    ) -> None:
         self.ctx = mp.get_context("spawn")
         self.results = self.ctx.Queue()
-        self.args = (env_id, env_spec, policy, rebind, opts)
-        self.env_id, self.opts, self.base, self.finish = env_id, opts, base, finish
+        self.env_id, self.env_spec, self.policy, self.rebind = env_id, env_spec, policy, rebind
+        self.config, self.base, self.finish = config, base, finish
         self.pending = list(reversed(todo))
         self.slots: dict[int, _Slot] = {}
-        self.workers = min(workers, len(todo))
+        self.workers = min(config.workers, len(todo))
         self.unstarted: collections.Counter = collections.Counter()
         """Per episode, how often a worker died holding it before beginning it."""
 
     # ---- slots ------------------------------------------------------------------------------
     def start(self, wid: int) -> None:
         tasks = self.ctx.Queue()
-        env_id, env_spec, policy, rebind, opts = self.args
         # plain pickle bytes: multiprocessing's pickler would hand torch tensors over as shared
-        # file descriptors, which a spawned worker fails to map ("unable to resize file")
-        payload = pickle.dumps((env_spec, policy))
-        proc = self.ctx.Process(target=_worker_main, args=(env_id, payload, rebind, opts, tasks, self.results), daemon=True)
+        # file descriptors, which a spawned worker fails to map ("unable to resize file"); the
+        # config travels here too, for a generator among its env_kwargs
+        payload = pickle.dumps((self.env_spec, self.policy, self.config))
+        proc = self.ctx.Process(target=_worker_main, args=(self.env_id, payload, self.rebind, tasks, self.results), daemon=True)
         proc.start()
         self.slots[wid] = _Slot(proc, tasks)
         self.assign(wid)
@@ -486,7 +458,7 @@ class WorkerPool:
             return
         if kind == "ok":
             self.finish(EpisodeRecord.from_dict(payload[1]))
-        elif self.opts.on_error == "raise":
+        elif self.config.on_error == "raise":
             raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{payload[2]}")
         else:
             self.finish(_failed_record(self.env_id, self.base.suite, self.base.task_names, EpisodeSpec(**spec_dict), payload[1]))
@@ -503,7 +475,7 @@ class WorkerPool:
     # ---- the loop -----------------------------------------------------------------------------
     def check_workers(self) -> None:
         """Record the episode of a worker that died holding it, or that ran past the timeout."""
-        timeout = self.opts.episode_timeout
+        timeout = self.config.episode_timeout
         for wid, slot in list(self.slots.items()):
             if slot.spec is None:
                 continue
