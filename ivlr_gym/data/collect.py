@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.entry_points import make_expert
 from ivlr_gym.envs.base import episode_seed
 
 COLLECTOR = "ManiSkillExpert"
@@ -176,7 +177,9 @@ def rollout(env: Any, expert: Any, seed: int, images: bool = True) -> tuple[Demo
 def _make_env(env_id: str, image_size: int, wrist: bool) -> Any:
     import gymnasium as gym
 
-    import ivlr_gym  # noqa: F401  (registers the IVLR ids)
+    from ivlr_gym.registration import register_envs
+
+    register_envs()
 
     if not env_id.startswith("IVLR-ManiSkill-"):
         raise ValueError(
@@ -216,20 +219,21 @@ def collect_maniskill(
     wrist: bool = True,
     progress: bool = True,
     max_attempts: int | None = None,
+    expert: Any = None,
 ) -> CollectReport:
     """Collect ``n`` successful expert demos of ``env_id`` into ``out_path`` (resumable).
 
     Seed indices k = 0, 1, ... are tried in order; ``demo_<k>`` already in the file are
     skipped, failures are skipped too, until the file holds ``n`` demos of this collection or
-    ``max_attempts`` (default ``2 n + 10``) rollouts were played by this call.
+    ``max_attempts`` (default ``2 n + 10``) rollouts were played by this call. ``expert`` (an
+    instance, a class or a ``"module:Class"`` string) replaces the scripted ManiSkill expert
+    (:data:`ivlr_gym.entry_points.DEFAULT_EXPERTS`); it is bound to the env and closed at the end.
 
     Raises:
         ValueError: ``env_id`` is not a harness ManiSkill id.
         DemoFormatError: ``out_path`` holds another env's demos or another ``seed``'s.
     """
     from tqdm.auto import tqdm
-
-    from policies.maniskill_expert import ManiSkillExpert
 
     out_path = Path(out_path)
     present = _existing(out_path, env_id, seed)
@@ -241,7 +245,7 @@ def collect_maniskill(
     limit = max_attempts if max_attempts is not None else 2 * n + 10
     t0 = time.perf_counter()
     env = _make_env(env_id, image_size, wrist)
-    expert = ManiSkillExpert()
+    expert = make_expert("maniskill", expert)
     expert.bind(env)
     bar = tqdm(total=n, initial=have, disable=not progress, desc=f"collect {env_id}")
     try:

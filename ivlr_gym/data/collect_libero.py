@@ -36,6 +36,7 @@ import numpy as np
 
 from ivlr_gym.data.collect import CollectReport, _stack
 from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.entry_points import make_expert
 
 COLLECTOR = "LiberoExpert"
 
@@ -272,6 +273,7 @@ def collect_libero(
     workers: int = 2,
     render: bool = True,
     progress: bool = True,
+    expert: Any = None,
 ) -> LiberoCollectReport:
     """Roll the expert out from official init states and store the successful episodes.
 
@@ -282,12 +284,15 @@ def collect_libero(
         tasks: task ids (default every task of the suite).
         workers: render processes (frames are rendered while the expert acts on the next episode).
         render: False stores states only (render later, or train from states).
+        expert: an instance, a class or a ``"module:Class"`` string in place of the scripted
+            LIBERO expert (:data:`ivlr_gym.entry_points.DEFAULT_EXPERTS`); it is bound to the env.
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
 
-    import ivlr_gym  # noqa: F401  (registers the ids)
-    from policies.libero_expert import LiberoExpert
+    from ivlr_gym.registration import register_envs
+
+    register_envs()
 
     if not env_id.startswith("IVLR-Libero"):
         raise ValueError(
@@ -307,7 +312,7 @@ def collect_libero(
     todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i) not in present]
     report = LiberoCollectReport(env_id=env_id, out_path=str(out_path))
     report.skipped = sorted(present)
-    expert = LiberoExpert()
+    expert = make_expert("libero", expert)
     expert.bind(env)
     env_kwargs = {
         "suite": base.suite_key,
@@ -369,8 +374,9 @@ def replay_libero(demo: Demo, env: Any = None) -> bool:
     """
     import gymnasium as gym
 
-    import ivlr_gym  # noqa: F401
+    from ivlr_gym.registration import register_envs
 
+    register_envs()
     if demo.states is None or "task_id" not in demo.metadata:
         raise DemoFormatError(
             f"demo {demo.demo_id!r} has no states or no task_id metadata; replay needs both "

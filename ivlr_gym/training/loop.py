@@ -22,9 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ivlr_gym.entry_points import IVLR_POLICY, load_entry_point
 from ivlr_gym.errors import IVLRError
+from ivlr_gym.evaluation import evaluate
 from ivlr_gym.model.config import preset
 from ivlr_gym.model.persistence import CheckpointError
+from ivlr_gym.registration import make
 from ivlr_gym.training import checkpoint as ckpt
 from ivlr_gym.training.config import TrainConfig
 from ivlr_gym.training.data import (
@@ -333,16 +336,13 @@ class _Evaluator:
         self.env = None
 
     def run(self, model, step: int, best: dict[str, Any] | None, accelerator) -> dict[str, Any] | None:
-        import ivlr_gym
-        from policies.ivlr import IVLRPolicy
-
         ev = self.cfg.eval
         if self.env is None:
-            self.env = ivlr_gym.make(ev.env, **ev.env_kwargs)
+            self.env = make(ev.env, **ev.env_kwargs)
         model.eval()
         try:
-            policy = IVLRPolicy(model, **ev.policy_kwargs)
-            result = ivlr_gym.evaluate(policy, self.env, episodes=ev.episodes, seed=ev.seed, progress=False)
+            policy = load_entry_point(IVLR_POLICY)(model, **ev.policy_kwargs)
+            result = evaluate(policy, self.env, episodes=ev.episodes, seed=ev.seed, progress=False)
         finally:
             model.train()
         rate = float(np.mean([r.success for r in result.records]))
