@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any, Protocol, Sequence
 
 import numpy as np
 
+from ivlr_gym.entry_points import load_entry_point
 from ivlr_gym.trace import validate_record
 
 if TYPE_CHECKING:
@@ -420,20 +421,13 @@ class PrivilegedStateCaptioner:
         }
 
 
-def _vlm_captioner(model_path: str | None = None, **config: Any) -> Captioner:
-    """The VLM annotator (:mod:`ivlr_gym.data.vlm_captioner`, imported only when asked for)."""
-    if not model_path:
-        raise ValueError(
-            "captioner 'vlm' needs a local model folder: make_captioner('vlm', model_path=DIR), "
-            "make_captioner('vlm:DIR') or `ivlr-gym traces build FILE --captioner vlm --vlm-path DIR`"
-        )
-    from ivlr_gym.data.vlm_captioner import VLMCaptioner
-
-    return VLMCaptioner(model_path, **config)
-
-
-CAPTIONERS: dict[str, Any] = {"privileged": PrivilegedStateCaptioner, "vlm": _vlm_captioner}
-"""Captioner names for the CLI (``--captioner``) → factory taking the captioner's options."""
+CAPTIONERS: dict[str, Any] = {
+    "privileged": PrivilegedStateCaptioner,
+    "vlm": "ivlr_gym.data.vlm_captioner:make_vlm_captioner",
+}
+"""Captioner names for the CLI (``--captioner``) → factory taking the captioner's options, or
+its ``"module:attr"`` entry point, imported only when asked for (the VLM annotator's module
+builds on this one, so this one names it instead of importing it)."""
 
 
 def make_captioner(name_or_obj: str | Captioner | None, **options: Any) -> Captioner:
@@ -455,4 +449,4 @@ def make_captioner(name_or_obj: str | Captioner | None, **options: Any) -> Capti
         if options.get("model_path"):
             raise ValueError(f"captioner {name_or_obj!r} names a model folder and model_path is given too")
         options["model_path"] = arg
-    return CAPTIONERS[name](**options)
+    return load_entry_point(CAPTIONERS[name])(**options)

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
+from ivlr_gym.data.captioners import PrivilegedStateCaptioner
 from ivlr_gym.errors import MissingModelError, SetupError
 from ivlr_gym.trace import RECORD_FIELDS
 
@@ -242,8 +243,6 @@ class VLMCaptioner:
         listed = demo.metadata.get("scene_objects")
         if isinstance(listed, (list, tuple)) and listed and all(isinstance(o, str) for o in listed):
             return list(listed)
-        from ivlr_gym.data.captioners import PrivilegedStateCaptioner
-
         names = PrivilegedStateCaptioner().scene_objects(demo)
         return names or None
 
@@ -306,3 +305,13 @@ class VLMCaptioner:
             )
         new_tokens = out[0, inputs["input_ids"].shape[1] :]
         return str(tokenizer.decode(new_tokens, skip_special_tokens=True)).strip()
+
+
+def make_vlm_captioner(model_path: str | None = None, **config: Any) -> VLMCaptioner:
+    """``make_captioner("vlm", ...)``'s factory: a model folder is required (no hub download)."""
+    if not model_path:
+        raise ValueError(
+            "captioner 'vlm' needs a local model folder: make_captioner('vlm', model_path=DIR), "
+            "make_captioner('vlm:DIR') or `ivlr-gym traces build FILE --captioner vlm --vlm-path DIR`"
+        )
+    return VLMCaptioner(model_path, **config)
