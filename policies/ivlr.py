@@ -19,7 +19,7 @@ import torch
 
 from ivlr_gym.contract import decode_text
 from ivlr_gym.model.sequence import Context
-from ivlr_gym.trace import Trace
+from ivlr_gym.trace import OBS_KEYS, Trace
 from policies.base import ChunkedPolicy
 
 
@@ -104,10 +104,9 @@ def _instruction(obs: dict[str, np.ndarray]) -> str:
 
 def _trace_fingerprint(obs: dict[str, np.ndarray]) -> str | None:
     """Digest of the trace arrays in obs (None when the env carries no trace)."""
-    keys = ("trace_text", "trace_keyframes", "trace_stage_mask", "trace_keyframe_mask")
-    if not all(k in obs for k in keys):
+    if not all(k in obs for k in OBS_KEYS):
         return None
     digest = hashlib.blake2b(digest_size=16)
-    for k in keys:
+    for k in OBS_KEYS:
         digest.update(np.ascontiguousarray(obs[k]).tobytes())
     return digest.hexdigest()

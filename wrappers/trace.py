@@ -11,7 +11,7 @@ from gymnasium import spaces
 
 from ivlr_gym.contract import CAPTION_BYTES
 from ivlr_gym.errors import TraceGeneratorError
-from ivlr_gym.trace import OBS_KEYS, Trace
+from ivlr_gym.trace import KEYFRAME_MASK_KEY, KEYFRAMES_KEY, OBS_KEYS, STAGE_MASK_KEY, TEXT_KEY, Trace
 
 TraceGenerator = Union[Callable[[dict], Trace], Any]
 """A callable ``obs -> Trace`` or an object with ``generate_trace(obs) -> Trace``."""
@@ -20,10 +20,10 @@ TraceGenerator = Union[Callable[[dict], Trace], Any]
 def trace_spaces(max_stages: int, keyframe_size: tuple[int, int]) -> dict[str, spaces.Space]:
     h, w = keyframe_size
     return {
-        "trace_text": spaces.Box(0, 255, (max_stages, CAPTION_BYTES), np.uint8),
-        "trace_keyframes": spaces.Box(0, 255, (max_stages, h, w, 3), np.uint8),
-        "trace_stage_mask": spaces.Box(0, 1, (max_stages,), np.int8),
-        "trace_keyframe_mask": spaces.Box(0, 1, (max_stages,), np.int8),
+        TEXT_KEY: spaces.Box(0, 255, (max_stages, CAPTION_BYTES), np.uint8),
+        KEYFRAMES_KEY: spaces.Box(0, 255, (max_stages, h, w, 3), np.uint8),
+        STAGE_MASK_KEY: spaces.Box(0, 1, (max_stages,), np.int8),
+        KEYFRAME_MASK_KEY: spaces.Box(0, 1, (max_stages,), np.int8),
     }
 
 
