@@ -187,6 +187,17 @@ def _cmd_convert_lerobot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert_showo2(args: argparse.Namespace) -> int:
+    from ivlr_gym.model.ivlr import IVLRModel
+
+    model = IVLRModel.from_showo2(
+        args.checkpoint, args.llm, vae=args.vae, variant=args.variant, semantic_heads=args.semantic_heads
+    )
+    out = model.save_pretrained(args.out)
+    print(f"Show-o2 {args.checkpoint} → {out} ({model.num_parameters() / 1e9:.3f} B parameters, variant {args.variant})")
+    return 0
+
+
 def _cmd_traces_show(args: argparse.Namespace) -> int:
     from ivlr_gym.data.pseudotrace import default_traces_path, load_traces
 
@@ -268,6 +279,14 @@ def _add_data_commands(sub: Any) -> None:
     lr.add_argument("--robot-type", default=None, help="info.json robot_type (e.g. panda)")
     lr.add_argument("--overwrite", action="store_true")
     lr.set_defaults(fn=_cmd_convert_lerobot)
+    so = cvs.add_parser("showo2", help="released Show-o2 1.5B checkpoint → IVLR save_pretrained folder")
+    so.add_argument("checkpoint", help="Show-o2 folder (config.json + pytorch_model.bin or safetensors)")
+    so.add_argument("out", help="output folder (IVLRModel.from_pretrained reads it)")
+    so.add_argument("--llm", required=True, help="the Qwen2.5-1.5B(-Instruct) folder Show-o2 was built from (config + tokenizer)")
+    so.add_argument("--vae", required=True, help="Wan2.1 VAE as a diffusers AutoencoderKLWan folder")
+    so.add_argument("--variant", default="full", help="full, text_only, vision_only or no_trace")
+    so.add_argument("--semantic-heads", type=int, default=16, help="attention heads of the SigLIP path (so400m: 16)")
+    so.set_defaults(fn=_cmd_convert_showo2)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,10 +29,14 @@ SHOWO2_1P5B_BACKBONE: dict[str, Any] = dict(
     max_position_embeddings=32768,
     rms_norm_eps=1e-6,
     rope_theta=1000000.0,
-    vocab_size=151936,
-    tie_word_embeddings=True,
+    tie_word_embeddings=False,
 )
-"""Qwen2.5-1.5B, the language model of Show-o2 1.5B (real shapes; weights from a local dir)."""
+"""Qwen2.5-1.5B as Show-o2 1.5B holds it: its own ``lm_head`` (untied) and the vocabulary of
+the tokenizer (Qwen2.5's 151,665 + Show-o2's 4 added tokens + IVLR's)."""
+
+SHOWO2_VOCAB = 151669
+"""Rows of Show-o2 1.5B's token embedding and LM head: Qwen2.5's tokenizer plus ``[PAD]``,
+``<image>``, ``<|vid_start|>``, ``<|vid_end|>``."""
 
 
 TINY_CODEC: dict[str, Any] = {
@@ -74,6 +78,17 @@ class IVLRConfig:
     observation_keys: tuple[str, ...] = ("image",)
     """Cameras of the live observation o_t, one image block each (``image``, ``wrist_image``);
     o_0 and the keyframes are always the third-person ``image``."""
+    image_embedder: str = "latent_conv"
+    """``latent_conv``: linear patches + the light semantic path above (tiny preset);
+    ``dual_path``: Show-o2's generation patches fused with a SigLIP encoder (``semantic``)."""
+    semantic: dict[str, Any] = field(default_factory=dict)
+    """``SemanticConfig`` fields of the dual path (defaults: Show-o2 1.5B's)."""
+    flow_head_type: str = "token"
+    """``token``: a small adaLN transformer over each keyframe's tokens (``flow_hidden`` …);
+    ``sequence``: Show-o2's head over the whole sequence (``sequence_head``), with its timestep
+    embedding feeding the time tokens too."""
+    sequence_head: dict[str, Any] = field(default_factory=dict)
+    """``SequenceHeadConfig`` fields of the sequence head (defaults: Show-o2 1.5B's)."""
     flow_hidden: int = 128
     flow_depth: int = 2
     flow_heads: int = 4
@@ -95,6 +110,17 @@ class IVLRConfig:
             raise ValueError(f"state_rotation='rot6d' reads entries 3:6 of the state, but state_dim={self.state_dim}")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"IVLRConfig.sampler={self.sampler!r}; choose 'euler' or 'heun'")
+        if self.image_embedder not in ("latent_conv", "dual_path"):
+            raise ValueError(f"IVLRConfig.image_embedder={self.image_embedder!r}; choose 'latent_conv' or 'dual_path'")
+        if self.flow_head_type not in ("token", "sequence"):
+            raise ValueError(f"IVLRConfig.flow_head_type={self.flow_head_type!r}; choose 'token' or 'sequence'")
+        from ivlr_gym.model import showo2
+
+        for name, cls in (("semantic", showo2.SemanticConfig), ("sequence_head", showo2.SequenceHeadConfig)):
+            known = set(cls.__dataclass_fields__)
+            unknown = sorted(set(getattr(self, name)) - known)
+            if unknown:
+                raise ValueError(f"IVLRConfig.{name} has unknown field(s) {unknown}; known: {sorted(known)}")
         if self.image_encoder_width < 0:
             raise ValueError(f"IVLRConfig.image_encoder_width must be >= 0, got {self.image_encoder_width}")
         for name in ("image_size", "patch_size", "max_caption_tokens", "max_stages", "chunk_size", "flow_steps"):
@@ -127,15 +153,15 @@ class IVLRConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {},
-    "showo2-1.5b": dict(
+    "showo2-1.5b": dict(  # Show-o2 1.5B's architecture at its native 432 px (27 × 27 tokens per image)
         backbone=dict(SHOWO2_1P5B_BACKBONE),
         codec={"type": "WanVAECodec", "vae": {}},  # diffusers defaults = the Wan2.1 VAE
-        image_size=256,
+        image_size=432,
+        patch_size=2,
+        image_embedder="dual_path",
+        flow_head_type="sequence",
         max_caption_tokens=48,
-        flow_hidden=1024,
-        flow_depth=4,
-        flow_heads=16,
-        flow_steps=25,
+        flow_steps=50,
         time_shift=3.0,
     ),
 }

@@ -31,11 +31,12 @@ class FlowHeadConfig:
             raise ValueError(f"FlowHeadConfig.hidden={self.hidden} must be divisible by heads={self.heads}")
 
 
-def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
-    """Sinusoidal embedding of times in [0, 1] (scaled by 1000 as in diffusion models)."""
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0, scale: float = 1000.0) -> torch.Tensor:
+    """Sinusoidal embedding of times in [0, 1], multiplied by ``scale`` first (1000 as in
+    diffusion models; Show-o2 embeds τ itself, ``scale=1``)."""
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
-    args = 1000.0 * t.float()[:, None] * freqs[None]
+    args = scale * t.float()[:, None] * freqs[None]
     emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
     return emb if dim % 2 == 0 else torch.nn.functional.pad(emb, (0, 1))
 

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from transformers import DynamicCache
 
 from ivlr_gym.model.flow import ode_sample
 from ivlr_gym.model.sequence import Context, RowBuilder, collate
@@ -25,15 +26,26 @@ if TYPE_CHECKING:
 class GenerationMixin:
     """Trace generation and cached decoding of :class:`~ivlr_gym.model.ivlr.IVLRModel`."""
 
-    def new_cache(self):
-        from transformers import DynamicCache
-
-        return DynamicCache(config=self.backbone.config)
+    def new_cache(self, with_flow_head: bool = False):
+        """The backbone's KV cache; ``with_flow_head`` adds the sequence flow head's own cache
+        (kept in step with it), which keyframe sampling needs while a trace is generated."""
+        head = self.flow_head.new_cache() if with_flow_head and self.time_embedder is not None else None
+        return PrefixCache(self.backbone.config, head)
 
     def _run_row(self, row: RowBuilder, cache=None) -> torch.Tensor:
         """Hidden states (n, d) of one row's new positions after ``cache`` (appended to it)."""
+        return self._forward_row(row, cache)[0]
+
+    def _forward_row(self, row: RowBuilder, cache=None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Hidden states (n, d) and, when ``cache`` carries the sequence flow head's cache, that
+        head's raw outputs (n, token_dim) — it must see every position to keep its cache whole."""
         batch = collate([row], self.token_dim).to(self.device)
-        return self.run(self.embed(batch), batch, cache=cache)[0]
+        past = cache.get_seq_length() if cache is not None else 0
+        hidden = self.run(self.embed(batch), batch, cache=cache)
+        head_cache = getattr(cache, "head", None)
+        if head_cache is None:
+            return hidden[0], None
+        return hidden[0], self.sequence_head_outputs(hidden, batch, past, head_cache)[0]
 
     def context_row(self, ctx: Context, start: int = 0) -> RowBuilder:
         """Instruction, o_0 and the clean trace of ``ctx`` as one row (the cached context z)."""
@@ -90,7 +102,7 @@ class GenerationMixin:
 
         cfg, ids = self.config, self.special
         max_stages = max_stages or cfg.max_stages
-        cache = self.new_cache()
+        cache = self.new_cache(with_flow_head=cfg.uses_keyframes)
         row = self.new_row()
         row.text([ids.bos, *self.tokens(instruction)], predict=False)
         if not cfg.uses_trace:
@@ -124,6 +136,7 @@ class GenerationMixin:
                 keyframe = self.decode_tokens(tokens[None])[0]
             stages.append(Stage(caption=self.tokenizer.decode(caption_ids).strip(), keyframe=keyframe))
         self._feed_token(cache, ids.eot)
+        cache.head = None  # action decoding needs the backbone's cache only
         return Trace(stages, instruction=instruction, metadata={"variant": cfg.variant}), cache
 
     def _allowed_tokens(self, first: bool) -> list[int]:
@@ -164,13 +177,29 @@ class GenerationMixin:
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
             row = self.new_row(start=past)
             row.private_image(x[0], float(tau[0]))
-            hidden = self._run_row(row, cache)[1:]
+            hidden, head = self._forward_row(row, cache)
             truncate_cache(cache, past)
-            return self.flow_head(x, tau.to(x.dtype), hidden[None])
+            if head is not None:  # sequence head: its outputs at the block's latent tokens
+                return self.head_blocks_to_tokens(head[None, 1:])
+            return self.flow_head(x, tau.to(x.dtype), hidden[None, 1:])
 
         x0 = torch.randn((1, self.n_img, self.token_dim), generator=generator).to(self.device, self.dtype)
         cfg = self.config
         return ode_sample(velocity, x0, steps=cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
+
+
+class PrefixCache(DynamicCache):
+    """The backbone's KV cache, plus (``head``) the sequence flow head's while a trace is being
+    generated; cropping crops both, so a private ODE query leaves neither behind."""
+
+    def __init__(self, config, head: DynamicCache | None = None) -> None:
+        super().__init__(config=config)
+        self.head = head
+
+    def crop(self, max_length: int) -> None:
+        super().crop(max_length)
+        if self.head is not None:
+            self.head.crop(max_length)
 
 
 def truncate_cache(cache, length: int) -> None:

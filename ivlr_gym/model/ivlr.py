@@ -28,6 +28,15 @@ from ivlr_gym.model.config import IVLRConfig
 from ivlr_gym.model.flow import FlowHead, FlowHeadConfig, flow_loss, shift_time, timestep_embedding
 from ivlr_gym.model.generation import GenerationMixin
 from ivlr_gym.model.persistence import CheckpointError, count_parameters_meta, load_pretrained, load_backbone, save_pretrained
+from ivlr_gym.model.showo2 import (
+    DualPathImageEmbedder,
+    SemanticConfig,
+    SequenceFlowHead,
+    SequenceHeadConfig,
+    TimeEmbedder,
+    block_owners,
+    head_output_permutation,
+)
 from ivlr_gym.model.sequence import (
     IGNORE,
     KIND_ACT,
@@ -126,20 +135,33 @@ class IVLRModel(GenerationMixin, nn.Module):
         self.n_img = self.grid * self.grid
         self.token_dim = self.codec.latent_channels * p * p
         vocab = backbone.get_input_embeddings().num_embeddings
-        self.patch_in = nn.Linear(self.token_dim, d)
-        width = config.image_encoder_width
-        self.image_encoder = LatentEncoder(self.codec.latent_channels, width, p, d) if width else None
-        self.patch_pos = nn.Parameter(torch.randn(self.n_img, d) * 0.02)
-        self.time_in = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        channels = self.codec.latent_channels
+        self.patch_in = self.image_encoder = self.patch_pos = self.time_in = None
+        self.image_embedder = self.time_embedder = None
+        if config.image_embedder == "dual_path":  # Show-o2's: generation patches + SigLIP path, fused
+            self.image_embedder = DualPathImageEmbedder(channels, p, d, SemanticConfig(**config.semantic))
+        else:
+            self.patch_in = nn.Linear(self.token_dim, d)
+            width = config.image_encoder_width
+            self.image_encoder = LatentEncoder(channels, width, p, d) if width else None
+            self.patch_pos = nn.Parameter(torch.randn(self.n_img, d) * 0.02)
+        sequence_head = config.flow_head_type == "sequence"  # Show-o2's head over the whole sequence
+        if sequence_head:
+            head = SequenceHeadConfig(**config.sequence_head)
+            self.time_embedder = TimeEmbedder(head.hidden, d, head.frequency_dim)
+        else:
+            self.time_in = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.state_in = nn.Linear(self.state_features_dim, d)
         self.act_query = nn.Parameter(torch.randn(d) * 0.02)
         self.lm_head = nn.Linear(d, vocab, bias=False)
         self.tied_lm_head = bool(getattr(backbone.config, "tie_word_embeddings", False))
         if self.tied_lm_head:  # Qwen2.5-1.5B shares its input embedding with the LM head
             self.lm_head.weight = backbone.get_input_embeddings().weight
-        self.flow_head = FlowHead(
-            FlowHeadConfig(self.token_dim, d, config.flow_hidden, config.flow_depth, config.flow_heads)
-        )
+        if sequence_head:
+            self.flow_head = SequenceFlowHead(d, self.token_dim, head)
+            self.register_buffer("head_perm", head_output_permutation(self.grid, p, channels), persistent=False)
+        else:
+            self.flow_head = FlowHead(FlowHeadConfig(self.token_dim, d, config.flow_hidden, config.flow_depth, config.flow_heads))
         self.action_head = nn.Sequential(
             nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, config.chunk_size * config.action_dim)
         )
@@ -256,8 +278,31 @@ class IVLRModel(GenerationMixin, nn.Module):
 
     def time_tokens(self, tau: torch.Tensor) -> torch.Tensor:
         """(n,) flow times → (n, d) timestep-token embeddings."""
-        emb = timestep_embedding(tau.reshape(-1).to(self.device), self.hidden)
-        return self.time_in(emb.to(self.dtype))
+        tau = tau.reshape(-1).to(self.device)
+        if self.time_embedder is not None:
+            return self.time_embedder(tau.to(self.dtype))
+        return self.time_in(timestep_embedding(tau, self.hidden).to(self.dtype))
+
+    def image_embeddings(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, n_img, token_dim) latent tokens → (N, n_img, d) input embeddings."""
+        if self.image_embedder is not None:
+            return self.image_embedder(self.unpatchify(images))
+        tokens = self.patch_in(images)
+        if self.image_encoder is not None:  # the semantic path, once per image of the batch
+            tokens = tokens + self.image_encoder(self.unpatchify(images))
+        return tokens + self.patch_pos
+
+    def sequence_head_outputs(self, hidden: torch.Tensor, batch: PackedBatch, past: int = 0, cache=None) -> torch.Tensor:
+        """The sequence flow head's raw (B, L, token_dim) outputs at every position of ``batch``
+        (``past``: positions already in ``cache``, the head's own KV cache while generating)."""
+        owner = block_owners(batch.kind, batch.patch)
+        cond = self.time_embedder.condition(batch.tau[batch.kind == KIND_TIME].to(self.dtype))
+        mask = attention_allowed(batch.segment, batch.block, batch.valid, past)
+        return self.flow_head(hidden, owner, cond, batch.position, mask, cache)
+
+    def head_blocks_to_tokens(self, raw: torch.Tensor) -> torch.Tensor:
+        """(N, n_img, token_dim) head outputs of image blocks, Show-o2's order → latent tokens."""
+        return raw.reshape(raw.shape[0], -1)[:, self.head_perm].reshape(raw.shape)
 
     # ---- the network ----------------------------------------------------------------------
     def embed(self, batch: PackedBatch) -> torch.Tensor:
@@ -268,11 +313,8 @@ class IVLRModel(GenerationMixin, nn.Module):
         h[text] = self.backbone.get_input_embeddings()(batch.token[text])
         image = kind == KIND_IMAGE
         if image.any():
-            images = batch.images.to(self.dtype)
-            tokens = self.patch_in(images.reshape(-1, self.token_dim))
-            if self.image_encoder is not None:  # the semantic path, once per image of the batch
-                tokens = tokens + self.image_encoder(self.unpatchify(images)).reshape(tokens.shape)
-            h[image] = tokens[batch.image[image]] + self.patch_pos[batch.patch[image]]
+            tokens = self.image_embeddings(batch.images.to(self.dtype))  # once per image of the batch
+            h[image] = tokens.reshape(-1, self.hidden)[batch.image[image]]
         time = kind == KIND_TIME
         if time.any():
             h[time] = self.time_tokens(batch.tau[time])
@@ -313,15 +355,19 @@ class IVLRModel(GenerationMixin, nn.Module):
 
         if batch.flow_x1 is not None:
             noisy = batch.noisy
-            cond = hidden[noisy].reshape(-1, self.n_img, self.hidden)
             x0, x1 = batch.flow_x0.to(self.dtype), batch.flow_x1.to(self.dtype)
             tau = batch.flow_tau.to(self.dtype)
-            x_tau = tau[:, None, None] * x1 + (1 - tau[:, None, None]) * x0
-            v = self.flow_head(x_tau, tau, cond)
+            if self.time_embedder is not None:  # sequence head: up to the last noisy position suffices
+                end = int(noisy.any(0).nonzero().max()) + 1
+                raw = self.sequence_head_outputs(hidden[:, :end], batch.slice(end))
+                v = self.head_blocks_to_tokens(raw[noisy[:, :end]].reshape(-1, self.n_img, self.token_dim))
+            else:
+                cond = hidden[noisy].reshape(-1, self.n_img, self.hidden)
+                x_tau = tau[:, None, None] * x1 + (1 - tau[:, None, None]) * x0
+                v = self.flow_head(x_tau, tau, cond)
             losses["flow"] = flow_loss(v.float(), x0.float(), x1.float())
         else:
-            dummy = torch.zeros(1, 1, self.token_dim, device=self.device, dtype=self.dtype)
-            losses["flow"] = self.flow_head(dummy, torch.zeros(1, device=self.device), zero).sum() * 0.0
+            losses["flow"] = sum(p.sum() for p in self.flow_head.parameters()) * 0.0
 
         act = batch.kind == KIND_ACT
         if act.any() and batch.actions is not None:
@@ -392,6 +438,16 @@ class IVLRModel(GenerationMixin, nn.Module):
         """Start from a local Hugging Face Qwen2 directory (e.g. Show-o2's / Qwen2.5-1.5B's LM):
         its weights and tokenizer; the trace tokens are added and the embeddings resized."""
         return load_backbone(cls, path, config, codec)
+
+    @classmethod
+    def from_showo2(cls, folder: str | os.PathLike, llm: str | os.PathLike, codec=None, vae=None, **overrides) -> "IVLRModel":
+        """Start from the released Show-o2 1.5B checkpoint in ``folder``, with the Qwen2.5
+        directory ``llm`` (LM config + tokenizer) and the Wan2.1 VAE (``codec`` or a diffusers
+        folder ``vae``); every key is mapped or the error names it. See
+        :mod:`ivlr_gym.model.convert_showo2`."""
+        from ivlr_gym.model.convert_showo2 import load_showo2
+
+        return load_showo2(cls, folder, llm, codec=codec, vae=vae, **overrides)
 
     def save_pretrained(self, folder: str | os.PathLike, state_dict: dict | None = None) -> Path:
         """config.json + model.safetensors (codec and normalisation statistics included) + tokenizer."""

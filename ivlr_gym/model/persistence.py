@@ -171,16 +171,17 @@ def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> 
         kwargs.setdefault("vocab_size", len(tok))
         backbone = Qwen2Model(Qwen2Config(**kwargs))
         model = IVLRModel(config, tok, codec=codec, backbone=backbone)
+    def count(*modules) -> int:
+        return sum(p.numel() for m in modules if m is not None for p in (m.parameters() if isinstance(m, torch.nn.Module) else [m]))
+
     parts = {
-        "backbone": sum(p.numel() for p in model.backbone.parameters()),
-        "codec": sum(p.numel() for p in model.codec.parameters()),
-        "heads": sum(  # the LM head is not counted again when tied to the input embedding
-            p.numel()
-            for m in (model.flow_head, model.action_head, model.patch_in, model.time_in, model.state_in)
-            + ((model.image_encoder,) if model.image_encoder is not None else ())
-            + (() if model.tied_lm_head else (model.lm_head,))
-            for p in m.parameters()
-        ),
+        "backbone": count(model.backbone),
+        "lm_head": 0 if model.tied_lm_head else count(model.lm_head),  # a tied head is the input embedding
+        "image_input": count(model.patch_in, model.image_encoder, model.patch_pos, model.image_embedder),
+        "time_input": count(model.time_in, model.time_embedder),
+        "flow_head": count(model.flow_head),
+        "action": count(model.state_in, model.act_query, model.action_head),
+        "codec": count(model.codec),
     }
     parts["total"] = sum(p.numel() for p in model.parameters())
     return parts

@@ -326,6 +326,11 @@ class PackedBatch:
             out[f.name] = value
         return PackedBatch(**out)
 
+    def slice(self, end: int) -> "PackedBatch":
+        """The first ``end`` positions of every row (the per-sample tensors are kept whole)."""
+        per_position = {name: getattr(self, name)[:, :end] for name in _COLUMNS}
+        return PackedBatch(**{**{f.name: getattr(self, f.name) for f in fields(self)}, **per_position})
+
     @property
     def num_queries(self) -> int:
         return int((self.kind == KIND_ACT).sum())

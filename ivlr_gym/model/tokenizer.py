@@ -44,7 +44,12 @@ def load_tokenizer(path: str | os.PathLike):
 
     if not os.path.isdir(path):
         raise FileNotFoundError(f"tokenizer directory {path} does not exist")
-    tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
+    return add_ivlr_tokens(AutoTokenizer.from_pretrained(str(path), local_files_only=True))
+
+
+def add_ivlr_tokens(tok):
+    """Append what IVLR needs and ``tok`` lacks (pad/unk/bos, the trace tokens, ``[MASK]``)
+    after its own ids, which stay as they are."""
     add = {k: v for k, v in SPECIAL_TOKENS.items() if getattr(tok, k, None) is None}
     missing = [t for t in ADDED_TOKENS if t not in tok.get_vocab()]
     if add or missing:

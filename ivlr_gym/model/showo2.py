@@ -1,0 +1,293 @@
+"""Show-o2's image and flow parts, rebuilt on transformers' classes so its weights load as they are.
+
+Show-o2 (showlab/Show-o, ``show-o2/``, Apache-2.0) embeds every image *latent* twice — a
+patch projection for generation, and a semantic path (patch projection, position embedding,
+a SigLIP encoder with its last layer removed) — and fuses both; each image block opens with a
+timestep token; and its flow head is a second transformer that runs over the *whole* sequence
+with the same attention mask, its norms shifted/scaled/gated by the flow time at image
+positions only (adaLN). Module and parameter names below are Show-o2's, so the released
+checkpoint maps onto them by prefix alone (:mod:`ivlr_gym.model.convert_showo2`).
+
+One layout detail matters for loading trained weights: the head's ``p·p·c`` outputs of token
+``k`` are the velocities of latent pixels ``4k … 4k+3`` in raster order (Show-o2's unpatchify),
+not of the 2 × 2 patch that token ``k`` embedded. :func:`head_output_permutation` maps them to
+this package's token layout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ivlr_gym.model.flow import timestep_embedding
+
+KIND_TIME, KIND_IMAGE = 2, 3  # mirrors ivlr_gym.model.sequence (kept literal: no import cycle)
+
+
+@dataclass(frozen=True)
+class SemanticConfig:
+    """The semantic image path: SigLIP-so400m's encoder minus its last layer in Show-o2 1.5B."""
+
+    width: int = 1152
+    layers: int = 26
+    heads: int = 16
+    intermediate: int = 4304
+    positions: int = 729
+    """Learned positions (a square grid; other grids interpolate them bicubically, as Show-o2 does)."""
+
+
+@dataclass(frozen=True)
+class SequenceHeadConfig:
+    """Show-o2's flow head (its ``DiffusionHeadConfig``): a Llama-3-style transformer with q/k norm."""
+
+    hidden: int = 2048
+    layers: int = 10
+    heads: int = 32
+    kv_heads: int = 8
+    head_dim: int = 64
+    intermediate: int = 8192
+    rope_theta: float = 500000.0
+    frequency_dim: int = 256
+    """Sinusoid width of the timestep embedding."""
+
+    def qwen3_config(self):
+        """The attention/MLP shapes as a ``Qwen3Config`` (Qwen3 attention = Show-o2's: no bias,
+        RMSNorm over each head's q and k, GQA); RoPE with Llama-3.1 scaling as in Show-o2."""
+        from transformers import Qwen3Config
+
+        cfg = Qwen3Config(
+            hidden_size=self.hidden,
+            intermediate_size=self.intermediate,
+            num_hidden_layers=self.layers,
+            num_attention_heads=self.heads,
+            num_key_value_heads=self.kv_heads,
+            head_dim=self.head_dim,
+            rms_norm_eps=1e-5,
+            attention_bias=False,
+            max_position_embeddings=131072,
+            rope_parameters={
+                "rope_type": "llama3", "rope_theta": self.rope_theta, "factor": 32.0, "high_freq_factor": 4.0,
+                "low_freq_factor": 1.0, "original_max_position_embeddings": 8192,
+            },
+            vocab_size=1,
+        )  # fmt: skip
+        cfg._attn_implementation = "sdpa"
+        return cfg
+
+
+class PatchEmbed(nn.Module):
+    """(N, C, H, W) latents → (N, (H/p)·(W/p), d) by a stride-p convolution (tokens in raster order)."""
+
+    def __init__(self, channels: int, dim: int, patch: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(channels, dim, kernel_size=patch, stride=patch)
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        return self.proj(latents).flatten(2).transpose(1, 2)
+
+
+class DualPathImageEmbedder(nn.Module):
+    """Show-o2's image embedding: fusion of a generation patch path and a semantic SigLIP path."""
+
+    def __init__(self, channels: int, patch: int, hidden: int, semantic: SemanticConfig) -> None:
+        super().__init__()
+        from transformers import SiglipVisionConfig
+        from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm
+        from transformers.models.siglip.modeling_siglip import SiglipEncoder
+
+        self.semantic = semantic
+        self.image_embedder_gen = PatchEmbed(channels, hidden, patch)
+        self.image_embedder_und = PatchEmbed(channels, semantic.width, patch)
+        self.position_embedding = nn.Embedding(semantic.positions, semantic.width)
+        siglip = SiglipVisionConfig(
+            hidden_size=semantic.width,
+            intermediate_size=semantic.intermediate,
+            num_hidden_layers=semantic.layers,
+            num_attention_heads=semantic.heads,
+            hidden_act="gelu_pytorch_tanh",
+            layer_norm_eps=1e-6,
+        )
+        siglip._attn_implementation = "sdpa"
+        self.und_trans = SiglipEncoder(siglip)
+        both = semantic.width + hidden
+        self.fusion_proj = nn.Sequential(
+            Qwen2RMSNorm(both, eps=1e-6), nn.Linear(both, hidden), nn.GELU(), nn.Linear(hidden, hidden)
+        )
+
+    def positions(self, grid_h: int, grid_w: int) -> torch.Tensor:
+        """(1, grid_h·grid_w, width) position embeddings; bicubic resize for another grid."""
+        table = self.position_embedding.weight
+        n = table.shape[0]
+        if grid_h * grid_w == n:
+            return table[None]
+        side = math.isqrt(n)
+        grid = table.reshape(1, side, side, -1).permute(0, 3, 1, 2)
+        grid = nn.functional.interpolate(grid.float(), size=(grid_h, grid_w), mode="bicubic", align_corners=False)
+        return grid.to(table.dtype).permute(0, 2, 3, 1).reshape(1, grid_h * grid_w, -1)
+
+    def semantic_features(self, latents: torch.Tensor) -> torch.Tensor:
+        """(N, tokens, width): the semantic path alone (the und_trans output)."""
+        x = self.image_embedder_und(latents)
+        p = self.image_embedder_und.proj.stride[0]
+        x = x + self.positions(latents.shape[-2] // p, latents.shape[-1] // p)
+        return self.und_trans(inputs_embeds=x).last_hidden_state
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        und = self.semantic_features(latents)
+        gen = self.image_embedder_gen(latents)
+        return self.fusion_proj(torch.cat([und, gen], dim=-1))
+
+
+class TimestepMLP(nn.Module):
+    """Sinusoid of τ ∈ [0, 1] (unscaled, cos then sin) → MLP, Show-o2's ``TimestepEmbedder``."""
+
+    def __init__(self, dim: int, frequency_dim: int = 256) -> None:
+        super().__init__()
+        self.frequency_dim = frequency_dim
+        self.mlp = nn.Sequential(nn.Linear(frequency_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, tau: torch.Tensor) -> torch.Tensor:
+        freq = timestep_embedding(tau.reshape(-1), self.frequency_dim, scale=1.0)
+        return self.mlp(freq.to(self.mlp[0].weight.dtype))
+
+
+class TimeEmbedder(nn.Module):
+    """τ → the flow head's adaLN condition (``time_embed``) and the backbone's timestep token
+    (``time_embed_proj`` of it, when the widths differ)."""
+
+    def __init__(self, cond_dim: int, hidden: int, frequency_dim: int = 256) -> None:
+        super().__init__()
+        self.time_embed = TimestepMLP(cond_dim, frequency_dim)
+        self.time_embed_proj = nn.Linear(cond_dim, hidden) if cond_dim != hidden else nn.Identity()
+
+    def condition(self, tau: torch.Tensor) -> torch.Tensor:
+        return self.time_embed(tau)
+
+    def forward(self, tau: torch.Tensor) -> torch.Tensor:
+        return self.time_embed_proj(self.time_embed(tau))
+
+
+def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return (x.float() * (1 + scale.float()) + shift.float()).to(x.dtype)
+
+
+def _per_position(values: torch.Tensor, owner: torch.Tensor, identity: torch.Tensor) -> torch.Tensor:
+    """(n_blocks, k) → (B, L, k): each position takes its block's row, others ``identity``."""
+    if values.shape[0] == 0:  # no image block among these positions (e.g. one text token)
+        return identity.to(values.dtype).expand(*owner.shape, -1)
+    picked = values[owner.clamp_min(0)]
+    return torch.where((owner >= 0)[..., None], picked, identity.to(picked.dtype))
+
+
+class ModulatedBlock(nn.Module):
+    """Pre-norm attention + SwiGLU block whose norms are modulated at image positions only."""
+
+    def __init__(self, config, layer_idx: int) -> None:
+        super().__init__()
+        from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm
+        from transformers.models.qwen3.modeling_qwen3 import Qwen3Attention, Qwen3MLP
+
+        h = config.hidden_size
+        self.self_attn = Qwen3Attention(config, layer_idx)
+        self.self_attn.q_norm.variance_epsilon = 1e-6  # Show-o2's q/k RMSNorm keeps its default eps
+        self.self_attn.k_norm.variance_epsilon = 1e-6
+        self.mlp = Qwen3MLP(config)
+        self.input_layernorm = Qwen2RMSNorm(h, eps=config.rms_norm_eps)
+        self.post_attention_layernorm = Qwen2RMSNorm(h, eps=config.rms_norm_eps)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(h, 6 * h))
+        nn.init.zeros_(self.adaLN_modulation[1].weight)
+        nn.init.zeros_(self.adaLN_modulation[1].bias)
+
+    def forward(self, x, cond, owner, rope, mask, cache=None) -> torch.Tensor:
+        h = x.shape[-1]
+        identity = torch.cat([x.new_zeros(2 * h), x.new_ones(h), x.new_zeros(2 * h), x.new_ones(h)])
+        mod = _per_position(self.adaLN_modulation(cond), owner, identity)
+        shift1, scale1, gate1, shift2, scale2, gate2 = mod.chunk(6, dim=-1)
+        y, _ = self.self_attn(_modulate(self.input_layernorm(x), shift1, scale1), rope, mask, cache=cache)
+        x = x + gate1 * y
+        y = self.mlp(_modulate(self.post_attention_layernorm(x), shift2, scale2))
+        return x + gate2 * y
+
+
+class FinalLayer(nn.Module):
+    """RMSNorm, adaLN shift/scale at image positions, linear to ``p·p·c`` velocities."""
+
+    def __init__(self, hidden: int, out_dim: int) -> None:
+        super().__init__()
+        from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm
+
+        self.norm_final = Qwen2RMSNorm(hidden, eps=1e-6)
+        self.linear = nn.Linear(hidden, out_dim)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 2 * hidden))
+        for p in (*self.linear.parameters(), *self.adaLN_modulation[1].parameters()):
+            nn.init.zeros_(p)
+
+    def forward(self, x, cond, owner) -> torch.Tensor:
+        mod = _per_position(self.adaLN_modulation(cond), owner, x.new_zeros(2 * x.shape[-1]))
+        shift, scale = mod.chunk(2, dim=-1)
+        return self.linear(_modulate(self.norm_final(x), shift, scale))
+
+
+class SequenceFlowHead(nn.Module):
+    """Show-o2's flow head: ``diff_proj`` → modulated blocks over the whole sequence → final layer.
+
+    It sees every position the backbone saw, under the same attention mask; at the timestep
+    token and latent tokens of an image block, the block's τ modulates it. ``forward`` returns
+    the raw ``p·p·c`` outputs of every position (see the module docstring for their order).
+    """
+
+    def __init__(self, backbone_hidden: int, out_dim: int, config: SequenceHeadConfig) -> None:
+        super().__init__()
+        from transformers.models.qwen3.modeling_qwen3 import Qwen3RotaryEmbedding
+
+        self.config = config
+        self.qwen3_config = config.qwen3_config()
+        h = config.hidden
+        if backbone_hidden != h:
+            self.diff_proj = nn.Sequential(nn.Linear(backbone_hidden, h), nn.GELU(), nn.Linear(h, h))
+        else:
+            self.diff_proj = nn.Identity()
+        self.diffusion_head_a = nn.ModuleList(ModulatedBlock(self.qwen3_config, i) for i in range(config.layers))
+        self.diffusion_head_b = FinalLayer(h, out_dim)
+        self.rotary = Qwen3RotaryEmbedding(self.qwen3_config)
+
+    def new_cache(self):
+        from transformers import DynamicCache
+
+        return DynamicCache(config=self.qwen3_config)
+
+    def forward(self, hidden, owner, cond, position, mask, cache=None) -> torch.Tensor:
+        """hidden (B, L, d) backbone states; ``owner`` (B, L) from :func:`block_owners`; ``cond``
+        (n_blocks, hidden) the blocks' adaLN conditions; ``position`` (B, L) position ids; mask
+        (B, L, past + L) bool, True = may attend; ``cache`` the head's own KV cache (generation)."""
+        x = self.diff_proj(hidden)
+        rope = self.rotary(x, position)
+        m = mask[:, None]
+        for block in self.diffusion_head_a:
+            x = block(x, cond, owner, rope, m, cache)
+        return self.diffusion_head_b(x, cond, owner)
+
+
+def block_owners(kind: torch.Tensor, patch: torch.Tensor) -> torch.Tensor:
+    """(B, L) index of each position's image block among the batch's timestep tokens (row-major),
+    −1 outside image blocks. A block is its timestep token and the ``n_img`` tokens after it."""
+    is_time = kind == KIND_TIME
+    rank = torch.cumsum(is_time.flatten().long(), 0).reshape(kind.shape) - 1
+    flat = torch.arange(kind.numel(), device=kind.device).reshape(kind.shape)
+    time_index = torch.where(kind == KIND_IMAGE, flat - patch - 1, flat)
+    owner = rank.flatten()[time_index.clamp_min(0).flatten()].reshape(kind.shape)
+    return torch.where(is_time | (kind == KIND_IMAGE), owner, torch.full_like(owner, -1))
+
+
+def head_output_permutation(grid: int, patch: int, channels: int) -> torch.Tensor:
+    """Index ``perm`` with ``tokens.flatten() = head_out.flatten()[perm]`` for one image: from
+    Show-o2's output order (token k → raster latent pixels 4k…4k+3, channel last) to this
+    package's tokens (raster patches, each ``(c, p, p)``)."""
+    n, side = grid * grid, grid * patch
+    order = torch.arange(n * patch * patch * channels)
+    latent = order.reshape(side * side, channels).T.reshape(channels, side, side)  # Show-o2's unpatchify
+    x = latent.reshape(channels, grid, patch, grid, patch).permute(1, 3, 0, 2, 4)  # this package's patchify
+    return x.reshape(-1)
