@@ -11,7 +11,7 @@ main_training_function: main
 fsdp_config:
   fsdp_version: 1
   fsdp_auto_wrap_policy: TRANSFORMER_BASED_WRAP
-  fsdp_transformer_layer_cls_to_wrap: Qwen2DecoderLayer
+  fsdp_transformer_layer_cls_to_wrap: Qwen2DecoderLayer,SiglipEncoderLayer,ModulatedBlock  # LM, semantic path, flow head
   fsdp_sharding_strategy: FULL_SHARD
   fsdp_backward_prefetch: BACKWARD_PRE
   fsdp_state_dict_type: SHARDED_STATE_DICT
