@@ -228,3 +228,20 @@ def test_two_process_ddp_on_the_cpu_and_resume_on_one(demos, tmp_path):
     cfg = apply_overrides(TrainConfig(), overrides + ["max_steps=4"])
     with pytest.warns(UserWarning, match="world size 1"):
         assert train(cfg, resume=True, progress=False).step == 4
+
+
+def test_showo2_architecture_trains_through_the_loop(demos, tmp_path):
+    """The Show-o2 parts (dual-path image embedding, sequence flow head) at small widths train
+    through the same loop, data path and checkpoints as the tiny preset's."""
+    showo2 = {
+        "image_embedder": "dual_path", "flow_head_type": "sequence",
+        "semantic": {"width": 32, "layers": 1, "heads": 2, "intermediate": 64, "positions": 16},
+        "sequence_head": {"hidden": 64, "layers": 2, "heads": 4, "kv_heads": 2, "head_dim": 16, "intermediate": 128},
+    }  # fmt: skip
+    cfg = config(demos, tmp_path / "run", max_steps=3, **{f"model.overrides.{k}": v for k, v in showo2.items()}, **{"data.reasoning_fraction": 1.0})
+    result = train(cfg, progress=False)
+    assert result.step == 3
+    logged = metrics(tmp_path / "run")
+    assert len(logged) == 3 and all(np.isfinite(m["flow"]) and m["flow"] > 0 for m in logged)
+    trained = IVLRModel.from_pretrained(ckpt.last_checkpoint(tmp_path / "run") / ckpt.MODEL_DIR)
+    assert trained.config.flow_head_type == "sequence" and trained.image_embedder is not None
