@@ -1,9 +1,12 @@
 """PrivilegedStateCaptioner on synthetic privileged-state sequences (no simulator)."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-from ivlr_gym.data.captioners import PrivilegedStateCaptioner, backend_task, make_captioner, readable
+from ivlr_gym.data.captioners import CAPTIONERS, PrivilegedStateCaptioner, backend_task, make_captioner, readable
 from ivlr_gym.data.demo import Demo
 from ivlr_gym.data.filters import apply_filters
 from ivlr_gym.trace import validate_record
@@ -113,3 +116,20 @@ def test_closed_gripper_pushing_an_object_holds_nothing():
     cap = PrivilegedStateCaptioner()
     assert cap.grasp_events(demo) == []
     assert cap.caption(demo, [(0, length - 1)])[0]["caption"] == "push the cube"
+
+
+def test_captioner_modules_depend_one_way():
+    """captioners names the VLM factory by its entry point; vlm_captioner imports captioners."""
+    code = (
+        "import sys, ivlr_gym.data.captioners as c; "
+        "assert 'ivlr_gym.data.vlm_captioner' not in sys.modules; "
+        "import ivlr_gym.data.vlm_captioner as v; assert v.PrivilegedStateCaptioner is c.PrivilegedStateCaptioner"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+    with pytest.raises(ValueError, match="needs a local model folder"):
+        make_captioner("vlm")
+
+
+def test_a_captioner_named_by_entry_point(monkeypatch):
+    monkeypatch.setitem(CAPTIONERS, "mine", "ivlr_gym.data.captioners:PrivilegedStateCaptioner")
+    assert isinstance(make_captioner("mine"), PrivilegedStateCaptioner)
