@@ -38,6 +38,7 @@ def _qwen_dir(tmp_path):
     from transformers import PreTrainedTokenizerFast, Qwen2Config
 
     vocab = {"[UNK]": 0, **{w: i + 1 for i, w in enumerate(WORDS)}, "<|endoftext|>": len(WORDS) + 1}  # Qwen2's eos
+    vocab["<|vision_start|>"] = len(vocab)  # Show-o2's image opener: [IMG]'s row starts as its copy
     tok = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
     tok.pre_tokenizer = pre_tokenizers.Whitespace()
     folder = tmp_path / "qwen"
@@ -46,7 +47,7 @@ def _qwen_dir(tmp_path):
         hidden_size=D, intermediate_size=FF, num_hidden_layers=LAYERS, num_attention_heads=HEADS,
         num_key_value_heads=KV, vocab_size=151936, max_position_embeddings=512, tie_word_embeddings=True,
     ).save_pretrained(folder)  # fmt: skip
-    return folder, len(vocab) + 1 + len(SHOWO2_ADDED_TOKENS)
+    return folder, len(vocab) + 1 + len(SHOWO2_ADDED_TOKENS)  # + [PAD]
 
 
 def _showo2_state(vocab: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -140,6 +141,9 @@ def test_preset_has_showo2_parameter_count():
     assert counts["flow_head"] == 7_344_128 + 859_997_440 + 8_525_888  # diff_proj, 10 adaLN blocks, final layer
     assert counts["image_input"] == 99_840 + 397_141_792 + 6_493_824  # gen patches, semantic path, fusion
     assert counts["action"] + ivlr_rows == counts["total"] - counts["codec"] - showo2 > 0
+    cfg = preset("showo2-1.5b")  # Show-o2's flow schedule: 50 Euler steps on a grid shifted by 3,
+    assert (cfg.flow_steps, cfg.sampler, cfg.time_shift) == (50, "euler", 3.0)  # training τ by exp(μ(730 tokens))
+    assert cfg.training_time_shift == pytest.approx(math.exp(0.5 + (730 - 256) * 0.65 / 3840))
 
 
 # ---- the converter -----------------------------------------------------------------------------
@@ -154,10 +158,13 @@ def test_every_key_lands_and_ids_are_kept(showo2):
         assert torch.equal(got, value), key
     tok = model.tokenizer
     assert [tok.convert_tokens_to_ids(w) for w in WORDS] == list(range(1, len(WORDS) + 1))  # Qwen's ids unchanged
-    assert tok.convert_tokens_to_ids(["[PAD]", *SHOWO2_ADDED_TOKENS]) == list(range(len(WORDS) + 2, vocab))
+    assert tok.convert_tokens_to_ids(["[PAD]", *SHOWO2_ADDED_TOKENS]) == list(range(len(WORDS) + 3, vocab))
     assert tok.pad_token == "[PAD]"
     assert min(tok.convert_tokens_to_ids(list(ADDED_TOKENS))) >= vocab  # IVLR's tokens come after Show-o2's
     assert model.config.image_size == GRID * P * 8 and model.n_img == GRID * GRID
+    rows = model.backbone.get_input_embeddings().weight
+    assert torch.equal(rows[tok.convert_tokens_to_ids("[IMG]")], rows[tok.convert_tokens_to_ids("<|vision_start|>")])
+    assert torch.allclose(rows[tok.convert_tokens_to_ids("[MASK]")], state["showo.model.embed_tokens.weight"].mean(0))
 
 
 def test_backbone_matches_qwen2_on_the_same_tensors(showo2):

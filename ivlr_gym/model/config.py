@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -95,6 +96,10 @@ class IVLRConfig:
     flow_steps: int = 8
     sampler: str = "euler"
     time_shift: float | None = None
+    """Shift of the sampler's time grid (Show-o2: 3.0; None: none)."""
+    train_time_shift: float | None = None
+    """Shift of the training τ (logit-normal); None: ``time_shift``. Show-o2 shifts by
+    exp(μ) with μ linear in the image's token count (:func:`showo2_train_shift`)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -128,6 +133,10 @@ class IVLRConfig:
                 raise ValueError(f"IVLRConfig.{name} must be >= 1, got {getattr(self, name)}")
 
     @property
+    def training_time_shift(self) -> float | None:
+        return self.time_shift if self.train_time_shift is None else self.train_time_shift
+
+    @property
     def uses_captions(self) -> bool:
         return self.variant in ("full", "text_only")
 
@@ -151,6 +160,13 @@ class IVLRConfig:
         return cls(**data)
 
 
+def showo2_train_shift(image_tokens: int) -> float:
+    """Show-o2's training time shift: exp(μ), μ from 0.5 at 256 to 1.15 at 4096 sequence tokens
+    (its transport's ``do_shift``), the sequence being the image's tokens plus its timestep token."""
+    mu = 0.5 + (image_tokens + 1 - 256) * (1.15 - 0.5) / (4096 - 256)
+    return math.exp(mu)
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {},
     "showo2-1.5b": dict(  # Show-o2 1.5B's architecture at its native 432 px (27 × 27 tokens per image)
@@ -163,6 +179,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         max_caption_tokens=48,
         flow_steps=50,
         time_shift=3.0,
+        train_time_shift=showo2_train_shift(27 * 27),  # ≈ 1.79
     ),
 }
 

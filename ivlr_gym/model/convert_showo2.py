@@ -52,6 +52,10 @@ SHOWO2_PARTS = tuple(dict.fromkeys(target.split(".")[0] + "." for _, target in P
 VOCAB_KEYS = ("backbone.embed_tokens.weight", "lm_head.weight")
 """Token rows: the checkpoint fills Show-o2's rows, IVLR's rows after them start fresh."""
 
+ROW_INIT = {"[BOS]": "<|im_start|>", "[IMG]": "<|vision_start|>", "[EOT]": "<|im_end|>"}
+"""IVLR tokens whose rows start as a copy of the Show-o2 token with the same role (its sequence
+opener, image opener, end of turn); IVLR's other rows start at the mean row."""
+
 _IGNORED = re.compile(r"(rotary_emb\.inv_freq|image_position_ids)$")
 """Derived buffers some versions write; they are recomputed, not loaded."""
 
@@ -253,12 +257,16 @@ def copy_showo2_weights(model, state: dict[str, torch.Tensor], showo2_vocab: int
     ]
     if any(problems):
         raise CheckpointError(f"{where} does not match Show-o2's layout: " + "; ".join(p for p in problems if p))
+    vocab = model.tokenizer.get_vocab()
+    twins = {vocab[a]: vocab[b] for a, b in ROW_INIT.items() if a in vocab and vocab.get(b, showo2_vocab) < showo2_vocab}
     with torch.no_grad():
         for dst, (_, value) in mapped.items():
             param = target[dst]
             if dst in VOCAB_KEYS:
                 param[:showo2_vocab].copy_(value)
-                param[showo2_vocab:] = value.float().mean(0).to(param.dtype)  # IVLR's rows start at the mean row
+                param[showo2_vocab:] = value.float().mean(0).to(param.dtype)
+                for row, source in twins.items():
+                    param[row] = value[source]
             else:
                 param.copy_(value)
 

@@ -416,7 +416,7 @@ class IVLRModel(GenerationMixin, nn.Module):
             if cfg.uses_keyframes and keyframe is not None:
                 tokens = self.encode_images(np.asarray(keyframe)[None])[0]
                 if noise:
-                    x0, tau = sample_flow_noise(tokens.shape, generator, cfg.time_shift)
+                    x0, tau = sample_flow_noise(tokens.shape, generator, cfg.training_time_shift)
                     flow_noise = (x0.to(tokens), tau)
             stages.append(StageInput(self.tokens(caption) if cfg.uses_captions else [], tokens, flow_noise))
         return stages

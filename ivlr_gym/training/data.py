@@ -391,7 +391,7 @@ class RowDataset(torch.utils.data.Dataset):
         self.token_dim = model.token_dim
         self.obs_keys = tuple(mc.observation_keys)
         self.chunk = mc.chunk_size
-        self.time_shift = mc.time_shift
+        self.time_shift = mc.training_time_shift
         self.grid, self.patch = model.grid, mc.patch_size
         self.instruction_ids = {e.instruction: model.tokens(e.instruction) for e in self.episodes}
         self.caption_ids = [[model.tokens(c) if mc.uses_captions else [] for c in e.captions] for e in self.episodes]
