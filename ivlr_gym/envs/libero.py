@@ -10,6 +10,25 @@ flips rows so images look like a photo; ``"openvla"`` rotates by 180° (rows and
 flipped), the convention OpenVLA/openpi LIBERO policies were trained with; ``"raw"`` keeps
 MuJoCo's buffer as is.
 
+Fixtures (``fixtures=``, one of :data:`FIXTURE_MODES`): LIBERO re-places fixtures (cabinets,
+racks, stoves …) at every reset from the global ``np.random``; init states hold joint states only.
+``"official"`` (default) reproduces OpenVLA's/openpi's ``run_libero_eval`` exactly for any episode
+index, run in any order: that loop seeds ``np.random.seed(0)`` once per task, then hard-resets
+before each episode. Each hard reset draws placements with one more copy of the task's
+open/close samplers than the last (LIBERO appends them at every model rebuild), so the RNG
+state before reset ``k`` is fast-forwarded once per task by replaying resets ``0..k-1`` without
+model rebuilds (≈ 25 ms each) and cached. Episode ``k`` then restores that state, the fixtures'
+model defaults and the sampler count, and soft-resets: fixtures, state and frames are then
+bit-identical to the official loop's (``tests/test_libero_parity.py``), at ≈ 25 ms instead of the
+3–4.5 s a hard reset costs. ``"seeded"`` draws the placement from the episode's seed instead.
+The global ``np.random`` state is saved and restored around every reset.
+
+Frames: robosuite samples observables on a substep clock inside its step, so a step's
+observation is not quite the state at the step's end. On steps that render, the cameras are
+sampled inside LIBERO's step on that clock with the rest of the observation, as in the official
+loop; after a change between steps (``set_object_pose``, ``restore_state``) they are rendered
+from the current state.
+
 Action: the harness's 7-D action is LIBERO's OSC_POSE action unchanged — Δxyz and Δ axis-angle
 in [-1, 1] (the controller scales by 0.05 m and 0.5 rad), gripper −1 open / +1 close.
 """
@@ -45,7 +64,12 @@ LIBERO_SUITES = {
 SETTLE_STEPS = 10
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 CAMERAS = {"image": "agentview_image", "wrist_image": "robot0_eye_in_hand_image"}
+CLOCK_OBSERVABLE = "robot0_eef_pos"
+"""An always-enabled observable whose sampling clock the cameras copy when switched on."""
 IMAGE_CONVENTIONS = ("upright", "openvla", "raw")
+FIXTURE_MODES = ("official", "seeded")
+OFFICIAL_SEED = 0
+"""``run_libero_eval`` calls ``env.seed(0)`` (= ``np.random.seed(0)``) once per task."""
 
 
 def _benchmark(suite_name: str):
@@ -53,6 +77,20 @@ def _benchmark(suite_name: str):
     from libero.libero import benchmark
 
     return benchmark.get_benchmark_dict()[suite_name]()
+
+
+def _fixture_defaults(inner) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """(body id, pos, quat) of each fixture's root body as the model XML defines it, i.e. as a
+    freshly built model has it before LIBERO's reset places the fixture."""
+    out = []
+    for name, fixture in inner.fixtures_dict.items():
+        element = inner.model.worldbody.find(f".//body[@name='{fixture.root_body}']")
+        if element is None or any(element.get(k) is not None for k in ("euler", "axisangle", "xyaxes", "zaxis")):
+            raise RuntimeError(f"cannot read the XML pose of fixture {name!r} (root body {fixture.root_body!r})")
+        pos = np.fromstring(element.get("pos", "0 0 0"), sep=" ")
+        quat = np.fromstring(element.get("quat", "1 0 0 0"), sep=" ")
+        out.append((inner.sim.model.body_name2id(fixture.root_body), pos, quat / np.linalg.norm(quat)))
+    return out
 
 
 class LiberoEnv(SuiteEnv):
@@ -72,11 +110,15 @@ class LiberoEnv(SuiteEnv):
         settle_steps: int = SETTLE_STEPS,
         render_mode: str | None = "rgb_array",
         success_rule: str | None = None,
+        fixtures: str = "official",
     ) -> None:
         if suite not in LIBERO_SUITES:
             raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(LIBERO_SUITES)}")
         if image_convention not in IMAGE_CONVENTIONS:
             raise ValueError(f"image_convention={image_convention!r}; choose one of {IMAGE_CONVENTIONS}")
+        if fixtures not in FIXTURE_MODES:
+            raise ValueError(f"fixtures={fixtures!r}; choose one of {FIXTURE_MODES} (see ivlr_gym.envs.libero)")
+        self.fixtures = fixtures
         self.suite_key = suite
         self.spec_suite = LIBERO_SUITES[suite]
         self.suite = self.spec_suite.title
@@ -97,6 +139,8 @@ class LiberoEnv(SuiteEnv):
         self._init_states: np.ndarray | None = None
         self._raw_obs: dict[str, Any] = {}
         self._goal_reached = False
+        self._rng_before_reset: dict[int, list[tuple[Any, int]]] = {}
+        """Per task: (global RNG state, open/close sampler copies) before the official reset k."""
 
     # ---- task loading -------------------------------------------------------------------
     def _instruction(self, task_id: int) -> str:
@@ -128,6 +172,9 @@ class LiberoEnv(SuiteEnv):
         )
         self._init_states = np.asarray(self._bench.get_task_init_states(task_id))
         self._sim_task = task_id
+        inner = self._sim.env
+        self._property_samplers = list(inner.object_property_initializers)  # one copy, from construction
+        self._fixture_defaults = _fixture_defaults(inner)
         self._index_grasp_geoms()
         self._set_camera_observables(False)
 
@@ -140,8 +187,26 @@ class LiberoEnv(SuiteEnv):
 
     def _set_camera_observables(self, on: bool) -> None:
         observables = self._sim.env._observables
+        clock = observables[CLOCK_OBSERVABLE]
         for key in CAMERAS.values():
-            observables[key].set_enabled(on)
+            cam = observables[key]
+            cam.set_enabled(on)  # which restarts its sampling clock
+            if on:  # sample on the substep every other observable does, as if never disabled
+                cam._time_since_last_sample = clock._time_since_last_sample
+                cam._sampled = clock._sampled
+                cam._current_delay = clock._current_delay
+
+    def _sim_step(self, action: np.ndarray, images: bool) -> None:
+        """LIBERO's step; with ``images`` the cameras are sampled inside it, with the rest of the
+        step's observation (as in the official loop), else skipped."""
+        if images:
+            self._set_camera_observables(True)
+        try:
+            # LIBERO's step already evaluates the BDDL goal (its ``done``): keep it, don't re-check.
+            self._raw_obs, _, self._goal_reached, _ = self.backend.step(action)
+        finally:
+            if images:
+                self._set_camera_observables(False)
 
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:
@@ -152,23 +217,72 @@ class LiberoEnv(SuiteEnv):
             raise ValueError(
                 f"episode {episode.episode} has no official init state: {self.task_name} has {n}"
             )
-        sim.seed(episode.seed)
-        sim.reset()
-        # A soft reset keeps state of the previous episode that the init state does not cover:
-        # the Panda gripper's accumulated command (robosuite integrates it step by step) and
-        # MuJoCo's warm-start buffers. Clearing both makes an episode depend on
+        outside = np.random.get_state()  # LIBERO samples from the global RNG: leave it as found
+        try:
+            if self.fixtures == "official":
+                state, copies = self._official_rng(episode.task_id, episode.episode)
+                np.random.set_state(state)
+            else:
+                np.random.seed(episode.seed % 2**32)
+                copies = 1  # as before the official loop's first reset
+            self._place_fixtures(copies)
+        finally:
+            np.random.set_state(outside)
+        # The soft reset keeps the Panda gripper's accumulated command (robosuite integrates it
+        # step by step), which a hard reset would rebuild: clear it, so an episode depends on
         # (task, episode) only, whatever ran before it.
-        sim.env.sim.reset()
         for robot in sim.env.robots:
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
-        self._raw_obs = sim.set_init_state(self._init_states[episode.episode])
+        # the first frames come from the observation that ends the reset, as in the official loop
+        images = self.settle_steps == 0
+        if images:
+            self._set_camera_observables(True)
+        try:
+            self._raw_obs = sim.set_init_state(self._init_states[episode.episode])
+        finally:
+            if images:
+                self._set_camera_observables(False)
         self._goal_reached = bool(sim.check_success())
-        for _ in range(self.settle_steps):
-            self._raw_obs, _, self._goal_reached, _ = sim.step(NOOP_ACTION)
+        for i in range(self.settle_steps):
+            self._sim_step(NOOP_ACTION, images=i == self.settle_steps - 1)
+
+    def _official_rng(self, task_id: int, k: int) -> tuple[Any, int]:
+        """The global RNG state and sampler copies the official loop has before its reset ``k``
+        (fast-forwarded by replaying the placement resets before it, once per task)."""
+        before = self._rng_before_reset.get(task_id)
+        if before is None:
+            np.random.seed(OFFICIAL_SEED)
+            before = self._rng_before_reset[task_id] = [(np.random.get_state(), 1)]
+        while len(before) <= k:
+            state, copies = before[-1]
+            np.random.set_state(state)
+            copies = self._place_fixtures(copies)
+            before.append((np.random.get_state(), copies))
+        return before[k]
+
+    def _place_fixtures(self, copies: int) -> int:
+        """What a hard reset does to the model and the RNG, without rebuilding the model: restore
+        the fixtures' model defaults, add the copy of the open/close samplers a rebuild appends to
+        the ``copies`` there were, soft-reset (which samples every placement). Returns the copies
+        after it, counting LIBERO's retries (each one a rebuild)."""
+        from robosuite.utils.errors import RandomizationError
+
+        inner = self.backend.env
+        model = inner.sim.model
+        while True:
+            copies += 1
+            inner.object_property_initializers = self._property_samplers * copies
+            for body, pos, quat in self._fixture_defaults:
+                model.body_pos[body] = pos
+                model.body_quat[body] = quat
+            try:
+                inner.reset()
+                return copies
+            except RandomizationError:  # LIBERO's reset retries, rebuilding again
+                continue
 
     def _backend_step(self, action: np.ndarray) -> None:
-        # LIBERO's step already evaluates the BDDL goal (its ``done``): keep it, don't re-check.
-        self._raw_obs, _, self._goal_reached, _ = self.backend.step(action.astype(np.float64))
+        self._sim_step(action.astype(np.float64), images=self._render_next)
 
     def _proprio(self) -> np.ndarray:
         o = self._raw_obs
@@ -177,13 +291,25 @@ class LiberoEnv(SuiteEnv):
         )
 
     def _render(self) -> dict[str, np.ndarray]:
-        inner = self.backend.env
-        self._set_camera_observables(True)
-        try:
-            raw = inner._get_observations(force_update=True)
-        finally:
-            self._set_camera_observables(False)
+        raw = self._raw_obs
+        if any(cam not in raw for cam in CAMERAS.values()):  # not sampled with the current state
+            raw = self._render_now()
         return {key: self._orient(raw[cam]) for key, cam in CAMERAS.items()}
+
+    def _render_now(self) -> dict[str, np.ndarray]:
+        """Camera frames of the current state; only the cameras' observables are touched, so the
+        other observables keep the sampling clock the official loop has."""
+        observables = self.backend.env._observables
+        frames = {}
+        for cam in CAMERAS.values():
+            observable = observables[cam]
+            observable.set_enabled(True)
+            try:
+                observable.update(timestep=0.0, obs_cache={}, force=True)
+                frames[cam] = observable.obs
+            finally:
+                observable.set_enabled(False)
+        return frames
 
     def _orient(self, image: np.ndarray) -> np.ndarray:
         if self.image_convention == "upright":
@@ -258,7 +384,7 @@ class LiberoEnv(SuiteEnv):
         """Put the loaded task into a flattened MuJoCo state (``privileged_state()["sim_state"]``),
         e.g. a demo's ``states[0]``; observations and success follow the restored state."""
         sim = self.backend
-        self._raw_obs = sim.set_init_state(np.asarray(state, np.float64))
+        self._raw_obs = sim.set_init_state(np.asarray(state, np.float64))  # cameras off: no frames
         self._goal_reached = bool(sim.check_success())
 
     def render_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
@@ -294,6 +420,8 @@ class LiberoEnv(SuiteEnv):
         inner.sim.data.set_joint_qpos(joint, qpos)
         inner.sim.data.set_joint_qvel(joint, np.zeros(6))
         inner.sim.forward()
+        for cam in CAMERAS.values():  # frames sampled before the move are stale now
+            self._raw_obs.pop(cam, None)
 
     def close(self) -> None:
         if self._sim is not None:
