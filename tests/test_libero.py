@@ -5,7 +5,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import ivlr_gym
-from ivlr_gym.envs.libero import SETTLE_STEPS
+from ivlr_gym.envs.libero import IMAGE_CONVENTIONS, SETTLE_STEPS
 
 pytestmark = pytest.mark.libero
 
@@ -69,6 +69,43 @@ def test_image_conventions_relate_by_flips(libero_long_env):
         base.image_convention = "upright"
     np.testing.assert_array_equal(rotated, upright[:, ::-1])
     np.testing.assert_array_equal(raw, upright[::-1])
+
+
+def _project(base, world, camera: str = "agentview") -> np.ndarray:
+    """(row from the top, column from the left) where a world point appears in a photo taken by
+    a MuJoCo camera: it looks along its −z axis, +y up and +x right, vertical field of view fovy."""
+    sim = base.backend.env.sim
+    cam = sim.model.camera_name2id(camera)
+    x, y, z = sim.data.cam_xmat[cam].reshape(3, 3).T @ (np.asarray(world) - sim.data.cam_xpos[cam])
+    h, w = base.image_size
+    focal = 0.5 * h / np.tan(np.deg2rad(sim.model.cam_fovy[cam]) / 2)
+    return np.array([h / 2 - focal * y / -z, w / 2 + focal * x / -z])
+
+
+def test_image_conventions_against_camera_projection(libero_long_env):
+    """An object moved to a known point shows up where the camera's projection puts it: upright
+    like a photo, flipped top-bottom in ``raw`` (MuJoCo's rows), mirrored left-right in
+    ``openvla`` (MuJoCo's rows rotated 180°)."""
+    base = libero_long_env.unwrapped
+    libero_long_env.reset(seed=0, options={"task_id": 0, "episode": 0})
+    target = [0.05, 0.18, 0.475]  # on the table, near the basket
+    h, w = base.image_size
+    row, col = _project(base, target)
+    assert row > 0.6 * h and col > 0.6 * w  # lower right: any wrong flip puts it ≥ 25 px away
+    expected = {"upright": (row, col), "raw": (h - 1 - row, col), "openvla": (row, w - 1 - col)}
+    frames = {}
+    try:
+        for where in ("there", "away"):
+            base.set_object_pose("alphabet_soup_1", target if where == "there" else [3.0, 3.0, -3.0])
+            for convention in IMAGE_CONVENTIONS:
+                base.image_convention = convention
+                frames[where, convention] = base._render()["image"].astype(int)
+    finally:
+        base.image_convention = "upright"
+    for convention in IMAGE_CONVENTIONS:
+        can = np.abs(frames["there", convention] - frames["away", convention]).max(-1) > 40
+        assert can.sum() > 50, convention
+        np.testing.assert_allclose(np.argwhere(can).mean(0), expected[convention], atol=4, err_msg=convention)
 
 
 def test_success_detected_when_goal_objects_are_in_basket(libero_long_env):
