@@ -23,8 +23,7 @@ import torch
 from torch import nn
 
 from ivlr_gym.model.flow import timestep_embedding
-
-KIND_TIME, KIND_IMAGE = 2, 3  # mirrors ivlr_gym.model.sequence (kept literal: no import cycle)
+from ivlr_gym.model.sequence import KIND_IMAGE, KIND_TIME
 
 
 @dataclass(frozen=True)
@@ -284,8 +283,8 @@ def block_owners(kind: torch.Tensor, patch: torch.Tensor) -> torch.Tensor:
 
 def head_output_permutation(grid: int, patch: int, channels: int) -> torch.Tensor:
     """Index ``perm`` with ``tokens.flatten() = head_out.flatten()[perm]`` for one image: from
-    Show-o2's output order (token k → raster latent pixels 4k…4k+3, channel last) to this
-    package's tokens (raster patches, each ``(c, p, p)``)."""
+    Show-o2's output order (token k → the p² raster latent pixels from p²·k on, channel last)
+    to this package's tokens (raster patches, each ``(c, p, p)``)."""
     n, side = grid * grid, grid * patch
     order = torch.arange(n * patch * patch * channels)
     latent = order.reshape(side * side, channels).T.reshape(channels, side, side)  # Show-o2's unpatchify
