@@ -44,14 +44,19 @@ def test_table_names_the_rule_and_bad_rule_is_refused():
         FakeSuiteEnv(success_rule="sometimes")
 
 
-def test_simpler_defaults_to_the_official_final_step_rule():
-    assert SimplerWidowXEnv.default_success_rule == "end"
+def test_suites_default_to_their_official_rules():
+    from ivlr_gym.envs.libero import LiberoEnv
+    from ivlr_gym.envs.maniskill import ManiSkillEnv
+
+    assert SimplerWidowXEnv.default_success_rule == "end"  # SimplerEnv's evaluator: the final step
+    assert ManiSkillEnv.default_success_rule == "once"  # ManiSkill's: terminations ignored, success_once
+    assert LiberoEnv.default_success_rule == "first"  # OpenVLA's/openpi's loops stop at success
 
 
 @pytest.mark.maniskill
 def test_real_pushcube_expert_under_each_rule(tmp_path):
     """The expert solves PushCube in ≈ 70 of its 100 steps: ``first`` stops there, ``once`` runs
-    all 100 and still counts it, and a non-default rule is part of the evaluation identity."""
+    all 100 and still counts it, and a rule other than ``first`` is part of the evaluation identity."""
     from policies.maniskill_expert import ManiSkillExpert
 
     lengths = {}

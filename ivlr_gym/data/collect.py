@@ -186,7 +186,7 @@ def _make_env(env_id: str, image_size: int, wrist: bool) -> Any:
             f"collect_maniskill needs a harness ManiSkill env id like "
             f"'IVLR-ManiSkill-StackCube-v0', got {env_id!r}; list them with `ivlr-gym list-envs`"
         )
-    return gym.make(env_id, image_size=image_size, wrist=wrist)
+    return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule="first")  # a demo ends at its success
 
 
 def _existing(out_path: Path, env_id: str, seed: int) -> set[str]:

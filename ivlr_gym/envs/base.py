@@ -9,7 +9,7 @@ render-on-demand.
 Success rule (``success_rule=``, one of :data:`SUCCESS_RULES`): ``first`` ends the episode at
 the first successful step (LIBERO's official loop; ManiSkill's envs terminate on success too);
 ``end`` runs the whole budget and scores the final step (SimplerEnv's official evaluator);
-``once`` runs the whole budget and scores any step (ManiSkill's ``success_once`` with
+``once`` runs the whole budget and scores any step (ManiSkill's evaluation protocol, its default here: ``success_once`` with
 terminations ignored). ``info["success"]`` is the episode's success under the rule so far,
 ``info["success_once"]`` whether any step succeeded, ``info["success_now"]`` this step's.
 

@@ -133,6 +133,11 @@ class ManiSkillEnv(SuiteEnv):
     """One ManiSkill3 task as a single-task suite (``task_id`` is always 0)."""
 
     has_grasp_metric = True
+    default_success_rule = "once"
+    """ManiSkill's evaluation protocol (its docs' "evaluation" section and the baselines'
+    eval envs: ``CPUGymWrapper``/``ManiSkillVectorEnv(ignore_terminations=True,
+    record_metrics=True)``): every episode runs its whole budget; ``success_once`` is the
+    reported rate, ``success_at_end`` the final step's."""
     pos_scale = POS_SCALE
     control_mode = "pd_ee_delta_pose"
     camera_keys = {"image": "base_camera", "wrist_image": "hand_camera"}
