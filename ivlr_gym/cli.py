@@ -282,7 +282,7 @@ def _add_data_commands(sub: Any) -> None:
     so = cvs.add_parser("showo2", help="released Show-o2 1.5B checkpoint → IVLR save_pretrained folder")
     so.add_argument("checkpoint", help="Show-o2 folder (config.json + pytorch_model.bin or safetensors)")
     so.add_argument("out", help="output folder (IVLRModel.from_pretrained reads it)")
-    so.add_argument("--llm", required=True, help="the Qwen2.5-1.5B(-Instruct) folder Show-o2 was built from (config + tokenizer)")
+    so.add_argument("--llm", default=None, help="the Qwen2.5-1.5B(-Instruct) folder Show-o2 was built from (config + tokenizer; default: the checkpoint's llm_model_path if local)")
     so.add_argument("--vae", required=True, help="Wan2.1 VAE as a diffusers AutoencoderKLWan folder")
     so.add_argument("--variant", default="full", help="full, text_only, vision_only or no_trace")
     so.add_argument("--semantic-heads", type=int, default=16, help="attention heads of the SigLIP path (so400m: 16)")

@@ -314,6 +314,14 @@ def test_missing_files_are_named(showo2, tmp_path):
         IVLRModel.from_showo2(tmp_path, showo2["llm"], codec=showo2["codec"])
     with pytest.raises(CheckpointError, match="Wan2.1 VAE"):
         IVLRModel.from_showo2(showo2["folder"], showo2["llm"])
+    with pytest.raises(CheckpointError, match="pass llm=DIR.*not a local folder"):
+        IVLRModel.from_showo2(showo2["folder"], codec=showo2["codec"])  # llm_model_path unset
+
+
+def test_llm_folder_from_the_checkpoint_config(showo2, tmp_path):
+    folder = _write_checkpoint(tmp_path / "ckpt", showo2["state"], llm_model_path=str(showo2["llm"]))
+    model = IVLRModel.from_showo2(folder, codec=showo2["codec"], semantic_heads=SH)
+    assert len(model.tokenizer) == len(showo2["model"].tokenizer)
 
 
 # ---- the converted model in use ----------------------------------------------------------------

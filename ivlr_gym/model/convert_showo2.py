@@ -190,7 +190,7 @@ def llm_backbone_config(llm_dir: str | os.PathLike) -> dict[str, Any]:
 def load_showo2(
     cls,
     folder: str | os.PathLike,
-    llm: str | os.PathLike,
+    llm: str | os.PathLike | None = None,
     codec=None,
     vae: str | os.PathLike | None = None,
     variant: str = "full",
@@ -202,6 +202,7 @@ def load_showo2(
     from ivlr_gym.model.codec import WanVAECodec
 
     showo2_config = read_showo2_config(folder)
+    llm = _llm_dir(llm, showo2_config, folder)
     state = {k: v for k, v in read_showo2_state(folder).items() if not _IGNORED.search(k)}
     unmapped = sorted(k for k in state if map_key(k) is None)
     if unmapped:
@@ -233,6 +234,19 @@ def load_showo2(
     copy_showo2_weights(model, state, showo2_vocab, where=str(folder))
     model.eval()
     return model
+
+
+def _llm_dir(llm, showo2_config: dict[str, Any], folder) -> Path:
+    """The Qwen2.5 folder: ``llm``, else the checkpoint's ``llm_model_path`` when it is a local folder."""
+    if llm is not None:
+        return Path(llm)
+    named = showo2_config.get("llm_model_path") or ""
+    if named and Path(named).is_dir():
+        return Path(named)
+    raise CheckpointError(
+        f"{folder}: pass llm=DIR, the local Qwen2.5-1.5B(-Instruct) folder Show-o2 was built from (its config and "
+        f"tokenizer); the checkpoint names {named!r}, which is not a local folder, and nothing is downloaded"
+    )
 
 
 def copy_showo2_weights(model, state: dict[str, torch.Tensor], showo2_vocab: int, where: str = "checkpoint") -> None:

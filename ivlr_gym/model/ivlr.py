@@ -440,10 +440,11 @@ class IVLRModel(GenerationMixin, nn.Module):
         return load_backbone(cls, path, config, codec)
 
     @classmethod
-    def from_showo2(cls, folder: str | os.PathLike, llm: str | os.PathLike, codec=None, vae=None, **overrides) -> "IVLRModel":
+    def from_showo2(cls, folder: str | os.PathLike, llm: str | os.PathLike | None = None, codec=None, vae=None, **overrides) -> "IVLRModel":
         """Start from the released Show-o2 1.5B checkpoint in ``folder``, with the Qwen2.5
-        directory ``llm`` (LM config + tokenizer) and the Wan2.1 VAE (``codec`` or a diffusers
-        folder ``vae``); every key is mapped or the error names it. See
+        directory ``llm`` (LM config + tokenizer; default: the checkpoint's ``llm_model_path``
+        if local) and the Wan2.1 VAE (``codec`` or a diffusers folder ``vae``); every key is
+        mapped or the error names it. See
         :mod:`ivlr_gym.model.convert_showo2`."""
         from ivlr_gym.model.convert_showo2 import load_showo2
 
