@@ -1,7 +1,10 @@
 """The IVLR model: one multimodal transformer that writes the trace and decodes actions.
 
 This module holds the network — backbone (transformers' Qwen2), latent-patch input, timestep
-tokens, the LM, flow and action heads — and its losses. The sequence layout and attention
+tokens, the LM, flow and action heads — and its losses. Two sets of image/time/flow parts share
+everything else, chosen by config: the light ones of the tiny preset, and Show-o2 1.5B's
+(:mod:`ivlr_gym.model.showo2`: dual-path image embedding, its timestep embedder, the flow head
+over the whole sequence). The sequence layout and attention
 rules live in :mod:`ivlr_gym.model.sequence`, trace generation and cached decoding in
 :mod:`ivlr_gym.model.generation`, saving and loading in :mod:`ivlr_gym.model.persistence`.
 
