@@ -322,33 +322,38 @@ class LiberoEnv(SuiteEnv):
         return bool(self._goal_reached)
 
     def _index_grasp_geoms(self) -> None:
-        """Geom ids of the two finger pads and geom id → movable object, for :meth:`_grasping`."""
+        """Lookup tables for :meth:`grasped_objects`: geom id → finger pad (1 left, 2 right, 0
+        none) and geom id → index of its movable object in ``_grasp_objects`` (−1 none)."""
         inner = self.backend.env
         model = inner.sim.model
         pads = inner.robots[0].gripper.important_geoms
-        self._pad_geoms = [
-            {model.geom_name2id(g) for g in pads[side]} for side in ("left_fingerpad", "right_fingerpad")
-        ]
-        self._object_of_geom = {
-            model.geom_name2id(g): name
-            for name, obj in inner.objects_dict.items()
-            for g in obj.contact_geoms
-            if g in model._geom_name2id
-        }
+        self._pad_side = np.zeros(model.ngeom, np.int8)
+        for side, key in ((1, "left_fingerpad"), (2, "right_fingerpad")):
+            for g in pads[key]:
+                self._pad_side[model.geom_name2id(g)] = side
+        self._grasp_objects = list(inner.objects_dict)
+        self._geom_object = np.full(model.ngeom, -1, np.int32)
+        for i, obj in enumerate(inner.objects_dict.values()):
+            for g in obj.contact_geoms:
+                if g in model._geom_name2id:
+                    self._geom_object[model.geom_name2id(g)] = i
 
     def grasped_objects(self) -> set[str]:
-        """Movable objects both finger pads touch (robosuite's grasp test for every object in
-        one pass over the contacts, so it costs microseconds rather than a check per object)."""
+        """Movable objects both finger pads touch (robosuite's grasp test for every object at
+        once, vectorised over the contacts: a few µs rather than a Python loop over them)."""
         data = self.backend.env.sim.data
-        touched: tuple[set[str], set[str]] = (set(), set())
-        for c in data.contact[: data.ncon]:
-            for a, b in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
-                obj = self._object_of_geom.get(b)
-                if obj is not None:
-                    for side in (0, 1):
-                        if a in self._pad_geoms[side]:
-                            touched[side].add(obj)
-        return touched[0] & touched[1]
+        n = data.ncon
+        if n == 0:
+            return set()
+        g1, g2 = data.contact.geom1[:n], data.contact.geom2[:n]
+        pad = self._pad_side[np.concatenate([g1, g2])]
+        obj = self._geom_object[np.concatenate([g2, g1])]
+        touch = (pad > 0) & (obj >= 0)
+        if not touch.any():
+            return set()
+        left = set(obj[touch & (pad == 1)].tolist())
+        right = set(obj[touch & (pad == 2)].tolist())
+        return {self._grasp_objects[i] for i in left & right}
 
     def _grasping(self) -> bool:
         return bool(self.grasped_objects())
