@@ -79,6 +79,10 @@ def test_official_fixtures_move_between_episodes(official):
 
 
 def test_episodes_out_of_order_match_the_official_loop(official):
+    def global_rng() -> tuple:
+        state = np.random.get_state()
+        return state[1].tobytes(), state[2]
+
     env = LiberoEnv("long", task_id=TASK, image_size=SIZE, image_convention="openvla")
     try:
         # a fresh worker whose first episode is 2, then an earlier one (shard-style order)
@@ -86,14 +90,13 @@ def test_episodes_out_of_order_match_the_official_loop(official):
             obs, _ = env.reset(seed=0, options={"episode": k})
             _assert_same_episode(env, obs, official[k])
         # other code drawing from (or reseeding) the global RNG between episodes changes nothing,
-        # and the reset leaves the global RNG as it found it
+        # and resets (a task load included) leave the global RNG as they found it
         np.random.seed(123)
         np.random.uniform(size=17)
-        outside = np.random.get_state()
+        outside = global_rng()
         obs, _ = env.reset(seed=7, options={"episode": 1})
         _assert_same_episode(env, obs, official[1])
-        after = np.random.get_state()
-        assert np.array_equal(after[1], outside[1]) and after[2] == outside[2]
+        assert global_rng() == outside
         # without settle steps the episode starts at the official state right after set_init_state
         env.settle_steps = 0
         env.reset(seed=0, options={"episode": 2})
@@ -106,7 +109,10 @@ def test_episodes_out_of_order_match_the_official_loop(official):
 def test_seeded_fixtures_follow_the_seed_not_the_history():
     env = LiberoEnv("long", task_id=TASK, image_size=SIZE, fixtures="seeded")
     try:
-        env.reset(seed=1, options={"episode": 0})
+        np.random.seed(5)
+        outside = np.random.get_state()[1].copy()
+        env.reset(seed=1, options={"episode": 0})  # loads the task: LIBERO's constructor draws too
+        assert np.array_equal(np.random.get_state()[1], outside)
         first = _fixture_xpos(env.backend.env)
         env.reset(seed=2, options={"episode": 0})
         other = _fixture_xpos(env.backend.env)
