@@ -30,9 +30,12 @@ def test_records_seeds_and_table(pick_env, tmp_path):
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 3 and json.loads(lines[0])["env_id"] == ENV
     table = result.table()
-    assert "| CountingPolicy | 0.0 |" in table and "Success rule: `first`" in table
+    assert "| CountingPolicy | 0.0 |" in table and "Success rule: `once`" in table  # ManiSkill's protocol
     assert "| ManiSkill-PickCube | 0: PickCube | 3 | 0.0 | 0.0 | 0.0 | 0.0 | 12.0 |" in table  # success, once, at end, grasp
     assert json.loads(result.to_json())["suites"]["ManiSkill-PickCube"]["episodes"] == 3
+    import torch  # outcomes of a torch policy can depend on it (float sums): every record says it
+
+    assert all(r.extra["torch_threads"] == torch.get_num_threads() for r in result.records)
 
 
 def test_resume_runs_only_missing_episodes(pick_env, tmp_path):
@@ -202,7 +205,9 @@ OLD_CONFIG_JSON = (
 """``config.json`` exactly as evaluate() wrote it before EvalConfig existed (same run as below)."""
 
 
-def test_a_folder_written_before_eval_config_still_resumes(pick_env, tmp_path):
+def test_a_folder_written_before_eval_config_still_resumes(tmp_path):
+    pick_env = gym.make(ENV, **FAST)
+    pick_env.unwrapped.success_rule = "first"  # ManiSkill's rule when that folder was written
     (tmp_path / "config.json").write_text(OLD_CONFIG_JSON)
     cfg = EvalConfig(episodes=1, seed=4, out_dir=tmp_path, progress=False)
     result = ivlr_gym.evaluate(CountingPolicy(), pick_env, config=cfg, stress="ee_perturbation:distance=0.03")
@@ -212,6 +217,7 @@ def test_a_folder_written_before_eval_config_still_resumes(pick_env, tmp_path):
     ivlr_gym.evaluate(again, pick_env, episodes=1, seed=4, out_dir=tmp_path, progress=False,
                       stress=["ee_perturbation:distance=0.03"])  # fmt: skip
     assert again.resets == 0
+    pick_env.close()
 
 
 def test_keywords_beside_a_config_override_its_fields(pick_env):

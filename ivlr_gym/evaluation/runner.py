@@ -12,6 +12,7 @@ import multiprocessing as mp
 import os
 import pickle
 import queue as queue_mod
+import sys
 import time
 import traceback
 from dataclasses import asdict, dataclass
@@ -113,6 +114,9 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
     )
     if info.get("stress"):
         record.extra["stress"] = info["stress"]
+    torch = sys.modules.get("torch")  # a torch policy's closed loop can change with the thread count
+    if torch is not None:
+        record.extra["torch_threads"] = torch.get_num_threads()
     if config.out_dir is not None:
         stem = Path(config.out_dir) / f"task{spec.task_id:02d}_ep{spec.episode:03d}"
         if config.video and frames:
