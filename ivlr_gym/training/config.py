@@ -104,7 +104,7 @@ class OptimConfig:
 
 
 @dataclass
-class EvalConfig:
+class TrainEvalConfig:
     env: str | None = None
     """Harness env id evaluated during training (None: no evaluation)."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -140,7 +140,7 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossWeights = field(default_factory=LossWeights)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
+    eval: TrainEvalConfig = field(default_factory=TrainEvalConfig)
 
     def __post_init__(self) -> None:
         if self.mixed_precision not in ("auto", "no", "bf16", "fp16"):
