@@ -79,10 +79,7 @@ class IVLRPolicy(ChunkedPolicy):
         key = _trace_fingerprint(obs)
         if ctx.cache is None or key != ctx.trace_key:
             trace = Trace.from_obs(obs) if self.model.config.uses_trace else Trace([])
-            context = Context(
-                _instruction(obs), ctx.obs0, [s.caption for s in trace.stages], [s.keyframe for s in trace.stages]
-            )
-            ctx.cache = self.model.build_prefix(context)
+            ctx.cache = self.model.build_prefix(Context.from_trace(_instruction(obs), ctx.obs0, trace))
             ctx.trace_key = key
         return self.model.decode_actions(ctx.cache, obs, obs["state"])
 

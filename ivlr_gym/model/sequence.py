@@ -84,6 +84,13 @@ class Context:
                 "keyframe (or None) per stage"
             )
 
+    @classmethod
+    def from_trace(cls, instruction: str, obs0: np.ndarray, trace, **live) -> "Context":
+        """The context of a :class:`~ivlr_gym.trace.Trace` (its captions and keyframes);
+        ``live``: ``obs``/``state`` of a decode."""
+        stages = trace.stages
+        return cls(instruction, obs0, [s.caption for s in stages], [s.keyframe for s in stages], **live)
+
 
 @dataclass
 class StageInput:
