@@ -27,7 +27,9 @@ def test_expert_stacks_cubes_through_evaluate_and_resumes(stackcube_env, tmp_pat
     result = ivlr_gym.evaluate(expert, stackcube_env, episodes=3, out_dir=tmp_path, progress=False)
     assert expert.episodes == 3
     assert result.success_rate == 1.0, result.table()
-    assert all(r.grasp and r.length < stackcube_env.unwrapped.max_episode_steps for r in result.records)
+    budget = stackcube_env.unwrapped.max_episode_steps  # ManiSkill's rule: every episode runs it
+    assert all(r.grasp and r.length == budget and r.success_rule == "once" for r in result.records)
+    assert all(r.success_at_end for r in result.records), result.table()  # the stack still stands at the end
     # the result file resumes: a longer run only plays the missing episode
     again = CountingExpert()
     result = ivlr_gym.evaluate(again, stackcube_env, episodes=4, out_dir=tmp_path, progress=False)
