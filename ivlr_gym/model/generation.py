@@ -29,7 +29,7 @@ class GenerationMixin:
     def new_cache(self, with_flow_head: bool = False):
         """The backbone's KV cache; ``with_flow_head`` adds the sequence flow head's own cache
         (kept in step with it), which keyframe sampling needs while a trace is generated."""
-        head = self.flow_head.new_cache() if with_flow_head and self.time_embedder is not None else None
+        head = self.flow_head.new_cache() if with_flow_head and self.sequence_flow else None
         return PrefixCache(self.backbone.config, head)
 
     def _run_row(self, row: RowBuilder, cache=None) -> torch.Tensor:

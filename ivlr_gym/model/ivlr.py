@@ -4,8 +4,8 @@ This module holds the network — backbone (transformers' Qwen2), latent-patch i
 tokens, the LM, flow and action heads — and its losses. Two sets of image/time/flow parts share
 everything else, chosen by config: the light ones of the tiny preset, and Show-o2 1.5B's
 (:mod:`ivlr_gym.model.showo2`: dual-path image embedding, its timestep embedder, the flow head
-over the whole sequence). The sequence layout and attention
-rules live in :mod:`ivlr_gym.model.sequence`, trace generation and cached decoding in
+over the whole sequence). The sequence layout and attention rules live in
+:mod:`ivlr_gym.model.sequence`, trace generation and cached decoding in
 :mod:`ivlr_gym.model.generation`, saving and loading in :mod:`ivlr_gym.model.persistence`.
 
 Losses (paper §3.5): ``L_text`` is next-token cross-entropy on the trace's tokens (captions,
@@ -192,6 +192,11 @@ class IVLRModel(GenerationMixin, nn.Module):
         return self.backbone.config.hidden_size
 
     @property
+    def sequence_flow(self) -> bool:
+        """Show-o2's flow head over the whole sequence (else the per-keyframe token head)."""
+        return self.config.flow_head_type == "sequence"
+
+    @property
     def device(self) -> torch.device:
         return self.act_query.device
 
@@ -360,7 +365,7 @@ class IVLRModel(GenerationMixin, nn.Module):
             noisy = batch.noisy
             x0, x1 = batch.flow_x0.to(self.dtype), batch.flow_x1.to(self.dtype)
             tau = batch.flow_tau.to(self.dtype)
-            if self.time_embedder is not None:  # sequence head: up to the last noisy position suffices
+            if self.sequence_flow:  # the head runs over the sequence: up to the last noisy position suffices
                 end = int(noisy.any(0).nonzero().max()) + 1
                 raw = self.sequence_head_outputs(hidden[:, :end], batch.slice(end))
                 v = self.head_blocks_to_tokens(raw[noisy[:, :end]].reshape(-1, self.n_img, self.token_dim))
