@@ -49,6 +49,57 @@ survive in reconstructions from this latent and vanish from the 8 × 8 latent of
 codec; a fit step costs 1.1 s against 3.4 s for the 32-channel 3-level codec used before."""
 
 
+@dataclass(frozen=True)
+class SemanticConfig:
+    """The semantic image path: SigLIP-so400m's encoder minus its last layer in Show-o2 1.5B."""
+
+    width: int = 1152
+    layers: int = 26
+    heads: int = 16
+    intermediate: int = 4304
+    positions: int = 729
+    """Learned positions (a square grid; other grids interpolate them bicubically, as Show-o2 does)."""
+
+
+@dataclass(frozen=True)
+class SequenceHeadConfig:
+    """Show-o2's flow head (its ``DiffusionHeadConfig``): a Llama-3-style transformer with q/k norm."""
+
+    hidden: int = 2048
+    layers: int = 10
+    heads: int = 32
+    kv_heads: int = 8
+    head_dim: int = 64
+    intermediate: int = 8192
+    rope_theta: float = 500000.0
+    frequency_dim: int = 256
+    """Sinusoid width of the timestep embedding."""
+
+    def qwen3_config(self):
+        """The attention/MLP shapes as a ``Qwen3Config`` (Qwen3 attention = Show-o2's: no bias,
+        RMSNorm over each head's q and k, GQA); RoPE with Llama-3.1 scaling as in Show-o2."""
+        from transformers import Qwen3Config
+
+        cfg = Qwen3Config(
+            hidden_size=self.hidden,
+            intermediate_size=self.intermediate,
+            num_hidden_layers=self.layers,
+            num_attention_heads=self.heads,
+            num_key_value_heads=self.kv_heads,
+            head_dim=self.head_dim,
+            rms_norm_eps=1e-5,
+            attention_bias=False,
+            max_position_embeddings=131072,
+            rope_parameters={
+                "rope_type": "llama3", "rope_theta": self.rope_theta, "factor": 32.0, "high_freq_factor": 4.0,
+                "low_freq_factor": 1.0, "original_max_position_embeddings": 8192,
+            },
+            vocab_size=1,
+        )  # fmt: skip
+        cfg._attn_implementation = "sdpa"
+        return cfg
+
+
 @dataclass
 class IVLRConfig:
     variant: str = "full"
@@ -119,9 +170,7 @@ class IVLRConfig:
             raise ValueError(f"IVLRConfig.image_embedder={self.image_embedder!r}; choose 'latent_conv' or 'dual_path'")
         if self.flow_head_type not in ("token", "sequence"):
             raise ValueError(f"IVLRConfig.flow_head_type={self.flow_head_type!r}; choose 'token' or 'sequence'")
-        from ivlr_gym.model import showo2
-
-        for name, cls in (("semantic", showo2.SemanticConfig), ("sequence_head", showo2.SequenceHeadConfig)):
+        for name, cls in (("semantic", SemanticConfig), ("sequence_head", SequenceHeadConfig)):
             known = set(cls.__dataclass_fields__)
             unknown = sorted(set(getattr(self, name)) - known)
             if unknown:

@@ -63,12 +63,16 @@ _WEIGHT_FILES = ("pytorch_model.bin", "model.safetensors", "diffusion_pytorch_mo
 _INDEX_FILES = ("pytorch_model.bin.index.json", "model.safetensors.index.json")
 
 
+def _rename(key: str, pairs) -> str | None:
+    for old, new in pairs:
+        if key.startswith(old):
+            return new + key[len(old) :]
+    return None
+
+
 def map_key(key: str) -> str | None:
     """The IVLRModel key of a Show-o2 key (None: no known prefix)."""
-    for source, target in PREFIXES:
-        if key.startswith(source):
-            return target + key[len(source) :]
-    return None
+    return _rename(key, PREFIXES)
 
 
 def read_showo2_config(folder: str | os.PathLike) -> dict[str, Any]:
@@ -286,7 +290,5 @@ def copy_showo2_weights(model, state: dict[str, torch.Tensor], showo2_vocab: int
 
 
 def _source_key(model_key: str) -> str:
-    for source, target in PREFIXES:
-        if model_key.startswith(target):
-            return source + model_key[len(target) :]
-    return model_key
+    """The Show-o2 key an IVLRModel key comes from (for messages)."""
+    return _rename(model_key, [(target, source) for source, target in PREFIXES]) or model_key

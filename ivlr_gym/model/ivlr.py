@@ -27,15 +27,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from ivlr_gym.model.config import IVLRConfig
+from ivlr_gym.model.config import IVLRConfig, SemanticConfig, SequenceHeadConfig
 from ivlr_gym.model.flow import FlowHead, FlowHeadConfig, flow_loss, shift_time, timestep_embedding
 from ivlr_gym.model.generation import GenerationMixin
 from ivlr_gym.model.persistence import CheckpointError, count_parameters_meta, load_pretrained, load_backbone, save_pretrained
 from ivlr_gym.model.showo2 import (
     DualPathImageEmbedder,
-    SemanticConfig,
     SequenceFlowHead,
-    SequenceHeadConfig,
     TimeEmbedder,
     block_owners,
     head_output_permutation,

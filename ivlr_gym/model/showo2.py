@@ -17,64 +17,13 @@ this package's token layout.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+from ivlr_gym.model.config import SemanticConfig, SequenceHeadConfig
 from ivlr_gym.model.flow import timestep_embedding
 from ivlr_gym.model.sequence import KIND_IMAGE, KIND_TIME
-
-
-@dataclass(frozen=True)
-class SemanticConfig:
-    """The semantic image path: SigLIP-so400m's encoder minus its last layer in Show-o2 1.5B."""
-
-    width: int = 1152
-    layers: int = 26
-    heads: int = 16
-    intermediate: int = 4304
-    positions: int = 729
-    """Learned positions (a square grid; other grids interpolate them bicubically, as Show-o2 does)."""
-
-
-@dataclass(frozen=True)
-class SequenceHeadConfig:
-    """Show-o2's flow head (its ``DiffusionHeadConfig``): a Llama-3-style transformer with q/k norm."""
-
-    hidden: int = 2048
-    layers: int = 10
-    heads: int = 32
-    kv_heads: int = 8
-    head_dim: int = 64
-    intermediate: int = 8192
-    rope_theta: float = 500000.0
-    frequency_dim: int = 256
-    """Sinusoid width of the timestep embedding."""
-
-    def qwen3_config(self):
-        """The attention/MLP shapes as a ``Qwen3Config`` (Qwen3 attention = Show-o2's: no bias,
-        RMSNorm over each head's q and k, GQA); RoPE with Llama-3.1 scaling as in Show-o2."""
-        from transformers import Qwen3Config
-
-        cfg = Qwen3Config(
-            hidden_size=self.hidden,
-            intermediate_size=self.intermediate,
-            num_hidden_layers=self.layers,
-            num_attention_heads=self.heads,
-            num_key_value_heads=self.kv_heads,
-            head_dim=self.head_dim,
-            rms_norm_eps=1e-5,
-            attention_bias=False,
-            max_position_embeddings=131072,
-            rope_parameters={
-                "rope_type": "llama3", "rope_theta": self.rope_theta, "factor": 32.0, "high_freq_factor": 4.0,
-                "low_freq_factor": 1.0, "original_max_position_embeddings": 8192,
-            },
-            vocab_size=1,
-        )  # fmt: skip
-        cfg._attn_implementation = "sdpa"
-        return cfg
 
 
 class PatchEmbed(nn.Module):
@@ -97,7 +46,6 @@ class DualPathImageEmbedder(nn.Module):
         from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm
         from transformers.models.siglip.modeling_siglip import SiglipEncoder
 
-        self.semantic = semantic
         self.image_embedder_gen = PatchEmbed(channels, hidden, patch)
         self.image_embedder_und = PatchEmbed(channels, semantic.width, patch)
         self.position_embedding = nn.Embedding(semantic.positions, semantic.width)
@@ -242,7 +190,6 @@ class SequenceFlowHead(nn.Module):
         super().__init__()
         from transformers.models.qwen3.modeling_qwen3 import Qwen3RotaryEmbedding
 
-        self.config = config
         self.qwen3_config = config.qwen3_config()
         h = config.hidden
         if backbone_hidden != h:
