@@ -259,13 +259,19 @@ class TraceHook(Protocol):
     def set_trace(self, trace: Trace) -> None: ...
 
 
-def find_trace_hook(env: Any) -> TraceHook | None:
-    """The outermost :class:`TraceHook` in ``env``'s wrapper chain, if any."""
+def find_wrapper(env: Any, kind: type) -> Any:
+    """The outermost wrapper in ``env``'s chain that is a ``kind`` (a class or a runtime
+    protocol), if any."""
     while isinstance(env, gym.Wrapper):
-        if isinstance(env, TraceHook):
+        if isinstance(env, kind):
             return env
         env = env.env
     return None
+
+
+def find_trace_hook(env: Any) -> TraceHook | None:
+    """The outermost :class:`TraceHook` in ``env``'s wrapper chain, if any."""
+    return find_wrapper(env, TraceHook)
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -11,7 +11,7 @@ from gymnasium import spaces
 
 from ivlr_gym.contract import CAPTION_BYTES
 from ivlr_gym.errors import TraceGeneratorError
-from ivlr_gym.trace import KEYFRAME_MASK_KEY, KEYFRAMES_KEY, OBS_KEYS, STAGE_MASK_KEY, TEXT_KEY, Trace
+from ivlr_gym.trace import KEYFRAME_MASK_KEY, KEYFRAMES_KEY, OBS_KEYS, STAGE_MASK_KEY, TEXT_KEY, Trace, find_wrapper
 
 TraceGenerator = Union[Callable[[dict], Trace], Any]
 """A callable ``obs -> Trace`` or an object with ``generate_trace(obs) -> Trace``."""
@@ -145,8 +145,4 @@ class TraceWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 def find_trace_wrapper(env: gym.Env) -> TraceWrapper | None:
     """The TraceWrapper in ``env``'s wrapper chain, if any."""
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, TraceWrapper):
-            return env
-        env = env.env
-    return None
+    return find_wrapper(env, TraceWrapper)
