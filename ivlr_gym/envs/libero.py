@@ -35,6 +35,7 @@ in [-1, 1] (the controller scales by 0.05 m and 0.5 rad), gripper −1 open / +1
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -200,14 +201,21 @@ class LiberoEnv(SuiteEnv):
     def _sim_step(self, action: np.ndarray, images: bool) -> None:
         """LIBERO's step; with ``images`` the cameras are sampled inside it, with the rest of the
         step's observation (as in the official loop), else skipped."""
-        if images:
-            self._set_camera_observables(True)
-        try:
+        with self._cameras_sampled(images):
             # LIBERO's step already evaluates the BDDL goal (its ``done``): keep it, don't re-check.
             self._raw_obs, _, self._goal_reached, _ = self.backend.step(action)
+
+    @contextlib.contextmanager
+    def _cameras_sampled(self, images: bool):
+        """With ``images``, the cameras are sampled by the LIBERO calls inside the block."""
+        if not images:
+            yield
+            return
+        self._set_camera_observables(True)
+        try:
+            yield
         finally:
-            if images:
-                self._set_camera_observables(False)
+            self._set_camera_observables(False)
 
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:
@@ -235,14 +243,8 @@ class LiberoEnv(SuiteEnv):
         for robot in sim.env.robots:
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         # the first frames come from the observation that ends the reset, as in the official loop
-        images = self.settle_steps == 0
-        if images:
-            self._set_camera_observables(True)
-        try:
+        with self._cameras_sampled(self.settle_steps == 0):
             self._raw_obs = sim.set_init_state(self._init_states[episode.episode])
-        finally:
-            if images:
-                self._set_camera_observables(False)
         self._goal_reached = bool(sim.check_success())
         for i in range(self.settle_steps):
             self._sim_step(NOOP_ACTION, images=i == self.settle_steps - 1)
