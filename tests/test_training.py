@@ -124,6 +124,50 @@ def test_resume_continues_the_same_run(demos, tmp_path):
         train(config(demos, cut, max_steps=7, batch_size=3), resume=True, progress=False)
 
 
+def test_self_keyframes_condition_action_rows_and_resume_exactly(demos, tmp_path):
+    """With the switch on, action rows carry the model's own sampled keyframes (not the clean
+    frames) once the bank is sampled, and a run cut between refreshes resumes bit-identically."""
+    from ivlr_gym.training.loop import build_dataset, build_model
+    from ivlr_gym.training.self_keyframes import SelfKeyframeBank
+
+    switch = {"self_keyframes.fraction": 1.0, "self_keyframes.start": 2, "self_keyframes.every": 3,
+              "self_keyframes.samples": 1, "data.reasoning_fraction": 0.0, "augment.context_mask": False}
+    run = dict(max_steps=6, save_every=4, batch_size=2, **switch)
+    whole = train(config(demos, tmp_path / "whole", **run), progress=False)
+    log = [json.loads(line) for line in (tmp_path / "whole" / "self_keyframes.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [2, 5] and all(np.isfinite(r["latent_mse"]) for r in log)
+    cut = tmp_path / "cut"
+    train(config(demos, cut, **run), progress=False, until=4)  # bank of step 2 saved at step 4
+    assert SelfKeyframeBank.load(ckpt.last_checkpoint(cut) / ckpt.STATE_DIR).step == 2
+    train(config(demos, cut, **run), resume=True, progress=False)
+    a = IVLRModel.from_pretrained(ckpt.last_checkpoint(tmp_path / "whole") / ckpt.MODEL_DIR).state_dict()
+    b = IVLRModel.from_pretrained(ckpt.last_checkpoint(cut) / ckpt.MODEL_DIR).state_dict()
+    assert max(float((a[k].float() - b[k].float()).abs().max()) for k in a) <= 1e-6
+
+    cfg = config(demos, tmp_path / "rows", **switch)
+    episodes = load_episodes(cfg.data)
+    model = IVLRModel.from_pretrained(ckpt.last_checkpoint(tmp_path / "whole") / ckpt.MODEL_DIR)
+    data = build_dataset(cfg, model, episodes, progress=False)
+    clean = data.clean_keyframes()
+    assert not data.plan(0).self_keyframes  # an empty bank: the clean (or noised) frames
+    data.bank = SelfKeyframeBank.load(ckpt.last_checkpoint(tmp_path / "whole") / ckpt.STATE_DIR)
+    compared = 0
+    for i in range(len(data)):
+        plan = data.plan(i)
+        assert plan.self_keyframes and not plan.reasoning
+        sample = data.bank.tokens[plan.episode][0]
+        for j, stage in enumerate(plan.stages):
+            if sample[j] is not None:
+                assert np.array_equal(np.asarray(stage.keyframe), sample[j])
+                assert not np.allclose(np.asarray(stage.keyframe, np.float32), clean[plan.episode][j])
+                compared += 1
+    assert compared > 0
+    off = build_dataset(config(demos, tmp_path / "off"), build_model(config(demos, tmp_path / "off"), episodes, False)[0], episodes, False)
+    assert off.self_fraction == 0.0
+    with pytest.raises(ValueError, match="self_keyframes.fraction"):
+        config(demos, tmp_path / "bad", **{"self_keyframes.fraction": 1.5})
+
+
 def test_learning_rates_follow_the_config(demos, tmp_path):
     cfg = OptimConfig(lr=3e-4, backbone_lr=1e-4, action_lr=1e-3, min_lr=1e-6, warmup_steps=10)
     from ivlr_gym.model.config import preset

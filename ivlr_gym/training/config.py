@@ -25,6 +25,7 @@ from typing import Any, Sequence
 
 from ivlr_gym.model.ivlr import LossWeights
 from ivlr_gym.training.augment import AugmentConfig
+from ivlr_gym.training.self_keyframes import SelfKeyframeConfig
 
 IMAGE_CONVENTIONS = ("upright", "raw", "openvla")
 """How a file's frames are oriented: ``upright`` (a photo; ManiSkill, ivlr-gym's LIBERO
@@ -59,6 +60,9 @@ class DataConfig:
     codec_fit_frames: int = 20000
     codec_fit_batch: int = 64
     codec_fit_lr: float = 1e-3
+    codec_seed: int | None = None
+    """Seed of the small codec's initialisation and fit (default: the run's ``seed``). Training
+    replicates over seeds set it to one value, so every seed trains on the same latents."""
 
     def __post_init__(self) -> None:
         if self.image_convention not in IMAGE_CONVENTIONS:
@@ -103,6 +107,18 @@ class OptimConfig:
                 raise ValueError(f"optim.{name}={getattr(self, name)} is below optim.min_lr={self.min_lr}")
 
 
+SELECTIONS = ("last", "best")
+"""Which model a run folder stands for (``eval.select``)."""
+
+MIN_VALIDATION_EPISODES = 30
+"""Episodes a best-checkpoint pick needs at least: a best-of-10-episodes pick regressed from
+40 % at selection to 22 % on 50 fresh episodes (PushCube, 2026-12)."""
+
+REPORT_SEED = 0
+"""Base seed of the reported evaluations (``ivlr-gym eval`` and ``compare_baselines.py``
+default ``--seed 0``); validation episodes must come from another base seed."""
+
+
 @dataclass
 class TrainEvalConfig:
     env: str | None = None
@@ -111,9 +127,36 @@ class TrainEvalConfig:
     episodes: int = 5
     every: int = 100
     """Evaluate every this many optimiser steps (and at the end)."""
-    seed: int = 0
+    seed: int = 1000
+    """Base seed of the validation episodes (episode seeds derive from it, the task and the
+    episode index), apart from the report's (:data:`REPORT_SEED`)."""
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     """``IVLRPolicy`` arguments (e.g. ``n_action_steps``)."""
+    select: str = "last"
+    """What the run folder stands for: ``last`` (the last checkpoint; evaluations only log) or
+    ``best`` (``best/``, the best evaluation, which then needs ``episodes`` >= 30 on a base
+    seed other than the report's). ``last`` is the default: the best of a few small evaluations
+    is a biased pick."""
+
+    def __post_init__(self) -> None:
+        if self.select not in SELECTIONS:
+            raise ValueError(f"eval.select={self.select!r}; choose one of {SELECTIONS}")
+        if self.episodes < 1:
+            raise ValueError(f"eval.episodes must be >= 1, got {self.episodes}")
+        if self.select == "best":
+            if not self.env:
+                raise ValueError("eval.select='best' needs a validation env: set eval.env, or use eval.select=last")
+            if self.episodes < MIN_VALIDATION_EPISODES:
+                raise ValueError(
+                    f"eval.select='best' with eval.episodes={self.episodes}: picking the best of fewer than "
+                    f"{MIN_VALIDATION_EPISODES} episodes selects noise; set eval.episodes>={MIN_VALIDATION_EPISODES} "
+                    "or eval.select=last"
+                )
+            if self.seed == REPORT_SEED:
+                raise ValueError(
+                    f"eval.select='best' with eval.seed={self.seed}, the reported evaluations' base seed: the pick "
+                    "would be scored on the episodes it was picked on; set eval.seed to another value (e.g. 1000)"
+                )
 
 
 @dataclass
@@ -140,6 +183,8 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     loss: LossWeights = field(default_factory=LossWeights)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    self_keyframes: SelfKeyframeConfig = field(default_factory=SelfKeyframeConfig)
+    """Action rows that condition on the model's own sampled keyframes (off by default)."""
     eval: TrainEvalConfig = field(default_factory=TrainEvalConfig)
 
     def __post_init__(self) -> None:

@@ -36,6 +36,7 @@ from ivlr_gym.model.sequence import PackedBatch, RowBuilder, StageInput, collate
 from ivlr_gym.model.flow import shift_time
 from ivlr_gym.training import augment
 from ivlr_gym.training.config import IMAGE_CONVENTIONS, AugmentConfig, DataConfig
+from ivlr_gym.training.self_keyframes import SelfKeyframeBank
 
 if TYPE_CHECKING:
     from ivlr_gym.model.ivlr import IVLRModel
@@ -362,6 +363,8 @@ class RowPlan:
     steps: list[int]
     shifts: list[list[int]] | None = None
     """Per query and camera, the seed of its random latent shift (None: no shift)."""
+    self_keyframes: bool = False
+    """Whether the row's keyframes are the model's own samples (the self-keyframe bank)."""
 
 
 class RowDataset(torch.utils.data.Dataset):
@@ -378,6 +381,7 @@ class RowDataset(torch.utils.data.Dataset):
         cfg: DataConfig,
         aug: AugmentConfig,
         seed: int = 0,
+        self_fraction: float = 0.0,
     ) -> None:
         self.episodes = list(episodes)
         self.latents = latents
@@ -385,6 +389,9 @@ class RowDataset(torch.utils.data.Dataset):
         self.aug = aug
         self.seed = int(seed)
         self.epoch = 0
+        self.self_fraction = float(self_fraction)
+        self.bank = SelfKeyframeBank()
+        """The model's own keyframe samples (empty until the loop first refreshes it)."""
         mc = model.config
         self.layout = model.layout
         self.special = model.special
@@ -421,10 +428,15 @@ class RowDataset(torch.utils.data.Dataset):
         if not reasoning and aug.context_mask and rng.random() < aug.mask_prob:
             captions = augment.mask_tokens(captions, aug.text_mask_rate, rng, self.special.mask)
             present = augment.mask_keyframes(present, aug.keyframe_mask_rate, rng)
+        sampled = None  # drawn only once the bank holds samples: the rows before are unchanged
+        if not reasoning and lay.uses_keyframes and self.self_fraction > 0 and self.bank and rng.random() < self.self_fraction:
+            sampled = self.bank.draw(episode, rng)
         stages = []
-        for caption, k, keep in zip(captions, ep.keyframes, present):
+        for j, (caption, k, keep) in enumerate(zip(captions, ep.keyframes, present)):
             tokens, noise = None, None
-            if lay.uses_keyframes and keep:
+            if lay.uses_keyframes and keep and sampled is not None and sampled[j] is not None:
+                tokens = sampled[j]  # the model's own sample: already off the clean frames
+            elif lay.uses_keyframes and keep:
                 tokens = image.frame(ep.demo_id, k)
                 if reasoning:
                     x0 = rng.standard_normal(tokens.shape).astype(np.float32)
@@ -437,7 +449,15 @@ class RowDataset(torch.utils.data.Dataset):
         shifts = None
         if aug.obs_shift:  # one seed per query camera, so a query's frames are shifted the same way in any row
             shifts = rng.integers(0, 2**31, size=(len(steps), len(self.obs_keys))).tolist()
-        return RowPlan(episode, reasoning, stages, steps, shifts)
+        return RowPlan(episode, reasoning, stages, steps, shifts, sampled is not None)
+
+    def clean_keyframes(self) -> list[list[np.ndarray | None]]:
+        """Each episode's clean keyframe tokens per stage (float32; None where it has none)."""
+        image = self.latents["image"]
+        return [
+            [None if k is None else np.asarray(image.frame(ep.demo_id, k), dtype=np.float32) for k in ep.keyframes]
+            for ep in self.episodes
+        ]
 
     def row(self, plan: RowPlan, queries: Sequence[int] | None = None) -> RowBuilder:
         """The row of ``plan`` with the plan's queries (or those of the given indices)."""

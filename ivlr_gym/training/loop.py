@@ -39,6 +39,7 @@ from ivlr_gym.training.data import (
     normalisation_stats,
 )
 from ivlr_gym.training.optim import make_optimizer, set_lr
+from ivlr_gym.training.self_keyframes import SelfKeyframeBank, first_frames
 
 RESUME_MUST_MATCH = ("model", "data.demos", "data.traces", "data.image_convention", "data.demo_ids", "seed")
 """Config entries a resumed run must share with its checkpoint (others may change, e.g.
@@ -79,7 +80,8 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
         texts = [e.instruction for e in episodes] + [c for e in episodes for c in e.captions]
         torch.manual_seed(cfg.seed)
         model = IVLRModel(config, build_word_tokenizer(texts))
-    info["codec"] = fit_codec(model, cfg.data, episodes, cfg.seed, progress)
+    codec_seed = cfg.seed if cfg.data.codec_seed is None else cfg.data.codec_seed
+    info["codec"] = fit_codec(model, cfg.data, episodes, codec_seed, progress)
     model.set_action_stats(*normalisation_stats([e.actions for e in episodes]))
     model.set_state_stats(*normalisation_stats([model.state_features(e.states).numpy() for e in episodes]))
     model.env_hint = env_hint(cfg, episodes)
@@ -108,7 +110,8 @@ def env_hint(cfg: TrainConfig, episodes) -> dict[str, Any] | None:
 def build_dataset(cfg: TrainConfig, model, episodes, progress: bool = True) -> RowDataset:
     keys = dict.fromkeys(["image", *model.config.observation_keys])
     latents = {k: LatentCache.build(model, cfg.data, episodes, k, progress) for k in keys}
-    return RowDataset(model, episodes, latents, cfg.data, cfg.augment, cfg.seed)
+    fraction = cfg.self_keyframes.fraction if model.config.uses_keyframes else 0.0
+    return RowDataset(model, episodes, latents, cfg.data, cfg.augment, cfg.seed, self_fraction=fraction)
 
 
 def make_loader(dataset: RowDataset, cfg: TrainConfig) -> tuple[torch.utils.data.DataLoader, EpochSampler]:
@@ -212,6 +215,9 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
             model, info = build_model(cfg, episodes, progress and main)
     with accelerator.main_process_first():
         dataset = build_dataset(cfg, model, episodes, progress and main)
+    self_kf = _SelfKeyframes(cfg, dataset, accelerator) if dataset.self_fraction > 0 else None
+    if self_kf is not None and last is not None:
+        dataset.bank = SelfKeyframeBank.load(last / ckpt.STATE_DIR)
     model.train()
     loader, sampler = make_loader(dataset, cfg)
     optimizer = make_optimizer(model, cfg.optim)
@@ -265,10 +271,19 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
                         state["best"] = evaluator.run(accelerator.unwrap_model(model), step, state["best"], accelerator)
                     accelerator.wait_for_everyone()
                     t_log = time.perf_counter()
+                if self_kf is not None and cfg.self_keyframes.due(step):
+                    stats = self_kf.refresh(accelerator.unwrap_model(model), step)
+                    accelerator.log({f"self_keyframes/{k}": v for k, v in stats.items()}, step=step)
+                    if main:
+                        _append_jsonl(out / "self_keyframes.jsonl", {"step": step, **stats})
+                    t_log = time.perf_counter()
                 halt = step >= total_steps or stop.requested or step == until
                 if step % cfg.save_every == 0 or halt:
                     state.update(world_size=accelerator.num_processes, config=cfg.to_dict())
-                    ckpt.save_checkpoint(accelerator, model, out, step, dict(state), cfg.keep_checkpoints)
+                    ckpt.save_checkpoint(
+                        accelerator, model, out, step, dict(state), cfg.keep_checkpoints,
+                        extra=dataset.bank.save if self_kf is not None else None,
+                    )  # fmt: skip
                 if halt:
                     break
             else:  # the epoch ran out
@@ -329,7 +344,8 @@ def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
 
 
 class _Evaluator:
-    """A few ``ivlr_gym.evaluate`` episodes on the training env; keeps the best checkpoint."""
+    """``ivlr_gym.evaluate`` episodes on the validation env, logged to ``eval.jsonl`` with the
+    episode seeds used; with ``eval.select="best"`` the best of them is kept as ``best/``."""
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
@@ -348,10 +364,11 @@ class _Evaluator:
         rate = float(np.mean([r.success for r in result.records]))
         grasps = [r.grasp for r in result.records if r.grasp is not None]
         record = {"step": step, "success": rate, "episodes": len(result.records),
-                  "grasp": float(np.mean(grasps)) if grasps else None}  # fmt: skip
+                  "grasp": float(np.mean(grasps)) if grasps else None, "select": ev.select,
+                  "seed": ev.seed, "seeds": [int(r.seed) for r in result.records]}  # fmt: skip
         accelerator.log({"eval/success": rate}, step=step)
         _append_jsonl(Path(self.cfg.out_dir) / "eval.jsonl", record)
-        if best is None or rate > best["success"]:
+        if ev.select == "best" and (best is None or rate > best["success"]):
             ckpt.save_best(model, self.cfg.out_dir, record)
             return record
         return best
@@ -359,6 +376,39 @@ class _Evaluator:
     def close(self) -> None:
         if self.env is not None:
             self.env.close()
+
+
+class _SelfKeyframes:
+    """Refreshes the dataset's bank of self-generated keyframes (every process alike: the same
+    weights and seeds give every rank the same bank, so no broadcast is needed)."""
+
+    def __init__(self, cfg: TrainConfig, dataset: RowDataset, accelerator) -> None:
+        from accelerate.utils import DistributedType
+
+        if accelerator.distributed_type == DistributedType.FSDP:
+            raise TrainingError(
+                "self_keyframes samples traces with the whole model in every process, which FSDP shards; "
+                "set self_keyframes.fraction=0 under FSDP"
+            )
+        if cfg.data.num_workers > 0:
+            raise TrainingError(
+                "self_keyframes updates the dataset's bank in the training process, which loader workers "
+                "would not see; set data.num_workers=0 with self_keyframes.fraction > 0"
+            )
+        self.cfg, self.dataset = cfg, dataset
+        self.frames: np.ndarray | None = None
+        self.clean: list | None = None
+
+    def refresh(self, model, step: int) -> dict[str, float]:
+        if self.frames is None:
+            self.frames = first_frames(model, self.cfg.data, self.dataset.episodes)
+            self.clean = self.dataset.clean_keyframes()
+        t0 = time.perf_counter()
+        stats = self.dataset.bank.refresh(
+            model, self.dataset.episodes, self.frames, self.clean, step, self.cfg.seed, self.cfg.self_keyframes.samples
+        )
+        stats["seconds"] = time.perf_counter() - t0
+        return stats
 
 
 class _StopFlag:
