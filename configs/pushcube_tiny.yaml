@@ -4,7 +4,10 @@
 #     fine-tune a pretrained 1.5 B model; a randomly initialised 3 M model needs larger steps;
 #   * a few thousand steps instead of 40-100 k (what two cores allow);
 #   * eval every 500 steps with 10 episodes instead of every 100 (an episode costs seconds here);
-#     the best of these evaluations is what `best/` keeps and what ships.
+#     they only log (select: last): the last checkpoint is what the run folder stands for and what
+#     ships — a best-of-10-episodes pick regressed from 40 % at selection to 22 % on 50 fresh
+#     episodes. eval.env is optional (--set eval.env=null skips these evaluations); select: best
+#     needs eval.episodes >= 30.
 out_dir: runs/pushcube/full
 seed: 0
 batch_size: 32
@@ -35,4 +38,5 @@ eval:
   episodes: 10
   every: 500
   seed: 1000                     # episodes apart from the demos (seed 1) and the report (seed 0)
+  select: last                   # checkpoints/last, not the best of these small evaluations
 threads: 1                       # two runs (full, no_trace) share the two cores

@@ -6,12 +6,20 @@ count and 95 % Wilson interval; JSON and a bar chart with error bars beside them
     python examples/compare_baselines.py --quick                          # 2 episodes per cell
     python examples/compare_baselines.py --checkpoint runs/a/full --checkpoint runs/a/no_trace \\
         --policy mypkg.policies:MyVLA --env IVLR-ManiSkill-PushCube-v0 --episodes 50 --out runs/cmp
+    python examples/compare_baselines.py --checkpoint runs/r/full --checkpoint runs/r/no_trace   # seed replicates
 
 Rows: each checkpoint (named by its variant), the suite's privileged scripted expert (upper
 bound), random (lower bound) and any ``--policy module:Class``. Columns: the base protocol and
 each stress setting (``--settings``). Cells run through ``ivlr_gym.evaluate`` — rerunning
 resumes, ``--workers`` and ``--shard i/n`` split the work — each in a folder named by a digest
 of all its parameters, so a changed parameter starts a new evaluation.
+
+Training-seed replicates (``ivlr-gym train --seeds 0,1,2`` writes ``<out_dir>/seed<N>/``): a
+replicate folder given as ``--checkpoint`` is expanded into its seeds, and ``.../seed<N>`` runs
+of one folder given one by one join into one row group. The tables show such a group as one
+row — every seed's rate, their mean and range, a bootstrap interval over seeds and episodes and
+the Wilson interval of the pooled episodes (``ivlr_gym.experiments.replicate_summary``);
+``results.json`` holds each seed's cells and one ``kind: replicate`` entry per group and cell.
 """
 
 from __future__ import annotations
@@ -30,7 +38,8 @@ SHIPPED = sorted(p for p in (ROOT / "checkpoints").glob("*/*") if (p / "config.j
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", action="append", help="IVLR checkpoint folder (repeatable; default: the shipped ones)")
+    p.add_argument("--checkpoint", action="append",
+                   help="IVLR checkpoint or run folder, or a replicate folder of seed<N>/ runs (repeatable; default: the shipped ones)")  # fmt: skip
     p.add_argument("--policy", action="append", default=[], help="extra reference policy, module:Class (repeatable)")
     p.add_argument("--env", action="append", help="env id (repeatable; default: the one the first checkpoint was trained for)")
     p.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="gym.make kwargs for every env")
@@ -56,10 +65,20 @@ def main(argv: list[str] | None = None) -> int:
     checkpoints = args.checkpoint or [str(p) for p in SHIPPED]
     rows: list[ex.Row] = []
     hint = None
-    for ckpt in checkpoints:
+    expanded = ex.expand_checkpoints(checkpoints)
+    sizes = {g: sum(1 for _, h, _ in expanded if h == g) for _, g, _ in expanded}
+    labels: dict[str, str] = {}  # replicate group folder → its row label
+    for ckpt, group, train_seed in expanded:
         policy = IVLRPolicy.from_pretrained(ckpt)
         hint = hint or policy.model.env_hint
-        rows.append(ex.Row(policy.name, "ivlr", ckpt, kind="ivlr"))
+        if group is None or sizes[group] < 2:  # one seed alone is an ordinary row
+            rows.append(ex.Row(policy.name, "ivlr", ckpt, kind="ivlr"))
+            continue
+        if group not in labels:
+            taken = set(labels.values()) | {r.name for r in rows}
+            labels[group] = policy.name if policy.name not in taken else f"{policy.name} [{group}]"
+        name = f"{labels[group]} seed{train_seed}"
+        rows.append(ex.Row(name, "ivlr", ckpt, kind="ivlr", group=labels[group], train_seed=train_seed))
     envs = args.env or ([hint["id"]] if hint else None)
     if not envs:
         raise SystemExit("no --env given and no checkpoint says which env it was trained for")

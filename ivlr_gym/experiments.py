@@ -9,6 +9,11 @@ named by a digest of everything that defines it (policy, checkpoint, env, stress
 parameters, seed), so rerunning the grid resumes finished cells and a changed parameter starts
 a new evaluation instead of mixing with an old one. Every number is reported with its episode
 count and 95 % Wilson interval.
+
+Training-seed replicates (rows with the same ``group``: the ``seed<N>/`` runs of
+``ivlr-gym train --seeds``) are reported as one row: every seed's rate, their mean and range,
+a 95 % interval over seeds and episodes together (:func:`replicate_summary`: a two-stage
+bootstrap, stratified by task) and the Wilson interval over the pooled episodes beside it.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from ivlr_gym.evaluation.results import EvalResult, wilson_interval
+from ivlr_gym.evaluation.results import EpisodeRecord, EvalResult, wilson_interval
 
 TRACE_VARIANTS = ("full", "text_only", "vision_only", "no_trace")
 """Table 3's rows, in the paper's order."""
@@ -57,6 +62,11 @@ class Row:
     kwargs: tuple[tuple[str, Any], ...] = ()
     kind: str = "reference"
     """``ivlr`` (a trained checkpoint) or ``reference`` (experts, random, external)."""
+    group: str | None = None
+    """Training-seed replicates: the name of the row group this row is one seed of (the tables
+    show the group as one row). Not part of the evaluation identity."""
+    train_seed: int | None = None
+    """The training seed of a replicate."""
 
     def build(self) -> Any:
         from ivlr_gym.cli import load_policy
@@ -80,6 +90,11 @@ class Cell:
     variant: str | None = None
     stress_report: dict[str, int] = field(default_factory=dict)
     """How many episodes each stress was actually applied in (a stale trace may find no spot)."""
+    group: str | None = None
+    """The replicate group of the row (see :attr:`Row.group`)."""
+    train_seed: int | None = None
+    task_counts: dict[str, list[int]] = field(default_factory=dict)
+    """``"<suite>/<task id>"`` → ``[successes, episodes]``: the strata of the replicate bootstrap."""
 
     @property
     def rate(self) -> float:
@@ -103,8 +118,9 @@ def cell_folder(root: Path, row: Row, env_id: str, setting: Setting, seed: int, 
     """``root/<env>/<row>/<setting>-<digest>``: the digest covers every parameter of the cell."""
     from wrappers.stress import StressSpec
 
+    identity = {k: v for k, v in asdict(row).items() if k not in ("group", "train_seed")}
     key = {
-        "row": asdict(row),
+        "row": identity,
         "env": env_id,
         "env_kwargs": env_kwargs,
         "stress": [StressSpec.parse(s).describe() for s in setting.stress],
@@ -144,6 +160,7 @@ def run_grid(
         try:
             for row in rows:
                 policy = row.build()
+                _warn_if_selected_on(policy, seed, log)
                 reads_trace = hasattr(policy, "generate_trace")
                 variant = getattr(getattr(getattr(policy, "model", None), "config", None), "variant", None)
                 for setting in settings:
@@ -176,8 +193,160 @@ def summarise(result: EvalResult, row: Row, env_id: str, setting: Setting, folde
     return Cell(
         row=row.name, kind=row.kind, env_id=env_id, setting=setting.name, successes=k, episodes=n, low=lo, high=hi,
         grasp=sum(grasps) / len(grasps) if grasps else None, mean_length=sum(lengths) / n if n else None,
-        folder=str(folder), variant=variant, stress_report=applied,
+        folder=str(folder), variant=variant, stress_report=applied, group=row.group, train_seed=row.train_seed,
+        task_counts={f"{t[0]}/{t[1]}": list(c) for t, c in _task_counts(recs).items()},
     )  # fmt: skip
+
+
+def _warn_if_selected_on(policy: Any, seed: int, log: Callable[[str], None]) -> None:
+    """Say so when a checkpoint was picked (``best/``) on episodes of this evaluation's base seed."""
+    folder = getattr(policy, "checkpoint", None)
+    info = Path(folder) / "best.json" if folder else None
+    if info is None or not info.is_file():
+        return
+    picked = json.loads(info.read_text())
+    if picked.get("seed") == seed:
+        log(f"[compare] warning: {folder} was selected on validation episodes of base seed {seed}, the seed of this "
+            "evaluation: its rates are biased upward; evaluate with another --seed")  # fmt: skip
+
+
+# ---- training-seed replicates -------------------------------------------------------------
+REPLICATE_METHOD = (
+    "two-stage bootstrap stratified by task: seeds with replacement, then each drawn seed's task rate from "
+    "Beta(k+1/2, n-k+1/2); percentile interval"
+)
+
+
+def _task_counts(records: Sequence[EpisodeRecord]) -> dict[tuple[str, int], tuple[int, int]]:
+    out: dict[tuple[str, int], tuple[int, int]] = {}
+    for r in records:
+        k, n = out.get((r.suite, r.task_id), (0, 0))
+        out[(r.suite, r.task_id)] = (k + int(bool(r.success)), n + 1)
+    return out
+
+
+def replicate_summary(
+    results: Sequence[EvalResult],
+    seeds: Sequence[int] | None = None,
+    confidence: float = 0.95,
+    reps: int = 10_000,
+    rng: int = 0,
+) -> dict[str, Any]:
+    """One variant's evaluations, one :class:`EvalResult` per training seed, as one number.
+
+    Returns a dict: ``seeds``, per seed ``rates`` (mean over tasks of its task rates),
+    ``successes`` and ``episodes``; their ``mean``, ``min`` and ``max``; ``interval``, the
+    ``confidence`` interval of the mean over seeds *and* episodes together — a two-stage
+    bootstrap: seeds drawn with replacement, then each drawn seed's rate on each task (the
+    strata) drawn again from its ``k`` of ``n`` episodes — from the Jeffreys posterior
+    Beta(k + ½, n − k + ½), which has the episode bootstrap's spread p(1 − p)/n but leaves a 0/n
+    or n/n seed its uncertainty (resampling 0/n episodes only ever gives 0) — percentile
+    interval, widened to hold the mean if it must; and ``pooled``, every episode of every seed
+    with its Wilson interval (which ignores the seed-to-seed spread).
+
+    Why not rliable's ``StratifiedBootstrap``: it resamples runs only, so three seeds with
+    equal rates get a zero-width interval whatever the episode count, and three seeds have only
+    ten distinct resamples; the second stage here keeps the episodes' noise in.
+
+    Example:
+        >>> from ivlr_gym.evaluation.results import EpisodeRecord, EvalResult
+        >>> def run(k, n):
+        ...     return EvalResult([EpisodeRecord("E", "S", 0, "t", i, i, i < k, 10) for i in range(n)])
+        >>> s = replicate_summary([run(2, 10), run(4, 10), run(6, 10)], seeds=[0, 1, 2])
+        >>> s["rates"], round(s["mean"], 3), (s["min"], s["max"]), s["pooled"]["successes"]
+        ([0.2, 0.4, 0.6], 0.4, (0.2, 0.6), 12)
+        >>> s["interval"][0] < s["mean"] < s["interval"][1]
+        True
+    """
+    return summary_from_counts([_task_counts(r.records) for r in results], seeds, confidence, reps, rng)
+
+
+def summary_from_counts(
+    counts: Sequence[dict[Any, Sequence[int]]],
+    seeds: Sequence[int | None] | None = None,
+    confidence: float = 0.95,
+    reps: int = 10_000,
+    rng: int = 0,
+) -> dict[str, Any]:
+    """:func:`replicate_summary` from ``[{task: (successes, episodes)}, …]``, one dict per seed."""
+    import numpy as np
+
+    if not counts:
+        raise ValueError("a replicate summary needs at least one seed's evaluation")
+    if seeds is not None and len(seeds) != len(counts):
+        raise ValueError(f"{len(seeds)} seeds for {len(counts)} evaluations")
+    tasks = sorted({t for c in counts for t in c}, key=str)
+    k = np.array([[c.get(t, (0, 0))[0] for t in tasks] for c in counts], dtype=np.int64)
+    n = np.array([[c.get(t, (0, 0))[1] for t in tasks] for c in counts], dtype=np.int64)
+    if (n.sum(axis=1) == 0).any():
+        raise ValueError(f"a seed has no episodes: episodes per seed {n.sum(axis=1).tolist()}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p = np.where(n > 0, k / np.maximum(n, 1), np.nan)
+        rates = np.nanmean(p, axis=1)
+        gen = np.random.default_rng(rng)
+        pick = gen.integers(0, len(counts), size=(reps, len(counts)))  # stage 1: seeds
+        nn = n[pick]
+        kk = k[pick]
+        draws = gen.beta(kk + 0.5, nn - kk + 0.5)  # stage 2: each drawn seed's rate per task, from its episodes
+        stat = np.nanmean(np.where(nn > 0, draws, np.nan), axis=2).mean(axis=1)
+    lo, hi = np.quantile(stat, [(1 - confidence) / 2, (1 + confidence) / 2])
+    lo, hi = min(lo, rates.mean()), max(hi, rates.mean())
+    ks, ns = int(k.sum()), int(n.sum())
+    wlo, whi = wilson_interval(ks, ns)
+    return {
+        "seeds": list(seeds) if seeds is not None else list(range(len(counts))),
+        "rates": [float(r) for r in rates],
+        "successes": k.sum(axis=1).tolist(),
+        "episodes": n.sum(axis=1).tolist(),
+        "mean": float(rates.mean()),
+        "min": float(rates.min()),
+        "max": float(rates.max()),
+        "interval": [float(lo), float(hi)],
+        "confidence": confidence,
+        "method": REPLICATE_METHOD,
+        "reps": reps,
+        "pooled": {"successes": ks, "episodes": ns, "rate": ks / ns, "low": wlo, "high": whi},
+    }
+
+
+def replicate_text(summary: dict[str, Any]) -> str:
+    """``"40.0 [16.7–63.3] · seeds 20.0 / 40.0 / 60.0 (20.0–60.0) · pooled 12/30 [24.6–57.7]"``:
+    mean of the seeds [bootstrap interval over seeds and episodes], each seed's rate (range),
+    the pooled episodes [Wilson] (percent)."""
+    lo, hi = summary["interval"]
+    pooled = summary["pooled"]
+    seeds = " / ".join(f"{100 * r:.1f}" for r in summary["rates"])
+    return (
+        f"{100 * summary['mean']:.1f} [{100 * lo:.1f}–{100 * hi:.1f}] · seeds {seeds} "
+        f"({100 * summary['min']:.1f}–{100 * summary['max']:.1f}) · pooled {pooled['successes']}/{pooled['episodes']} "
+        f"[{100 * pooled['low']:.1f}–{100 * pooled['high']:.1f}]"
+    )
+
+
+def cells_summary(cells: Sequence[Cell]) -> dict[str, Any]:
+    """:func:`summary_from_counts` of one replicate group's cells (one env and setting)."""
+    counts = [c.task_counts or {"all": (c.successes, c.episodes)} for c in cells]
+    return summary_from_counts(counts, [c.train_seed for c in cells])
+
+
+def expand_checkpoints(paths: Sequence[str | Path]) -> list[tuple[str, str | None, int | None]]:
+    """``--checkpoint`` arguments → ``(checkpoint, group, training seed)``: a replicate folder
+    (``seed<N>/`` runs inside, as ``ivlr-gym train --seeds`` writes) becomes one entry per seed,
+    grouped by the folder; a ``.../seed<N>`` run given by itself joins the group of its parent;
+    anything else stands alone (group None)."""
+    from ivlr_gym.training.replicates import SEED_DIR, replicate_runs
+
+    out: list[tuple[str, str | None, int | None]] = []
+    for path in paths:
+        path = Path(path)
+        runs = replicate_runs(path) if not (path / "config.json").is_file() else []
+        if runs:
+            out += [(str(run), str(path), seed) for seed, run in runs]
+        elif m := SEED_DIR.match(path.name):
+            out.append((str(path), str(path.parent), int(m.group(1))))
+        else:
+            out.append((str(path), None, None))
+    return out
 
 
 # ---- tables -------------------------------------------------------------------------------
@@ -185,37 +354,92 @@ def _short(env_id: str) -> str:
     return env_id.removeprefix("IVLR-").removesuffix("-v0")
 
 
-def _lookup(cells: Sequence[Cell]) -> dict[tuple[str, str, str], Cell]:
-    return {(c.row, c.env_id, c.setting): c for c in cells}
-
-
 def _ordered(values: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(values))
 
 
+@dataclass
+class _Entry:
+    """A table row: one grid row, or a replicate group of them (one per training seed)."""
+
+    label: str
+    members: list[str]
+    group: bool
+    kind: str
+    variant: str | None
+
+
+def _entries(cells: Sequence[Cell]) -> list[_Entry]:
+    out: dict[str, _Entry] = {}
+    for c in cells:
+        key = f"group:{c.group}" if c.group else f"row:{c.row}"
+        if key not in out:
+            out[key] = _Entry(c.group or c.row, [], bool(c.group), c.kind, c.variant)
+        if c.row not in out[key].members:
+            out[key].members.append(c.row)
+    for e in out.values():
+        if e.group:
+            e.label = f"{e.label} ({len(e.members)} seeds)"
+    return list(out.values())
+
+
+class _Table:
+    """Cells looked up by (row, env, setting); an entry's text and rate at one (env, setting)."""
+
+    def __init__(self, cells: Sequence[Cell]) -> None:
+        self.at = {(c.row, c.env_id, c.setting): c for c in cells}
+
+    def cells(self, entry: _Entry, env_id: str, setting: str) -> list[Cell]:
+        return [self.at[(m, env_id, setting)] for m in entry.members if (m, env_id, setting) in self.at]
+
+    def value(self, entry: _Entry, env_id: str, setting: str) -> tuple[str, float] | None:
+        """``(text, rate)``: a cell's ``rate [Wilson] n=``, a group's :func:`replicate_text` and mean."""
+        cs = self.cells(entry, env_id, setting)
+        if not cs:
+            return None
+        if not entry.group:
+            return cs[0].text(), cs[0].rate
+        summary = cells_summary(cs)
+        n = sorted({c.episodes for c in cs})
+        return f"{replicate_text(summary)} n={len(cs)}×{'/'.join(map(str, n))}", summary["mean"]
+
+    def text(self, entry: _Entry, env_id: str, setting: str) -> str:
+        v = self.value(entry, env_id, setting)
+        return v[0] if v else "–"
+
+
+REPLICATE_NOTE = (
+    "Rows marked (k seeds) are training-seed replicates: mean of the seeds' rates [95 % bootstrap interval over "
+    "seeds and episodes] · each seed's rate (min–max) · all episodes pooled [95 % Wilson interval] n=seeds×episodes."
+)
+
+
+def _note(entries: Sequence[_Entry]) -> list[str]:
+    return ["", REPLICATE_NOTE] if any(e.group for e in entries) else []
+
+
 def suites_table(cells: Sequence[Cell], setting: str = "base") -> str:
-    """Table 1: one row per policy, one column per env (success % [95 % CI] n=episodes)."""
-    at = _lookup(cells)
-    rows, envs = _ordered([c.row for c in cells]), _ordered([c.env_id for c in cells])
+    """Table 1: one row per policy (or replicate group), one column per env."""
+    table, entries, envs = _Table(cells), _entries(cells), _ordered([c.env_id for c in cells])
     lines = ["| Method | " + " | ".join(_short(e) for e in envs) + " |", "|---" * (len(envs) + 1) + "|"]
-    for row in rows:
-        lines.append(f"| {row} | " + " | ".join(at[(row, e, setting)].text() if (row, e, setting) in at else "–" for e in envs) + " |")
-    return "\n".join(lines)
+    for entry in entries:
+        lines.append(f"| {entry.label} | " + " | ".join(table.text(entry, e, setting) for e in envs) + " |")
+    return "\n".join(lines + _note(entries))
 
 
 def ablation_table(cells: Sequence[Cell], setting: str = "base") -> str:
-    """Table 3: the IVLR trace variants side by side (rows in the paper's order)."""
+    """Table 3: the IVLR trace variants side by side (rows in the paper's order; replicate
+    groups as one row each)."""
     ivlr = [c for c in cells if c.kind == "ivlr" and c.setting == setting]
     order = {v: i for i, v in enumerate(TRACE_VARIANTS)}
-    variant_of = {c.row: c.variant for c in ivlr}
-    rows = sorted(_ordered([c.row for c in ivlr]), key=lambda r: order.get(variant_of[r] or "", 99))
+    entries = sorted(_entries(ivlr), key=lambda e: order.get(e.variant or "", 99))
     envs = _ordered([c.env_id for c in ivlr])
-    at = _lookup(ivlr)
+    table = _Table(ivlr)
     lines = ["| Variant | Trace | " + " | ".join(_short(e) for e in envs) + " |", "|---|---" + "|---" * len(envs) + "|"]
-    for row in rows:
-        variant = variant_of[row]
-        trace = {"full": "text + keyframes", "text_only": "text", "vision_only": "keyframes", "no_trace": "none"}.get(variant or "", "?")
-        lines.append(f"| {row} | {trace} | " + " | ".join(at[(row, e, setting)].text() if (row, e, setting) in at else "–" for e in envs) + " |")
+    for entry in entries:
+        trace = {"full": "text + keyframes", "text_only": "text", "vision_only": "keyframes", "no_trace": "none"}.get(entry.variant or "", "?")
+        lines.append(f"| {entry.label} | {trace} | " + " | ".join(table.text(entry, e, setting) for e in envs) + " |")
+    lines += _note(entries)
     missing = [v for v in TRACE_VARIANTS if v not in {c.variant for c in ivlr}]
     if missing:
         lines.append("")
@@ -225,24 +449,24 @@ def ablation_table(cells: Sequence[Cell], setting: str = "base") -> str:
 
 def stress_table(cells: Sequence[Cell], env_id: str) -> str:
     """Table 4 for one env: policies × settings, each stressed cell with its drop from base in
-    percentage points (– where a setting does not apply to the policy)."""
-    at = _lookup([c for c in cells if c.env_id == env_id])
-    rows = _ordered([c.row for c in cells if c.env_id == env_id])
-    settings = _ordered([c.setting for c in cells if c.env_id == env_id])
+    percentage points (a replicate group: the drop of its seeds' mean; – where a setting does
+    not apply to the policy)."""
+    mine = [c for c in cells if c.env_id == env_id]
+    table, entries, settings = _Table(mine), _entries(mine), _ordered([c.setting for c in mine])
     lines = ["| Method | " + " | ".join(settings) + " |", "|---" * (len(settings) + 1) + "|"]
-    for row in rows:
-        base = at.get((row, env_id, "base"))
+    for entry in entries:
+        base = table.value(entry, env_id, "base")
         out = []
         for s in settings:
-            c = at.get((row, env_id, s))
-            if c is None:
+            v = table.value(entry, env_id, s)
+            if v is None:
                 out.append("–")
             elif s == "base" or base is None:
-                out.append(c.text())
+                out.append(v[0])
             else:
-                out.append(f"{c.text()} (Δ {100 * (c.rate - base.rate):+.1f})")
-        lines.append(f"| {row} | " + " | ".join(out) + " |")
-    return "\n".join(lines)
+                out.append(f"{v[0]} (Δ {100 * (v[1] - base[1]):+.1f})")
+        lines.append(f"| {entry.label} | " + " | ".join(out) + " |")
+    return "\n".join(lines + _note(entries))
 
 
 def report(cells: Sequence[Cell]) -> str:
@@ -254,12 +478,30 @@ def report(cells: Sequence[Cell]) -> str:
     return "\n".join(parts)
 
 
+def replicate_summaries(cells: Sequence[Cell]) -> list[dict[str, Any]]:
+    """Every replicate group at every (env, setting): its members and :func:`cells_summary`."""
+    table, out = _Table(cells), []
+    envs, settings = _ordered([c.env_id for c in cells]), _ordered([c.setting for c in cells])
+    for entry in (e for e in _entries(cells) if e.group):
+        for env_id in envs:
+            for setting in settings:
+                cs = table.cells(entry, env_id, setting)
+                if cs:
+                    out.append({"kind": "replicate", "row": cs[0].group, "variant": entry.variant, "env_id": env_id,
+                                "setting": setting, "members": [c.row for c in cs], **cells_summary(cs)})  # fmt: skip
+    return out
+
+
 def write_json(cells: Sequence[Cell], path: str | Path) -> None:
-    Path(path).write_text(json.dumps([{**asdict(c), "rate": c.rate} for c in cells], indent=2))
+    """A list: every cell (with its ``group`` and ``train_seed``), then one ``kind: replicate``
+    entry per replicate group, env and setting (:func:`replicate_summaries`)."""
+    records = [{**asdict(c), "rate": c.rate} for c in cells] + replicate_summaries(cells)
+    Path(path).write_text(json.dumps(records, indent=2))
 
 
 def bar_chart(cells: Sequence[Cell], path: str | Path, env_id: str | None = None) -> None:
-    """Grouped bars: settings on the x axis, one bar per policy, Wilson 95 % error bars."""
+    """Grouped bars: settings on the x axis, one bar per policy (Wilson 95 % error bars) or
+    replicate group (its seeds' mean, bootstrap 95 % error bars)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -268,27 +510,31 @@ def bar_chart(cells: Sequence[Cell], path: str | Path, env_id: str | None = None
 
     env_id = env_id or cells[0].env_id
     mine = [c for c in cells if c.env_id == env_id]
-    rows, settings = _ordered([c.row for c in mine]), _ordered([c.setting for c in mine])
-    at = _lookup(mine)
-    width = 0.8 / max(len(rows), 1)
+    entries, settings, table = _entries(mine), _ordered([c.setting for c in mine]), _Table(mine)
+    width = 0.8 / max(len(entries), 1)
     fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(settings)) + 2.0, 4.0))
     x = np.arange(len(settings))
-    for i, row in enumerate(rows):
+    for i, entry in enumerate(entries):
         rates, err, pos = [], [[], []], []
         for j, s in enumerate(settings):
-            c = at.get((row, env_id, s))
-            if c is None:
+            cs = table.cells(entry, env_id, s)
+            if not cs:
                 continue
-            pos.append(x[j] + (i - (len(rows) - 1) / 2) * width)
-            rates.append(100 * c.rate)
-            err[0].append(100 * max(c.rate - c.low, 0.0))  # never below 0 (float round-off at 0 % and 100 %)
-            err[1].append(100 * max(c.high - c.rate, 0.0))
-        ax.bar(pos, rates, width, yerr=err, capsize=3, label=row)
+            if entry.group:
+                summary = cells_summary(cs)
+                rate, (low, high) = summary["mean"], summary["interval"]
+            else:
+                rate, low, high = cs[0].rate, cs[0].low, cs[0].high
+            pos.append(x[j] + (i - (len(entries) - 1) / 2) * width)
+            rates.append(100 * rate)
+            err[0].append(100 * max(rate - low, 0.0))  # never below 0 (float round-off at 0 % and 100 %)
+            err[1].append(100 * max(high - rate, 0.0))
+        ax.bar(pos, rates, width, yerr=err, capsize=3, label=entry.label)
     n = sorted({c.episodes for c in mine})
     ax.set_xticks(x, settings, rotation=15)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
-    ax.set_title(f"{_short(env_id)}: success with 95 % Wilson intervals (n = {'/'.join(map(str, n))} per bar)")
+    ax.set_title(f"{_short(env_id)}: success with 95 % intervals (n = {'/'.join(map(str, n))} per evaluation)")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: bars reach 100 %
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -5,6 +5,9 @@
 # stopped. Hours on two CPU cores (VARIANTS="full no_trace" for the main pair only).
 #   bash scripts/reproduce.sh            # PushCube, what ships (94 demos)
 #   bash scripts/reproduce.sh stackcube  # the StackCube attempt the README reports (142 demos)
+#   SEEDS="0 1 2" bash scripts/reproduce.sh   # training-seed replicates: runs/<task>/<variant>/seed<N>/,
+#                                             # one codec and data for all; the report shows each seed,
+#                                             # their mean, range and interval. The first seed ships.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -17,14 +20,22 @@ esac
 DEMOS=demos/$TASK/${TASK}_64.hdf5
 .venv/bin/ivlr-gym collect --env "$ENV" -n "$N_DEMOS" --seed 1 --image-size 64 --out "$DEMOS" --no-progress
 .venv/bin/ivlr-gym traces build "$DEMOS"
-for variant in ${VARIANTS:-full no_trace text_only vision_only}; do
+SEEDS=${SEEDS:-0}               # training seeds, e.g. SEEDS="0 1 2" (or 0,1,2)
+SEEDS=${SEEDS// /,}
+FIRST_SEED=${SEEDS%%,*}
+VARIANTS=${VARIANTS:-full no_trace text_only vision_only}
+COMPARE=()
+for variant in $VARIANTS; do
   .venv/bin/ivlr-gym train --config "configs/${TASK}_tiny.yaml" --set data.demos="$DEMOS" \
-    --set model.variant="$variant" --set out_dir="runs/$TASK/$variant" --resume --no-progress
+    --set model.variant="$variant" --set out_dir="runs/$TASK/$variant" --seeds "$SEEDS" --resume --no-progress
+  # the model the run stands for (its eval.select: the last checkpoint in the shipped configs)
+  model=$(.venv/bin/python -c "import sys; from ivlr_gym.training.checkpoint import resolve_model_dir; print(resolve_model_dir(sys.argv[1]))" "runs/$TASK/$variant/seed$FIRST_SEED")
   rm -rf "checkpoints/$TASK/$variant"
   mkdir -p "checkpoints/$TASK"
-  cp -rL "runs/$TASK/$variant/best" "checkpoints/$TASK/$variant"
+  cp -rL "$model" "checkpoints/$TASK/$variant"
+  COMPARE+=(--checkpoint "runs/$TASK/$variant")  # a replicate folder: one row per variant over all SEEDS
 done
 .venv/bin/ivlr-gym eval --policy ivlr --checkpoint "checkpoints/$TASK/full" \
   --checkpoint "checkpoints/$TASK/no_trace" --episodes 50 --seed 0 --out "runs/$TASK/eval50"
-# Table 3 (all four variants) and Table 4 (the stress grid) from the shipped checkpoints
-.venv/bin/python examples/compare_baselines.py --episodes 50 --workers 2 --out "runs/$TASK/compare" --no-progress
+# Table 3 (all four variants) and Table 4 (the stress grid) over every training seed
+.venv/bin/python examples/compare_baselines.py "${COMPARE[@]}" --episodes 50 --workers 2 --out "runs/$TASK/compare" --no-progress
