@@ -20,6 +20,7 @@ IVLR_POLICY = "policies.ivlr:IVLRPolicy"
 DEFAULT_EXPERTS: dict[str, str] = {
     "maniskill": "policies.maniskill_expert:ManiSkillExpert",
     "libero": "policies.libero_expert:LiberoExpert",
+    "simpler": "policies.simpler_expert:SimplerExpert",
 }
 """The scripted expert each demo collector rolls out (override with ``expert=``)."""
 

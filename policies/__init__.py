@@ -13,6 +13,7 @@ from policies.random_policy import RandomPolicy
 _LAZY = {
     "ManiSkillExpert": "policies.maniskill_expert",
     "LiberoExpert": "policies.libero_expert",
+    "SimplerExpert": "policies.simpler_expert",
     "IVLRPolicy": "policies.ivlr",
 }
 
@@ -25,4 +26,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'policies' has no attribute {name!r}")
 
 
-__all__ = ["ChunkedPolicy", "IVLRPolicy", "LiberoExpert", "ManiSkillExpert", "Policy", "RandomPolicy"]
+__all__ = ["ChunkedPolicy", "IVLRPolicy", "LiberoExpert", "ManiSkillExpert", "Policy", "RandomPolicy", "SimplerExpert"]
