@@ -222,6 +222,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise SystemExit(str(exc)) from exc
     if not cfg.data.demos:
         raise SystemExit("no demos: give data.demos in the config or --set data.demos=FILE.hdf5")
+    if args.seeds is not None:
+        from ivlr_gym.training.replicates import parse_seeds, train_replicates
+
+        try:
+            seeds = parse_seeds(args.seeds)
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from exc
+        results = train_replicates(cfg, seeds, resume=args.resume, progress=not args.no_progress, parallel=args.parallel)
+        for seed, result in zip(seeds, results):
+            print(f"seed {seed}: trained {result.step} steps → {result.last}" + (f" (best: {result.best})" if result.best else ""))
+        return 0
+    if args.parallel != 1:
+        raise SystemExit("--parallel K runs K of the --seeds at once; give --seeds too (e.g. --seeds 0,1,2)")
     result = train(cfg, resume=args.resume, progress=not args.no_progress)
     print(f"trained {result.step} steps → {result.last}")
     if result.best:
@@ -353,6 +366,11 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--config", default=None, help="YAML/JSON training config (default: the paper's recipe)")
     tn.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field, e.g. optim.lr=1e-4")
     tn.add_argument("--resume", action="store_true", help="continue from the out_dir's last checkpoint")
+    tn.add_argument(
+        "--seeds", default=None, metavar="0,1,2",
+        help="train one run per seed into <out_dir>/seed<N>/, all on the same data and codec (data.codec_seed: the first seed unless set)",
+    )  # fmt: skip
+    tn.add_argument("--parallel", type=int, default=1, metavar="K", help="with --seeds: K seeds at once, one process each")
     tn.add_argument("--no-progress", action="store_true")
     tn.set_defaults(fn=_cmd_train)
     _add_data_commands(sub)
