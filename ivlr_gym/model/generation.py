@@ -57,7 +57,9 @@ class GenerationMixin:
     def _actions_from_hidden(self, h: torch.Tensor) -> np.ndarray:
         cfg = self.config
         chunk = self.action_head(h).reshape(cfg.chunk_size, cfg.action_dim)
-        return (chunk * self.action_std + self.action_mean).float().cpu().numpy()
+        # de-normalise in float32 whatever the model's dtype: in bf16 the statistics and the sum
+        # would round to 8 significant bits (≈ 0.4 % of an action)
+        return (chunk.float() * self.action_std.float() + self.action_mean.float()).cpu().numpy()
 
     # ---- actions ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -139,22 +141,25 @@ class GenerationMixin:
         cache.head = None  # action decoding needs the backbone's cache only
         return Trace(stages, instruction=instruction, metadata={"variant": cfg.variant}), cache
 
-    def _allowed_tokens(self, first: bool) -> list[int]:
+    def _allowed_tokens(self, first: bool) -> torch.Tensor:
         """Vocabulary open to caption decoding: never pad/bos/unk/[MASK]; the stage end per
-        variant. [EOT] only opens a stage (ending the trace), never inside a caption. Cached:
-        the list spans the whole vocabulary (152 k entries for Qwen2.5)."""
+        variant. [EOT] only opens a stage (ending the trace), never inside a caption. Cached as
+        an index tensor on the model's device: it spans the whole vocabulary (152 k entries for
+        Qwen2.5), which as a Python list would be converted and copied to the GPU every token."""
         cached = self.__dict__.setdefault("_allowed_cache", {})
-        if first not in cached:
+        key = (first, str(self.device))
+        if key not in cached:
             ids = self.special
             banned = {ids.pad, ids.bos, ids.mask, self.tokenizer.unk_token_id}
             banned.add(ids.eoc if self.config.uses_keyframes else ids.img)
             if not first:
                 banned.add(ids.eot)
-            cached[first] = [i for i in range(self.lm_head.out_features) if i not in banned]
-        return cached[first]
+            allowed = [i for i in range(self.lm_head.out_features) if i not in banned]
+            cached[key] = torch.tensor(allowed, dtype=torch.long, device=self.device)
+        return cached[key]
 
     @staticmethod
-    def _pick(logits: torch.Tensor, allowed: list[int] | None, temperature: float, generator) -> int:
+    def _pick(logits: torch.Tensor, allowed: list[int] | torch.Tensor | None, temperature: float, generator) -> int:
         if allowed is not None:
             mask = torch.full_like(logits, float("-inf"))
             mask[allowed] = 0.0

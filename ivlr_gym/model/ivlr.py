@@ -320,16 +320,17 @@ class IVLRModel(GenerationMixin, nn.Module):
         image = kind == KIND_IMAGE
         if image.any():
             tokens = self.image_embeddings(batch.images.to(self.dtype))  # once per image of the batch
-            h[image] = tokens.reshape(-1, self.hidden)[batch.image[image]]
+            h[image] = tokens.reshape(-1, self.hidden)[batch.image[image]].to(h.dtype)  # autocast: bf16 into fp32
         time = kind == KIND_TIME
         if time.any():
-            h[time] = self.time_tokens(batch.tau[time])
+            h[time] = self.time_tokens(batch.tau[time]).to(h.dtype)
         state = kind == KIND_STATE
         if state.any():
-            normed = (self.state_features(batch.states.float()).to(self.dtype) - self.state_mean) / self.state_std
-            h[state] = self.state_in(normed)
+            # normalised in float32 (a bf16 model would round the statistics), then cast
+            normed = (self.state_features(batch.states.float()) - self.state_mean.float()) / self.state_std.float()
+            h[state] = self.state_in(normed.to(self.dtype)).to(h.dtype)
         act = kind == KIND_ACT
-        h[act] = self.act_query.expand(int(act.sum()), -1)
+        h[act] = self.act_query.expand(int(act.sum()), -1).to(h.dtype)
         return h
 
     def run(self, embeds: torch.Tensor, batch: PackedBatch, cache=None) -> torch.Tensor:

@@ -140,6 +140,8 @@ def update(model, batch, optimizer, accelerator, cfg: TrainConfig, step: int) ->
         grad_norm = None
         if accelerator.sync_gradients and cfg.optim.grad_clip > 0:
             trainable = [p for p in model.parameters() if p.requires_grad]
+            if accelerator.distributed_type == "FSDP":  # accelerate takes FSDP's global norm only when
+                trainable = list(model.parameters())  # given every parameter (a subset: each rank its own shard's)
             grad_norm = accelerator.clip_grad_norm_(trainable, cfg.optim.grad_clip)
             if not torch.isfinite(grad_norm):
                 raise TrainingError(
