@@ -1,4 +1,4 @@
-"""``ivlr-gym bench env|model|collect``: harness overhead, render-on-demand, parallel-evaluation,
+"""``ivlr-gym bench env|model|collect|eval|render``: harness overhead, render-on-demand, parallel-evaluation,
 model-decoding and LIBERO demo-collection ratios.
 
 Each ratio compares two things measured in the same run, interleaved in blocks so a noisy
@@ -352,6 +352,10 @@ def _print_rows(rows: list[tuple[str, dict[str, float]]]) -> None:
 
 
 def main(what: str, args: Any) -> int:
+    if what in ("eval", "render"):  # an episode's wall time split into its parts; a render's stages
+        from ivlr_gym import bench_eval
+
+        return bench_eval.main(what, args)
     if what == "model":
         _print_rows(bench_model())
         return 0

@@ -346,9 +346,12 @@ def build_parser() -> argparse.ArgumentParser:
     mg.set_defaults(fn=_cmd_merge)
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    bn.add_argument("what", choices=["env", "model", "collect", "train", "latency", "lerobot"])
+    bn.add_argument("what", choices=["env", "model", "collect", "train", "latency", "lerobot", "eval", "render"])
     bn.add_argument("--preset", default=None, help="latency: comma-separated presets (default tiny; showo2-1.5b is slow on a CPU)")
-    bn.add_argument("--checkpoint", default=None, help="latency: time this checkpoint instead of a preset")
+    bn.add_argument("--checkpoint", default=None, help="latency: time this checkpoint instead of a preset; eval: the policy (default checkpoints/pushcube/full)")
+    bn.add_argument("--env", action="append", default=None, help="eval: env id (repeatable; default PushCube and LIBERO-Long task 0)")
+    bn.add_argument("--eval-episodes", type=int, default=2, help="eval: episodes per env")
+    bn.add_argument("--step-budget", type=int, default=None, help="eval: steps per episode (default the suite's budget)")
     bn.add_argument(
         "--demos", default=None,
         help="train/lerobot: demo file with traces.jsonl beside it (default demos/stackcube/stackcube_64.hdf5 for train, demos/pushcube/pushcube_64.hdf5 for lerobot)",

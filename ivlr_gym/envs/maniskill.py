@@ -252,13 +252,53 @@ class ManiSkillEnv(SuiteEnv):
         fingers = self._obs_raw["agent"]["qpos"].tolist()[0][-2:]
         return np.array([x, y, z, *quat_to_axis_angle((qx, qy, qz, qw)), *fingers], dtype=np.float32)
 
+    WRIST_MOUNT_HIDDEN = "camera_link"
+    """The wrist camera's own housing (``panda_wristcam``): 425 k of the scene's 582 k triangles,
+    rigidly behind that camera's lens, so it never shows in the wrist frame — hidden while the
+    wrist camera draws (frames bit-identical, ``tests/test_render_speed.py``), ≈ 60 % of that
+    camera's cost on lavapipe. The third-person camera sees it and draws it."""
+
     def _render(self) -> dict[str, np.ndarray]:
-        data = self._ms._get_obs_sensor_data()
-        return {
-            key: np.ascontiguousarray(to_numpy(data[cam]["rgb"]), dtype=np.uint8)
-            for key, cam in self.camera_keys.items()
-            if key in self._image_keys()
-        }
+        """ManiSkill's ``_get_obs_sensor_data`` for the cameras the obs holds, the same calls in
+        the same order (one scene update, each camera's picture, its texture transform), except
+        that the wrist camera draws without its own housing (:attr:`WRIST_MOUNT_HIDDEN`)."""
+        ms = self._ms
+        for obj in ms._hidden_objects:
+            obj.hide_visual()
+        ms.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+        wanted = {key: ms.scene.sensors[cam] for key, cam in self.camera_keys.items() if key in self._image_keys()}
+        for key, sensor in wanted.items():
+            hidden = self._wrist_housing() if key == "wrist_image" else []
+            for body, _ in hidden:
+                body.visibility = 0.0
+            try:
+                sensor.capture()  # records the draw with the visibility of now
+            finally:
+                for body, visibility in hidden:
+                    body.visibility = visibility
+        frames = {}
+        for key, sensor in wanted.items():
+            rgb = sensor.get_obs(depth=False, position=False, segmentation=False)["rgb"]  # no depth read-back
+            frames[key] = np.ascontiguousarray(to_numpy(rgb), dtype=np.uint8)
+        if ms.backend.render_device.is_cuda():
+            import torch
+
+            torch.cuda.synchronize()
+        return frames
+
+    def _wrist_housing(self) -> list[tuple[Any, float]]:
+        """(body, visibility) of the visible render bodies of :attr:`WRIST_MOUNT_HIDDEN` in the current scene (rebuilt by
+        every deterministic reset, so looked up per render: a few µs)."""
+        import sapien
+
+        bodies = []
+        for sub in self._ms.scene.sub_scenes:
+            for entity in sub.entities:
+                if entity.name == self.WRIST_MOUNT_HIDDEN:
+                    body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
+                    if body is not None and body.visibility > 0:
+                        bodies.append((body, body.visibility))
+        return bodies
 
     def _success(self) -> bool:
         return to_bool(self._info_raw.get("success", False))
