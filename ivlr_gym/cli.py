@@ -93,6 +93,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             env_kwargs=env_kwargs,
             stress=args.stress,
+            trace_source=args.trace,
         )
         results.append(result)
         print(result.table())
@@ -211,6 +212,27 @@ def _cmd_traces_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_traces_score(args: argparse.Namespace) -> int:
+    from ivlr_gym.evaluation.oracle import score_traces
+
+    policy = load_policy(args.policy, args.checkpoint, parse_env_kwargs(args.policy_kwarg, "--policy-kwarg"))
+    hint = _env_hint([policy]) or {}
+    env_id = args.env or hint.get("id") or DEFAULT_ENV
+    env_kwargs = {**(hint.get("kwargs", {}) if hint.get("id") == env_id else {}), **parse_env_kwargs(args.env_kwarg)}
+    tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
+    try:
+        scores = score_traces(
+            policy, env_id, episodes=args.episodes, seed=args.seed, tasks=tasks, env_kwargs=env_kwargs,
+            progress=not args.no_progress,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    print(scores.table())
+    if args.json:
+        Path(args.json).write_text(json.dumps(scores.to_dict(), indent=2))
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from ivlr_gym.training import train
     from ivlr_gym.training.config import TrainConfig, apply_overrides
@@ -281,6 +303,18 @@ def _add_data_commands(sub: Any) -> None:
     sh.add_argument("--out", required=True, help="PNG path")
     sh.add_argument("--traces", default=None, help="traces .jsonl (default traces.jsonl beside the file)")
     sh.set_defaults(fn=_cmd_traces_show)
+    sc = trs.add_parser("score", help="score a checkpoint's own traces against the scripted expert's (oracle) traces, without acting")
+    sc.add_argument("--checkpoint", required=True, help="policy folder (from_pretrained)")
+    sc.add_argument("--policy", default="ivlr", help="policy short name or module:Class (default ivlr)")
+    sc.add_argument("--policy-kwarg", action="append", metavar="KEY=VALUE", help="passed to the policy (repeatable)")
+    sc.add_argument("--env", default=None, help="env id (default: the one the checkpoint was trained for)")
+    sc.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="passed to gym.make (repeatable)")
+    sc.add_argument("--episodes", type=int, default=5, help="episodes per task (the evaluation's, for --seed)")
+    sc.add_argument("--tasks", default=None, help="comma-separated task ids (default: all)")
+    sc.add_argument("--seed", type=int, default=0, help="base seed, as for `ivlr-gym eval`")
+    sc.add_argument("--json", default=None, help="also write every episode's scores as JSON here")
+    sc.add_argument("--no-progress", action="store_true")
+    sc.set_defaults(fn=_cmd_traces_score)
 
     cv = sub.add_parser("convert", help="convert demos to another format")
     cvs = cv.add_subparsers(dest="convert_command", required=True)
@@ -330,6 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--shard", default=None, help="i/n: run every n-th episode from i")
     ev.add_argument("--video", action="store_true", help="write an mp4 per episode")
     ev.add_argument("--storyboard", action="store_true", help="write each episode's trace PNG")
+    ev.add_argument(
+        "--trace", default="self", choices=["self", "oracle", "self+oracle"],
+        help="the trace the policy acts on: its own (default), the scripted expert's pseudo-trace of "
+        "the same episode (oracle: a ceiling), or its own scored against the oracle one (self+oracle)",
+    )  # fmt: skip
     ev.add_argument("--on-error", default="raise", choices=["raise", "record"])
     ev.add_argument("--json", default=None, help="also write the result as JSON here")
     ev.add_argument("--no-progress", action="store_true")

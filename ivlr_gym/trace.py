@@ -245,6 +245,50 @@ class Trace:
         return image
 
 
+def episode_storyboard(
+    path: str | os.PathLike | None,
+    obs0: np.ndarray | None,
+    rows: Sequence[tuple[str, Trace]],
+    last_frame: np.ndarray | None = None,
+    outcome: bool | None = None,
+    instruction: str = "",
+    tile: int = 160,
+) -> np.ndarray:
+    """One image of an evaluation episode: o_0 on the left, each labelled trace row (the one the
+    policy acted on first, e.g. the oracle trace under it) as its :meth:`Trace.storyboard`, and
+    the last frame on the right with the outcome (success / fail) — so a failure can be read as
+    a bad plan or a bad execution of a good one."""
+    from PIL import Image, ImageDraw
+
+    label_h, header_h = 16, 24
+    boards = [(label, Image.fromarray(Trace(trace.stages).storyboard(tile=tile))) for label, trace in rows]  # one header
+    body_h = max(tile + 20, sum(label_h + b.height for _, b in boards))
+    width = tile + max([b.width for _, b in boards] or [tile]) + tile
+    board = Image.new("RGB", (width, header_h + body_h), "white")
+    draw = ImageDraw.Draw(board)
+    draw.text((4, 4), instruction[:200], fill="black")
+
+    def frame(image: np.ndarray | None, x: int, text: str, colour: str) -> None:
+        if image is not None:
+            board.paste(Image.fromarray(resize_image(np.asarray(image, np.uint8), (tile, tile))), (x, header_h))
+        else:
+            draw.rectangle([x, header_h, x + tile - 1, header_h + tile - 1], fill=(200, 200, 200))
+        draw.text((x + 4, header_h + tile + 2), text, fill=colour)
+
+    frame(obs0, 0, "o_0", "black")
+    y = header_h
+    for label, image in boards:
+        draw.text((tile + 4, y + 2), label, fill="blue")
+        board.paste(image, (tile, y + label_h))
+        y += label_h + image.height
+    result = {True: ("last frame: success", "green"), False: ("last frame: fail", "red")}.get(outcome, ("last frame", "black"))
+    frame(last_frame, width - tile, *result)
+    image = np.asarray(board, dtype=np.uint8)
+    if path is not None:
+        board.save(path)
+    return image
+
+
 @runtime_checkable
 class TraceHook(Protocol):
     """What core code needs of the wrapper that caches an episode's trace

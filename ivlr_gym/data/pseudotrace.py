@@ -217,30 +217,32 @@ def load_traces(
         if missing:
             raise TraceFormatError(f"{jsonl} has no trace for demo(s) {sorted(missing)}")
     demos = {d.demo_id: d for d in read_demos(h5_path, ids=[line["demo_id"] for line in lines], lerobot_mapping=lerobot_mapping)}
-    out = []
-    for line in lines:
-        demo = demos[line["demo_id"]]
-        pre = line.get("preprocessing", {})
-        frames = normalize_view(demo.frames(pre.get("camera")), pre.get("view_transform", "none"))
-        keyframes = []
-        for rec in line["stages"]:
-            k = rec["keyframe_index"]
-            if k is not None and not 0 <= k < len(frames):
-                raise TraceFormatError(
-                    f"{jsonl}: demo {demo.demo_id!r} stage {rec['stage_id']} keyframe_index {k} is "
-                    f"outside its {len(frames)} frames; the traces were built from another file"
-                )
-            keyframes.append(None if k is None else np.array(frames[k]))
-        trace = Trace.from_records(
-            line["stages"],
-            keyframes=keyframes,
-            instruction=line.get("instruction", demo.instruction),
-            metadata={
-                "demo_id": demo.demo_id,
-                "annotator": line.get("annotator"),
-                "filter": line.get("filter", {}).get("summary"),
-                "preprocessing": pre,
-            },
-        )
-        out.append((demo, trace))
-    return out
+    return [(demos[line["demo_id"]], trace_from_line(line, demos[line["demo_id"]], where=str(jsonl))) for line in lines]
+
+
+def trace_from_line(line: dict[str, Any], demo: Demo, where: str = "trace line") -> Trace:
+    """The :class:`Trace` of one ``traces.jsonl`` entry: each stage's keyframe cut from the
+    demo's frames after the line's view transform (what training reads, and what an
+    oracle-trace evaluation hands the policy)."""
+    pre = line.get("preprocessing", {})
+    frames = normalize_view(demo.frames(pre.get("camera")), pre.get("view_transform", "none"))
+    keyframes = []
+    for rec in line["stages"]:
+        k = rec["keyframe_index"]
+        if k is not None and not 0 <= k < len(frames):
+            raise TraceFormatError(
+                f"{where}: demo {demo.demo_id!r} stage {rec['stage_id']} keyframe_index {k} is "
+                f"outside its {len(frames)} frames; the traces were built from another file"
+            )
+        keyframes.append(None if k is None else np.array(frames[k]))
+    return Trace.from_records(
+        line["stages"],
+        keyframes=keyframes,
+        instruction=line.get("instruction", demo.instruction),
+        metadata={
+            "demo_id": demo.demo_id,
+            "annotator": line.get("annotator"),
+            "filter": line.get("filter", {}).get("summary"),
+            "preprocessing": pre,
+        },
+    )

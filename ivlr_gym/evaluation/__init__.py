@@ -9,6 +9,8 @@ from ivlr_gym.evaluation.results import (
     read_records,
     wilson_interval,
 )
+from ivlr_gym.evaluation.fidelity import TraceFidelity, score_trace
+from ivlr_gym.evaluation.oracle import TraceScores, score_traces
 from ivlr_gym.evaluation.runner import EvaluationError, evaluate
 
 __all__ = [
@@ -21,6 +23,10 @@ __all__ = [
     "merge_results",
     "parse_shard",
     "read_records",
+    "score_trace",
+    "score_traces",
     "StressTest",
+    "TraceFidelity",
+    "TraceScores",
     "wilson_interval",
 ]

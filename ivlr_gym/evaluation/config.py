@@ -36,6 +36,8 @@ class StressTest(Protocol):
 
 
 ON_ERROR = ("raise", "record")
+TRACE_SOURCES = ("self", "oracle", "self+oracle")
+"""``EvalConfig.trace_source`` values (see the field's docstring)."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,11 @@ class EvalConfig:
     """Seconds one episode may take; a stuck one (a hung simulator step) is killed with its
     worker and recorded failed. Setting it runs the episodes in worker processes (one when
     ``workers`` is 1): in-process they cannot be interrupted."""
+    trace_source: str = "self"
+    """Which trace the policy acts on (:data:`TRACE_SOURCES`): ``self`` (its own, the default),
+    ``oracle`` (the scripted expert's pseudo-trace of the same episode: a ceiling, see
+    :mod:`ivlr_gym.evaluation.oracle`) or ``self+oracle`` (its own, with the oracle trace built
+    beside it for trace fidelity and the storyboard)."""
 
     def __post_init__(self) -> None:
         for name, value in self._normalised().items():
@@ -81,6 +88,10 @@ class EvalConfig:
             raise ValueError(f"on_error must be 'raise' or 'record', got {self.on_error!r}")
         if self.episode_timeout is not None and not self.episode_timeout > 0:
             raise ValueError(f"episode_timeout must be > 0 seconds, got {self.episode_timeout}")
+        if self.trace_source not in TRACE_SOURCES:
+            close = difflib.get_close_matches(str(self.trace_source), TRACE_SOURCES, n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"trace_source must be one of {', '.join(map(repr, TRACE_SOURCES))}, got {self.trace_source!r}.{hint}")
         episodes, tasks = self.episodes, self.tasks
         return {
             "episodes": None if episodes is None else _count("episodes", episodes, "trials per task, e.g. episodes=50"),

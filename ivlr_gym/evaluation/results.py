@@ -40,6 +40,13 @@ class EpisodeRecord:
     error: str | None = None
     video: str | None = None
     storyboard: str | None = None
+    trace_source: str = "self"
+    """The trace the policy acted on (``EvalConfig.trace_source``; records before it: ``self``)."""
+    oracle_expert_success: bool | None = None
+    """Whether the scripted expert solved the episode it made the oracle trace from (its trace is
+    used either way); None without an oracle trace."""
+    fidelity: dict[str, Any] | None = None
+    """The self trace scored against the oracle trace (:class:`ivlr_gym.evaluation.fidelity.TraceFidelity`)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -122,7 +129,7 @@ def comparison_table(results: Iterable["EvalResult"]) -> str:
         k, n = sum(r.success for r in res.records), len(res.records)
         lo, hi = wilson_interval(k, n)
         lines.append(
-            f"| {res.policy_name} | {k}/{n} | {_pct(k / n if n else None)} | {100 * lo:.1f}–{100 * hi:.1f} "
+            f"| {res.label} | {k}/{n} | {_pct(k / n if n else None)} | {100 * lo:.1f}–{100 * hi:.1f} "
             f"| {res.success_rule or '–'} | {_pct(_rate(res.records, 'grasp'))} | {_num(_mean(r.length for r in res.records), '.1f')} "
             f"| {_num(_mean(r.trace_seconds for r in res.records), '.2f')} "
             f"| {_num(_mean(r.policy_ms_per_step for r in res.records), '.2f')} |"
@@ -177,6 +184,27 @@ class EvalResult:
         return out
 
     @property
+    def trace_source(self) -> str:
+        """The trace the records' policy acted on (``mixed`` if they differ)."""
+        sources = {r.trace_source for r in self.records} or {"self"}
+        return sources.pop() if len(sources) == 1 else "mixed"
+
+    @property
+    def label(self) -> str:
+        """The policy's name, with the trace source when it is not its own trace."""
+        source = self.trace_source
+        return self.policy_name if source in ("self", "self+oracle") else f"{self.policy_name} ({source} trace)"
+
+    def fidelity_table(self) -> str | None:
+        """Markdown means of the episodes' trace fidelity (None when no episode has one)."""
+        from ivlr_gym.evaluation.fidelity import fidelity_table
+
+        fids = [r.fidelity for r in self.records if r.fidelity]
+        if not fids:
+            return None
+        return fidelity_table([(self.label, fids, _rate(self.records, "oracle_expert_success"))])
+
+    @property
     def success_rate(self) -> float:
         return sum(r.success for r in self.records) / max(len(self.records), 1)
 
@@ -195,7 +223,7 @@ class EvalResult:
         vals = [_pct(suites[s]["success"]) for s in names]
         if len(names) > 1:
             vals.append(_pct(sum(suites[s]["success"] for s in names) / len(names)))
-        lines = [head, sep, f"| {self.policy_name} | " + " | ".join(vals) + " |", ""]
+        lines = [head, sep, f"| {self.label} | " + " | ".join(vals) + " |", ""]
         rule = self.success_rule
         if rule is not None:
             lines += [f"Success rule: `{rule}` ({RULE_NOTES.get(rule, 'episodes scored by different rules')}).", ""]
@@ -212,6 +240,9 @@ class EvalResult:
                 f"| {_num(row['trace_seconds'], '.2f')} | {_num(row['policy_ms_per_step'], '.2f')} "
                 f"| {row['errors']} |"
             )
+        fidelity = self.fidelity_table()
+        if fidelity is not None:
+            lines += ["", "Trace fidelity (the self-generated trace scored against the expert's oracle trace of the same episode):", "", fidelity]
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -219,6 +250,7 @@ class EvalResult:
             "policy": self.policy_name,
             "success": self.success_rate,
             "success_rule": self.success_rule,
+            "trace_source": self.trace_source,
             "suites": self.per_suite(),
             "tasks": self.per_task(),
             "episodes": [asdict(r) for r in self.records],

@@ -25,8 +25,9 @@ import numpy as np
 from ivlr_gym.entry_points import TRACE_WRAPPER, load_entry_point
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv, episode_seed
 from ivlr_gym.evaluation.config import EvalConfig, StressTest
+from ivlr_gym.evaluation.oracle import attach_oracle, check_oracle_support, oracle_identity, record_fields, release_oracle, storyboard_rows
 from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, identity_differences, read_records
-from ivlr_gym.trace import find_trace_hook
+from ivlr_gym.trace import episode_storyboard, find_trace_hook
 
 DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
 """Trials per task of each suite's official protocol (ManiSkill: 50, like LIBERO)."""
@@ -60,13 +61,16 @@ def _env_id(env: gym.Env) -> str:
     return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
 
 
-def prepare_env(env: gym.Env, policy: Any, stress: tuple[StressTest, ...] = ()) -> gym.Env:
-    """Attach the policy's trace generator when the env has none, then the stress wrappers
-    (which need the trace below them); bind privileged policies."""
+def prepare_env(env: gym.Env, policy: Any, stress: tuple[StressTest, ...] = (), trace_source: str = "self") -> gym.Env:
+    """Attach the policy's trace generator when the env has none, the oracle-trace wrapper
+    outside it (``trace_source`` other than ``self``), then the stress wrappers (which need the
+    trace below them); bind privileged policies."""
     if find_trace_hook(env) is None and hasattr(policy, "generate_trace"):
         opts = {k: getattr(policy, k) for k in ("max_stages", "keyframe_size") if hasattr(policy, k)}
         wrapper = load_entry_point(TRACE_WRAPPER)
         env = wrapper(env, policy, **opts)  # the trace in obs at the policy's own resolution
+    if trace_source != "self":
+        env = attach_oracle(env, policy, trace_source)  # the expert's trace of the same episode
     for spec in stress:
         env = spec.wrap(env)
     if hasattr(policy, "bind"):
@@ -80,7 +84,9 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
     start = time.perf_counter()
     policy.reset(seed=spec.seed)
     obs, info = env.reset(seed=spec.seed, options={"task_id": spec.task_id, "episode": spec.episode})
+    reset_info = info
     trace, trace_seconds = info.get("trace"), info.get("trace_seconds")
+    obs0 = np.array(obs["image"]) if config.storyboard else None
     wants = getattr(policy, "needs_images", lambda: True)
     frames = [_frame(obs)] if config.video else []
     policy_seconds, steps, done = 0.0, 0, False
@@ -111,6 +117,8 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
         policy_ms_per_step=1000.0 * policy_seconds / max(steps, 1),
         wall_seconds=time.perf_counter() - start,
         finished_at=time.time(),
+        trace_source=config.trace_source,
+        **record_fields(reset_info),
     )
     if info.get("stress"):
         record.extra["stress"] = info["stress"]
@@ -124,8 +132,9 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
 
             imageio.mimsave(f"{stem}.mp4", frames, fps=20, macro_block_size=1)
             record.video = f"{stem.name}.mp4"
-        if config.storyboard and trace is not None:
-            trace.storyboard(f"{stem}_trace.png")
+        if config.storyboard and (trace is not None or "oracle_trace" in reset_info):
+            rows = storyboard_rows(reset_info, config.trace_source)
+            episode_storyboard(f"{stem}_trace.png", obs0, rows, base.render(), record.success, base.instruction)
             record.storyboard = f"{stem.name}_trace.png"
     return record
 
@@ -186,6 +195,9 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, config: EvalConf
     rule = getattr(env.unwrapped, "success_rule", "first")
     if rule != "first":  # evaluations before the rule existed all ended at the first success
         identity["success_rule"] = rule
+    if config.trace_source != "self":  # evaluations before the field existed all acted on their own trace
+        identity["trace_source"] = config.trace_source
+        identity["oracle"] = oracle_identity(env, config.trace_source)
     return identity
 
 
@@ -244,6 +256,10 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
             killed with its worker and recorded failed, and the run goes on. Setting it runs the
             episodes in worker processes (one when ``workers`` is 1): in-process they cannot be
             interrupted.
+        trace_source: ``"self"`` (the policy acts on the trace it generates), ``"oracle"`` (on
+            the scripted expert's pseudo-trace of the same episode, a ceiling; its own trace is
+            scored against it in each record's ``fidelity``) or ``"self+oracle"`` (on its own,
+            scored against the oracle trace). See :mod:`ivlr_gym.evaluation.oracle`.
     Returns:
         An :class:`EvalResult` over every episode of this evaluation (resumed ones included).
 
@@ -264,6 +280,8 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
     base = env.unwrapped
     if not isinstance(base, SuiteEnv):
         raise TypeError(f"evaluate() needs an ivlr-gym env, got {type(base).__name__}")
+    if cfg.trace_source != "self":
+        check_oracle_support(env, cfg.trace_source)
     env_id = _env_id(env)
     n_episodes = cfg.episodes if cfg.episodes is not None else default_episodes(base)
     specs = episode_specs(base, n_episodes, cfg.tasks, cfg.seed)
@@ -291,6 +309,7 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
     bar = tqdm(total=len(specs), initial=len(records), disable=not cfg.progress, desc=env_id)
 
     def finish(rec: EpisodeRecord) -> None:
+        rec.trace_source = cfg.trace_source  # failed records too
         writer.write(rec)
         records.append(rec)
         bar.update(1)
@@ -314,15 +333,18 @@ def _run_in_process(
     env: gym.Env, policy: Any, todo: list[EpisodeSpec], cfg: EvalConfig, env_id: str, finish: Callable[[EpisodeRecord], None]
 ) -> None:
     base = env.unwrapped
-    env = prepare_env(env, policy, cfg.stress)
-    for spec in todo:
-        try:
-            rec = run_episode(env, policy, spec, cfg, env_id)
-        except Exception as exc:
-            if cfg.on_error == "raise":
-                raise
-            rec = _failed_record(env_id, base.suite, base.task_names, spec, _describe(exc))
-        finish(rec)
+    env = prepare_env(env, policy, cfg.stress, cfg.trace_source)
+    try:
+        for spec in todo:
+            try:
+                rec = run_episode(env, policy, spec, cfg, env_id)
+            except Exception as exc:
+                if cfg.on_error == "raise":
+                    raise
+                rec = _failed_record(env_id, base.suite, base.task_names, spec, _describe(exc))
+            finish(rec)
+    finally:
+        release_oracle(env)  # the expert's env is ours; the evaluated env is the caller's
 
 
 def _describe(exc: BaseException) -> str:
@@ -348,7 +370,7 @@ def _worker_main(env_id: str, payload: bytes, rebind: bool, tasks: Any, results:
         env = gym.make(env_spec)
         if rebind:
             find_trace_hook(env).trace_generator = policy
-        env = prepare_env(env, policy, config.stress)
+        env = prepare_env(env, policy, config.stress, config.trace_source)
         getattr(env.unwrapped, "warm_up", lambda: None)()  # simulator start-up is not an episode's time
     except Exception as exc:  # the same failure would repeat in every worker: stop the run
         results.put(("fatal", (_describe(exc), traceback.format_exc())))
