@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -31,6 +32,7 @@ def load_policy(spec: str, checkpoint: str | None = None, kwargs: dict[str, Any]
     module, _, name = target.partition(":")
     cls = getattr(importlib.import_module(module), name)
     kwargs = kwargs or {}
+    _check_policy_kwargs(spec, cls, kwargs, checkpoint)
     if checkpoint is not None:
         if not hasattr(cls, "from_pretrained"):
             raise SystemExit(f"policy {spec!r} has no from_pretrained; --checkpoint goes with e.g. --policy ivlr")
@@ -38,6 +40,26 @@ def load_policy(spec: str, checkpoint: str | None = None, kwargs: dict[str, Any]
     if hasattr(cls, "from_pretrained") and spec == "ivlr":
         raise SystemExit("--policy ivlr needs --checkpoint DIR (a folder written by save_pretrained or `ivlr-gym train`)")
     return cls(**kwargs)
+
+
+def _check_policy_kwargs(spec: str, cls: type, kwargs: dict[str, Any], checkpoint: str | None) -> None:
+    """Unknown ``--policy-kwarg`` names fail before anything is loaded, with the known ones."""
+    import inspect
+
+    from ivlr_gym.errors import check_kwargs
+
+    loader = set(inspect.signature(cls.from_pretrained).parameters) if checkpoint and hasattr(cls, "from_pretrained") else set()
+    check_kwargs(cls, {k: v for k, v in kwargs.items() if k not in loader}, f"--policy-kwarg of policy {spec!r}")
+
+
+def parse_tasks(text: str | None) -> list[int] | None:
+    """``--tasks "0,3"`` → [0, 3] (None: all tasks)."""
+    if not text:
+        return None
+    try:
+        return [int(t) for t in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--tasks expects comma-separated task ids such as 0,3, got {text!r}") from None
 
 
 def parse_env_kwargs(pairs: Sequence[str] | None, flag: str = "--env-kwarg") -> dict[str, Any]:
@@ -69,11 +91,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from ivlr_gym.evaluation import comparison_table
 
     kwargs = parse_env_kwargs(args.policy_kwarg, "--policy-kwarg")
+    for path, flag, folder in ((args.json, "--json", False), (args.out, "--out", True)):
+        if path:
+            check_output(path, flag, folder)  # before the work, not after it
     policies = [load_policy(args.policy, ckpt, kwargs) for ckpt in (args.checkpoint or [None])]
     hint = _env_hint(policies)
     env_id = args.env or (hint or {}).get("id") or DEFAULT_ENV
     env_kwargs = {**((hint or {}).get("kwargs", {}) if hint and hint.get("id") == env_id else {}), **parse_env_kwargs(args.env_kwarg)}
-    tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
+    tasks = parse_tasks(args.tasks)
     results = []
     for policy in policies:
         name = getattr(policy, "name", type(policy).__name__)
@@ -130,10 +155,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
+    for flag, value, low in (("-n", args.n, 1), ("--seed", args.seed, 0), ("--image-size", args.image_size, 8), ("--workers", args.workers, 1)):
+        if value < low:
+            raise ValueError(f"{flag} must be >= {low}, got {value}")
+    check_output(args.out, "--out")
     if args.env.startswith("IVLR-Libero"):
         from ivlr_gym.data.collect_libero import collect_libero
 
-        tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
+        tasks = parse_tasks(args.tasks)
         report = collect_libero(
             args.env, args.out, inits=args.n, tasks=tasks, image_size=args.image_size,
             wrist=not args.no_wrist, workers=args.workers, render=not args.no_render,
@@ -155,6 +184,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 def _cmd_traces_build(args: argparse.Namespace) -> int:
     from ivlr_gym.data.pseudotrace import build_traces
 
+    if args.out:
+        check_output(args.out, "--out")
     report = build_traces(
         args.file, out_jsonl=args.out, captioner=args.captioner, min_interval=args.min_interval,
         camera=args.camera, view_transform=args.view_transform, vlm_path=args.vlm_path,
@@ -203,6 +234,7 @@ def _cmd_convert_showo2(args: argparse.Namespace) -> int:
 def _cmd_traces_show(args: argparse.Namespace) -> int:
     from ivlr_gym.data.pseudotrace import default_traces_path, load_traces
 
+    check_output(args.out, "--out")
     jsonl = args.traces or default_traces_path(args.file)
     (demo, trace), = load_traces(jsonl, args.file, ids=[args.demo])
     trace.storyboard(args.out)
@@ -215,11 +247,13 @@ def _cmd_traces_show(args: argparse.Namespace) -> int:
 def _cmd_traces_score(args: argparse.Namespace) -> int:
     from ivlr_gym.evaluation.oracle import score_traces
 
+    if args.json:
+        check_output(args.json, "--json")  # before the work, not after it
     policy = load_policy(args.policy, args.checkpoint, parse_env_kwargs(args.policy_kwarg, "--policy-kwarg"))
     hint = _env_hint([policy]) or {}
     env_id = args.env or hint.get("id") or DEFAULT_ENV
     env_kwargs = {**(hint.get("kwargs", {}) if hint.get("id") == env_id else {}), **parse_env_kwargs(args.env_kwarg)}
-    tasks = [int(t) for t in args.tasks.split(",")] if args.tasks else None
+    tasks = parse_tasks(args.tasks)
     try:
         scores = score_traces(
             policy, env_id, episodes=args.episodes, seed=args.seed, tasks=tasks, env_kwargs=env_kwargs,
@@ -339,6 +373,7 @@ def _add_data_commands(sub: Any) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ivlr-gym", description=__doc__)
+    parser.add_argument("--debug", action="store_true", help=f"show an error's traceback (anywhere on the line; or {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     sub.add_parser("list-envs", help="print every registered env id").set_defaults(fn=_cmd_list)
@@ -419,9 +454,61 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+DEBUG_ENV = "IVLR_DEBUG"
+"""Set to 1 (or pass ``--debug``) to see the traceback of an error instead of its one-line message."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return int(args.fn(args) or 0)
+    """Run one command; an error of the kinds :func:`user_error` names prints as one line on
+    stderr and returns 1 (``--debug`` anywhere on the line, or ``IVLR_DEBUG=1``, re-raises it)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
+    args = build_parser().parse_args([a for a in argv if a != "--debug"])
+    try:
+        return int(args.fn(args) or 0)
+    except Exception as exc:
+        if debug or not user_error(exc):
+            raise
+        print(f"ivlr-gym {args.command}: error: {error_message(exc)}", file=sys.stderr)
+        print(f"(--debug or {DEBUG_ENV}=1 shows the traceback)", file=sys.stderr)
+        return 1
+
+
+def user_error(exc: BaseException) -> bool:
+    """Errors that are about the input, not a bug: the package's own (:class:`IVLRError`), bad
+    values and missing or unreadable files (ValueError, TypeError, KeyError, IndexError,
+    OSError: JSON, numpy range and HDF5 errors among them) and pyarrow's (truncated parquet)."""
+    from ivlr_gym.errors import IVLRError
+
+    if isinstance(exc, (IVLRError, ValueError, TypeError, KeyError, IndexError, OSError)):
+        return True
+    return any(c.__module__.startswith("pyarrow") for c in type(exc).__mro__)
+
+
+def error_message(exc: BaseException) -> str:
+    from ivlr_gym.errors import IVLRError
+
+    text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+    text = text or repr(exc)
+    return text if isinstance(exc, IVLRError) else f"{type(exc).__name__}: {text}"
+
+
+def check_output(path: str | os.PathLike, flag: str, folder: bool = False) -> Path:
+    """Create ``path`` (a folder) or its parent (a file) now and check it is writable, so a
+    long run is not lost to a bad output path at its end."""
+    path = Path(path)
+    target = path if folder else path.parent
+    if folder and path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {path}: is a file, not a folder")
+    if not folder and path.is_dir():
+        raise ValueError(f"{flag} {path}: is a folder; give a file path")
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{flag} {path}: cannot create {target} ({exc.strerror or exc})") from exc
+    if not os.access(target, os.W_OK):
+        raise ValueError(f"{flag} {path}: {target} is not writable")
+    return path
 
 
 if __name__ == "__main__":

@@ -33,3 +33,24 @@ class TraceFormatError(IVLRError, ValueError):
 class MissingModelError(MissingAssetsError):
     """Model weights (e.g. a VLM annotator) are not in the local folder; the message says how to
     fetch them on a machine with internet."""
+
+
+def check_kwargs(target: object, kwargs: dict, what: str) -> None:
+    """Raise ValueError unless every key of ``kwargs`` is a keyword parameter of ``target`` (a
+    class: its ``__init__``), naming the key, a close match and the known ones. A target that
+    takes ``**kwargs`` (or whose signature cannot be read) accepts anything."""
+    import difflib
+    import inspect
+
+    try:
+        params = inspect.signature(target.__init__ if isinstance(target, type) else target).parameters
+    except (TypeError, ValueError):
+        return
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    known = [k for k, p in params.items() if k != "self" and p.kind is not p.VAR_POSITIONAL]
+    for key in kwargs:
+        if key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"{what}: no setting {key!r}.{hint} Known: {', '.join(known) or 'none'}")

@@ -36,8 +36,12 @@ class IVLRPolicy(ChunkedPolicy):
             raise ValueError(f"n_action_steps must be in [1, {k}] (the model's chunk size), got {n_action_steps}")
         super().__init__(chunk_size=n_action_steps or k)
         self.model = model.eval()
+        if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or temperature < 0:
+            raise ValueError(f"temperature must be a number >= 0 (0: greedy), got {temperature!r}")
         self.temperature = temperature
         self.seed = seed
+        self.n_action_steps = n_action_steps
+        """As given (None: the chunk size); with ``temperature`` and ``seed`` part of the evaluation identity."""
         self.name = f"IVLR-{model.config.variant}"
         self.keyframe_size = (model.config.image_size, model.config.image_size)
         self.max_stages = model.config.max_stages

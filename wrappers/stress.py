@@ -234,6 +234,36 @@ class StressSpec:
     def __post_init__(self) -> None:
         if self.kind not in STRESS:
             raise ValueError(f"unknown stress {self.kind!r}; known: {sorted(STRESS)}")
+        self._check_params()
+
+    def _check_params(self) -> None:
+        """Each parameter is one of the wrapper's, of its default's type (ranges are checked when
+        the wrapper is built, which ``evaluate`` does once before writing anything)."""
+        import difflib
+        import inspect
+        import numbers
+
+        sig = inspect.signature(STRESS[self.kind].__init__)
+        known = {k: p.default for k, p in sig.parameters.items() if k not in ("self", "env")}
+        for key, value in self.params:
+            if key not in known:
+                close = difflib.get_close_matches(key, list(known), n=1)
+                hint = f" Did you mean {close[0]!r}?" if close else ""
+                raise ValueError(f"stress {self.kind!r} has no parameter {key!r}.{hint} Its parameters: {', '.join(known)}")
+            default = known[key]
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+            elif isinstance(default, numbers.Real):
+                ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+            elif isinstance(default, str):
+                ok = isinstance(value, str)
+            else:
+                ok = True
+            if not ok:
+                raise ValueError(
+                    f"stress {self.kind!r} parameter {key}={value!r}: expected a {type(default).__name__} "
+                    f"(default {default!r})"
+                )
 
     @classmethod
     def parse(cls, text: str) -> "StressSpec":

@@ -189,7 +189,7 @@ def _make_env(env_id: str, image_size: int, wrist: bool) -> Any:
     return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule="first")  # a demo ends at its success
 
 
-def _existing(out_path: Path, env_id: str, seed: int) -> set[str]:
+def _existing(out_path: Path, env_id: str, seed: int, image_size: int | None = None, wrist: bool | None = None) -> set[str]:
     if not out_path.exists():
         return set()
     ids = demo_ids(out_path)
@@ -207,6 +207,13 @@ def _existing(out_path: Path, env_id: str, seed: int) -> set[str]:
             f"{out_path} was collected with --seed {base}, not {seed}; demo ids would mean other "
             f"episodes. Re-run with --seed {base} or write to a new file"
         )
+    for key, flag, want in (("image_size", "--image-size", image_size), ("wrist", "--no-wrist", wrist)):
+        have = first.metadata.get(key)
+        if want is not None and have is not None and have != want:
+            raise DemoFormatError(
+                f"{out_path} holds demos collected with {key}={have!r}, this collection asks for {key}={want!r}; "
+                f"a file keeps one image size and camera set: use {flag} as before or write to a new file"
+            )
     return set(ids)
 
 
@@ -236,7 +243,7 @@ def collect_maniskill(
     from tqdm.auto import tqdm
 
     out_path = Path(out_path)
-    present = _existing(out_path, env_id, seed)
+    present = _existing(out_path, env_id, seed, int(image_size), bool(wrist))
     report = CollectReport(env_id=env_id, out_path=str(out_path))
     have = len(present)
     if have >= n:

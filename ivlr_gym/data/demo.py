@@ -211,6 +211,7 @@ def write_demos(
         for name in [n for n in data if n.startswith(_PARTIAL)]:
             del data[name]
         present = {_stored_id(data[n], n): n for n in _demo_names(data)}
+        shape = _file_shape(data, present) if present else None
         for demo in demos:
             if not isinstance(demo, Demo):
                 raise DemoFormatError(
@@ -218,6 +219,7 @@ def write_demos(
                 )
             if demo.demo_id in present:
                 continue
+            shape = _check_shape(shape, _demo_shape(demo), path, demo.demo_id)
             if "problem_info" not in data.attrs:
                 _write_file_attrs(data, demo)
             name = _free_name(data, demo.demo_id)
@@ -233,6 +235,43 @@ def write_demos(
             data.attrs["num_demos"] = 0
             data.attrs["total"] = 0
     return written
+
+
+def _demo_shape(demo: Demo) -> dict[str, Any]:
+    """What every demo of one file shares: the env and each camera's frame shape."""
+    cams = {k: tuple(v.shape[1:]) for k, v in demo.obs.items() if v.dtype == np.uint8 and v.ndim == 4}
+    return {"env": demo.env_id, "cameras": cams}
+
+
+def _file_shape(data: "h5py.Group", present: dict[str, str]) -> dict[str, Any]:
+    import h5py
+
+    first = data[next(iter(present.values()))]
+    cams: dict[str, tuple[int, ...]] = {}
+    obs = first.get("obs")
+    if isinstance(obs, h5py.Group):
+        obs.visititems(lambda name, node: cams.__setitem__(name, tuple(node.shape[1:]))
+                       if isinstance(node, h5py.Dataset) and node.dtype == np.uint8 and node.ndim == 4 else None)  # fmt: skip
+    env = _attr(first.attrs.get("ivlr_env_id", data.attrs.get("env_name", "")))
+    return {"env": env, "cameras": cams}
+
+
+def _check_shape(have: dict[str, Any] | None, new: dict[str, Any], path: Path, demo_id: str) -> dict[str, Any]:
+    """Refuse a demo of another env, camera set or image size than the file's demos (training
+    would reject the mixed file later); return the file's shape."""
+    if have is None:
+        return new
+    def cams(c: dict[str, tuple]) -> str:
+        return ", ".join(f"{k} {'x'.join(map(str, v))}" for k, v in sorted(c.items())) or "no cameras"
+
+    if have["env"] and new["env"] and have["env"] != new["env"]:
+        raise DemoFormatError(f"{path} holds demos of {have['env']!r}; demo {demo_id!r} is of {new['env']!r}: write it to another file")
+    if have["cameras"] != new["cameras"]:
+        raise DemoFormatError(
+            f"{path} holds demos with cameras [{cams(have['cameras'])}]; demo {demo_id!r} has [{cams(new['cameras'])}] "
+            "(another --image-size or camera set): write it to another file"
+        )
+    return have
 
 
 def _write_file_attrs(data: "h5py.Group", demo: Demo) -> None:

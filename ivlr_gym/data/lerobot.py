@@ -156,7 +156,32 @@ def _pq():
         import pyarrow.parquet as pq
     except ImportError as exc:  # pragma: no cover - a declared dependency of the data extra
         raise LeRobotFormatError("reading LeRobot datasets needs pyarrow: pip install 'ivlr-gym[data]'") from exc
-    return pq
+    return _CheckedParquet(pq)
+
+
+class _CheckedParquet:
+    """``pyarrow.parquet`` whose readers name the file when it is truncated or not parquet
+    (pyarrow's own error names neither the file nor what to do)."""
+
+    def __init__(self, pq: Any) -> None:
+        self._pq = pq
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._pq, name)
+
+    def read_table(self, path: Any, *args: Any, **kwargs: Any) -> Any:
+        return self._read("read_table", path, *args, **kwargs)
+
+    def read_schema(self, path: Any, *args: Any, **kwargs: Any) -> Any:
+        return self._read("read_schema", path, *args, **kwargs)
+
+    def _read(self, fn: str, path: Any, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return getattr(self._pq, fn)(path, *args, **kwargs)
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError) as exc:  # ArrowInvalid is a ValueError, ArrowIOError an OSError
+            raise LeRobotFormatError(f"{path} is not a readable parquet file ({exc}); the dataset is truncated or damaged: re-download or re-convert it") from exc
 
 
 @dataclass

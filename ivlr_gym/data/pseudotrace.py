@@ -199,9 +199,21 @@ def read_trace_lines(jsonl: str | Path) -> list[dict[str, Any]]:
         if not text.strip():
             continue
         try:
-            lines.append(json.loads(text))
+            line = json.loads(text)
         except json.JSONDecodeError as exc:
             raise TraceFormatError(f"{path}:{n} is not JSON ({exc}); rebuild the file") from exc
+        if not isinstance(line, dict):
+            raise TraceFormatError(f"{path}:{n} is not a trace record (a JSON object), got {type(line).__name__}")
+        for key, kind in (("demo_id", str), ("stages", list)):
+            if not isinstance(line.get(key), kind):
+                raise TraceFormatError(
+                    f"{path}:{n}: field {key!r} is missing or not a {kind.__name__} (got {line.get(key)!r}); "
+                    "rebuild the file with `ivlr-gym traces build`"
+                )
+        for i, stage in enumerate(line["stages"]):
+            if not isinstance(stage, dict) or "keyframe_index" not in stage:
+                raise TraceFormatError(f"{path}:{n}: stages[{i}] has no 'keyframe_index' (got {stage!r})")
+        lines.append(line)
     return lines
 
 

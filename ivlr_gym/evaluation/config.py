@@ -84,6 +84,10 @@ class EvalConfig:
             object.__setattr__(self, name, value)  # frozen: normalised once, here
 
     def _normalised(self) -> dict[str, Any]:
+        _check_field_types(self)
+        if (self.video or self.storyboard) and not self.out_dir:
+            which = "video" if self.video else "storyboard"
+            raise ValueError(f"{which}=True writes files into out_dir, which is not set; give out_dir (--out DIR)")
         if self.on_error not in ON_ERROR:
             raise ValueError(f"on_error must be 'raise' or 'record', got {self.on_error!r}")
         if self.episode_timeout is not None and not self.episode_timeout > 0:
@@ -96,7 +100,7 @@ class EvalConfig:
         return {
             "episodes": None if episodes is None else _count("episodes", episodes, "trials per task, e.g. episodes=50"),
             "tasks": None if tasks is None else _task_ids(tasks),
-            "seed": _integer("seed", self.seed, "an int base seed"),
+            "seed": _natural("seed", self.seed, "an int base seed >= 0, e.g. seed=0"),
             "out_dir": os.fspath(self.out_dir) if self.out_dir else None,
             "workers": _count("workers", self.workers, "workers=1 runs in this process"),
             "shard": parse_shard(self.shard),
@@ -167,6 +171,37 @@ def _integer(name: str, value: Any, fix: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name} must be an int ({fix}), got {value!r}")
     return int(value)
+
+
+def _natural(name: str, value: Any, fix: str) -> int:
+    value = _integer(name, value, fix)
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0 ({fix}), got {value}")
+    return value
+
+
+_PLAIN_TYPES = {"bool": (bool,), "str": (str,), "float": (numbers.Real,)}
+"""Type checks of the fields whose hint is one of these (optionally ``| None``); the others
+(counts, tasks, shard, stress) have their own normalisers above."""
+
+
+def _check_field_types(config: "EvalConfig") -> None:
+    """Every plain field holds its declared type: ``progress="no"`` or ``episode_timeout="5"``
+    is an error naming the field, the value and the type, not a failure deep in the run."""
+    for f in dataclasses.fields(config):
+        hint = str(f.type).replace(" ", "")
+        optional = hint.endswith("|None")
+        allowed = _PLAIN_TYPES.get(hint[: -len("|None")] if optional else hint)
+        value = getattr(config, f.name)
+        if allowed is None or (optional and value is None) or f.name == "out_dir":  # out_dir: below
+            continue
+        if isinstance(value, bool) and bool not in allowed or not isinstance(value, allowed):
+            kind = hint.replace("|", " or ")
+            raise TypeError(f"EvalConfig.{f.name} must be {kind}, got {value!r} ({type(value).__name__})")
+    if not isinstance(config.env_kwargs, (dict, type(None))):
+        raise TypeError(f"EvalConfig.env_kwargs must be a dict of gym.make kwargs, got {config.env_kwargs!r}")
+    if config.out_dir is not None and not isinstance(config.out_dir, (str, os.PathLike)):
+        raise TypeError(f"EvalConfig.out_dir must be a folder path, got {config.out_dir!r}")
 
 
 def _count(name: str, value: Any, fix: str) -> int:

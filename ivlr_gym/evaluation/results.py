@@ -76,6 +76,12 @@ def read_records(path: str | os.PathLike) -> list[EpisodeRecord]:
         try:
             records.append(EpisodeRecord.from_dict(json.loads(line)))
         except (json.JSONDecodeError, TypeError) as exc:
+            glued = line.rfind('{"env_id"')  # a whole record appended to a torn one (versions before the tail repair)
+            try:
+                records.append(EpisodeRecord.from_dict(json.loads(line[glued:])))
+                continue
+            except (json.JSONDecodeError, TypeError):
+                pass
             warnings.warn(f"{path}:{n}: unreadable episode record skipped ({exc}); it will be re-run")
     return records
 
@@ -272,35 +278,78 @@ def identity_differences(a: dict[str, Any], b: dict[str, Any]) -> dict[str, tupl
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 
-def _check_same_evaluation(folders: list[Path]) -> None:
-    """Shards merge only if their ``config.json`` (the evaluation identity) agree."""
-    configs = [(f, json.loads((f / "config.json").read_text())) for f in folders if (f / "config.json").is_file()]
-    if not configs:
-        return
+def _identity(folder: Path, role: str) -> dict[str, Any]:
+    path = folder / "config.json"
+    if not path.is_file():
+        raise ValueError(
+            f"cannot merge {role} {folder}: it has no config.json (the evaluation identity written by "
+            "evaluate() or merge), so what its episodes are cannot be checked"
+        )
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"cannot merge {role} {folder}: {path} is not JSON ({exc})") from exc
+
+
+def _check_same_evaluation(folders: list[Path]) -> dict[str, Any]:
+    """Shards merge only if each has a ``config.json`` (the evaluation identity) and they agree;
+    returns that identity."""
+    for folder in folders:
+        if not folder.is_dir():
+            raise FileNotFoundError(f"cannot merge {folder}: no such folder (a mistyped shard?)")
+        if not (folder / EPISODES_FILE).is_file():
+            raise FileNotFoundError(f"cannot merge {folder}: it has no {EPISODES_FILE} (no episode of that shard finished?)")
+    configs = [(f, _identity(f, "shard")) for f in folders]
     first, ref = configs[0]
     for folder, cfg in configs[1:]:
         diff = identity_differences(ref, cfg)
         if diff:
             detail = "; ".join(f"{k}: {a!r} vs {b!r}" for k, (a, b) in diff.items())
             raise ValueError(f"cannot merge {folder} into {first}: they are different evaluations ({detail})")
+    return ref
 
 
 def merge_results(folders: Iterable[str | os.PathLike], out: str | os.PathLike | None = None) -> EvalResult:
     """Join the episode files of several shards: one record per episode key, a finished
-    episode over an errored one, otherwise the later record (a rerun's)."""
+    episode over an errored one, otherwise the later record (a rerun's).
+
+    Every shard must exist and carry the same ``config.json``; ``out`` gets that identity too (so
+    a later ``evaluate`` of another policy into it is refused). An ``out`` that already holds
+    results must be the same evaluation; its records are merged in first (nothing is lost).
+
+    Raises:
+        FileNotFoundError: a shard folder (or its ``episodes.jsonl``) does not exist.
+        ValueError: the shards (or ``out``) are different evaluations, or one has no identity.
+    """
     folders = [Path(f) for f in folders]
-    _check_same_evaluation(folders)
+    if not folders:
+        raise ValueError("merge needs at least one shard folder")
+    identity = _check_same_evaluation(folders)
+    if out is not None:
+        out = Path(out)
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"cannot merge into {out}: it is a file, not a folder")
+        if (out / EPISODES_FILE).is_file() or (out / "config.json").is_file():
+            diff = identity_differences(_identity(out, "into"), identity)
+            if diff:
+                detail = "; ".join(f"{k}: {b!r} vs {a!r}" for k, (a, b) in diff.items())
+                raise ValueError(f"cannot merge into {out}: it holds another evaluation ({detail})")
+            if out.resolve() not in {f.resolve() for f in folders}:
+                folders = [out, *folders]
     seen: dict[tuple, EpisodeRecord] = {}
     for folder in folders:
         for rec in read_records(folder):
             old = seen.get(rec.key)
             if old is None or old.error is not None or rec.error is None:
                 seen[rec.key] = rec
-    result = EvalResult(list(seen.values()))
+    result = EvalResult(list(seen.values()), identity.get("policy", "policy"))
     if out is not None:
-        out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        with open(out / EPISODES_FILE, "w") as fh:
-            for rec in sorted(result.records, key=lambda r: r.key):
-                fh.write(rec.to_json() + "\n")
+        for name, text in (
+            ("config.json", json.dumps(identity, indent=2)),
+            (EPISODES_FILE, "".join(rec.to_json() + "\n" for rec in sorted(result.records, key=lambda r: r.key))),
+        ):
+            tmp = out / (name + ".tmp")
+            tmp.write_text(text)
+            os.replace(tmp, out / name)
     return result

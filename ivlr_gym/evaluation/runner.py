@@ -7,6 +7,7 @@ seed, so a rerun (or another shard, or a worker process) reproduces the same epi
 from __future__ import annotations
 
 import collections
+import inspect
 import json
 import multiprocessing as mp
 import os
@@ -24,6 +25,8 @@ import numpy as np
 
 from ivlr_gym.entry_points import TRACE_WRAPPER, load_entry_point
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv, episode_seed
+from ivlr_gym.errors import IVLRError
+from ivlr_gym.jsonl import append_jsonl
 from ivlr_gym.evaluation.config import EvalConfig, StressTest
 from ivlr_gym.evaluation.oracle import attach_oracle, check_oracle_support, oracle_identity, record_fields, release_oracle, storyboard_rows
 from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, identity_differences, read_records
@@ -33,14 +36,18 @@ DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
 """Trials per task of each suite's official protocol (ManiSkill: 50, like LIBERO)."""
 
 
-class EvaluationError(RuntimeError):
+class EvaluationError(IVLRError, RuntimeError):
     """An episode failed with an exception and ``on_error="raise"``."""
 
 
 def episode_specs(
     suite_env: SuiteEnv, episodes: int, tasks: Iterable[int] | None, seed: int
 ) -> list[EpisodeSpec]:
-    task_ids = list(tasks) if tasks is not None else suite_env.task_ids()
+    known = suite_env.task_ids()
+    task_ids = list(tasks) if tasks is not None else known
+    unknown = [t for t in task_ids if t not in known]
+    if unknown:
+        raise ValueError(f"tasks {unknown} are not tasks of {suite_env.suite}; its task ids: {known}")
     return [
         EpisodeSpec(t, e, episode_seed(seed, t, e)) for t in task_ids for e in range(episodes)
     ]
@@ -159,18 +166,21 @@ def _failed_record(env_id: str, suite: str, task_names: list[str], spec: Episode
 
 
 class _Writer:
-    """Appends records to ``episodes.jsonl`` and flushes each line to disk at once."""
+    """Appends records to ``episodes.jsonl`` and flushes each line to disk at once; before the
+    first record it pins the folder (writes ``identity`` as ``config.json`` when there is none
+    yet), so an evaluation that fails before its first episode leaves the folder free."""
 
-    def __init__(self, out_dir: str | None):
+    def __init__(self, out_dir: str | None, identity: dict[str, Any] | None = None):
         self.path = Path(out_dir) / EPISODES_FILE if out_dir else None
+        self.identity = identity
 
     def write(self, record: EpisodeRecord) -> None:
         if self.path is None:
             return
-        with open(self.path, "a") as fh:
-            fh.write(record.to_json() + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+        if self.identity is not None:
+            pin_folder(self.path.parent, self.identity)
+            self.identity = None
+        append_jsonl(self.path, json.loads(record.to_json()))
 
 
 def evaluation_identity(env: gym.Env, env_id: str, policy: Any, config: EvalConfig) -> dict[str, Any]:
@@ -192,6 +202,9 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, config: EvalConf
         "seed": config.seed,
         "stress": [s.describe() for s in config.stress],
     }
+    settings = policy_settings(policy)
+    if settings:  # evaluations before the field existed all ran policies with their defaults
+        identity["policy_settings"] = settings
     rule = getattr(env.unwrapped, "success_rule", "first")
     if rule != "first":  # evaluations before the rule existed all ended at the first success
         identity["success_rule"] = rule
@@ -219,18 +232,80 @@ def describe_value(v: Any) -> Any:
     return out
 
 
-def _check_config(out_dir: Path, config: dict[str, Any]) -> None:
-    path = out_dir / "config.json"
+def policy_settings(policy: Any) -> dict[str, Any]:
+    """The policy's own settings that are not its class's defaults (part of the evaluation
+    identity): ``policy.settings()`` when it has one, else every constructor argument with a
+    default whose value the policy holds under the same name (``temperature``,
+    ``n_action_steps``, ``seed``...) and that differs from that default."""
+    own = getattr(policy, "settings", None)
+    if callable(own):
+        return describe_value(dict(own()))
+    try:
+        params = list(inspect.signature(type(policy).__init__).parameters.values())[1:]
+    except (TypeError, ValueError):
+        return {}
+    out = {}
+    for p in params:
+        if p.default is inspect.Parameter.empty or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or not hasattr(policy, p.name):
+            continue
+        value = getattr(policy, p.name)
+        if isinstance(value, (str, int, float, bool, type(None), list, tuple, dict)) and describe_value(value) != describe_value(p.default):
+            out[p.name] = describe_value(value)
+    return out
+
+
+CONFIG_FILE = "config.json"
+"""The evaluation identity of a result folder (:func:`evaluation_identity`)."""
+
+
+def _check_config(out_dir: Path, config: dict[str, Any]) -> bool:
+    """Refuse ``out_dir`` if it holds another evaluation, or episodes without an identity;
+    True when it is already pinned to this one (its ``config.json`` matches)."""
+    path = out_dir / CONFIG_FILE
     if path.exists():
-        old = json.loads(path.read_text())
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path} is not JSON ({exc}); it is the folder's evaluation identity: use a new out_dir") from exc
         clash = identity_differences(old, config)
         if clash:
             raise ValueError(
                 f"{out_dir} holds results of another evaluation (differs in {clash}); "
                 "use a new out_dir or delete the old one"
             )
-    else:
-        path.write_text(json.dumps(config, indent=2))
+        return True
+    if read_records(out_dir):
+        raise ValueError(
+            f"{out_dir} holds episode records but no {CONFIG_FILE}, so which evaluation they belong to "
+            "cannot be checked (a merge written before merges recorded it?); use a new out_dir"
+        )
+    return False
+
+
+def pin_folder(out_dir: Path, identity: dict[str, Any]) -> None:
+    """Write ``identity`` as the folder's ``config.json`` unless it has one (atomically)."""
+    path = Path(out_dir) / CONFIG_FILE
+    if path.exists():
+        return
+    tmp = path.with_name(CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(identity, indent=2))
+    os.replace(tmp, path)
+
+
+def check_run(env: gym.Env, policy: Any, config: EvalConfig, first: EpisodeSpec) -> None:
+    """Fail now, before anything is written to ``out_dir``, on what would fail only in the first
+    episode: every stress wrapper is built (its parameters checked) and a bare env never reset
+    is reset once on the first episode (its make kwargs reach the simulator there)."""
+    for spec in config.stress:
+        spec.wrap(env)
+    base = env.unwrapped
+    if getattr(base, "episode", None) is None:
+        base.reset(seed=first.seed, options={"task_id": first.task_id, "episode": first.episode})
+    if config.video:
+        try:
+            import imageio.v2  # noqa: F401
+        except ImportError as exc:
+            raise ValueError(f"video=True needs imageio (pip install imageio imageio-ffmpeg): {exc}") from exc
 
 
 def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = None, **options: Any) -> EvalResult:
@@ -288,10 +363,19 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
     if cfg.shard is not None:
         specs = specs[cfg.shard[0] :: cfg.shard[1]]
     done: dict[tuple, EpisodeRecord] = {}
+    identity = None
     if cfg.out_dir is not None:
         out = Path(cfg.out_dir)
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"out_dir {out} is a file, not a folder")
+        identity = evaluation_identity(env, env_id, policy, cfg)
+        if out.is_dir() and _check_config(out, identity):
+            identity = None  # pinned already
+        elif specs:  # a fresh folder: what fails in the first episode must fail before it is written
+            check_run(env, policy, cfg, specs[0])
         out.mkdir(parents=True, exist_ok=True)
-        _check_config(out, evaluation_identity(env, env_id, policy, cfg))
+        if not os.access(out, os.W_OK):
+            raise ValueError(f"out_dir {out} is not writable")
         # episodes that errored or whose worker died are run again; the newest record wins
         done = {r.key: r for r in read_records(out) if r.error is None}
     records: list[EpisodeRecord] = []
@@ -302,7 +386,7 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
             records.append(rec)
         else:
             todo.append(s)
-    writer = _Writer(cfg.out_dir)
+    writer = _Writer(cfg.out_dir, identity)  # the folder is pinned with its first record
 
     from tqdm.auto import tqdm
 

@@ -71,8 +71,12 @@ def read_config(folder: str | os.PathLike) -> tuple[dict[str, Any], IVLRConfig]:
             raise CheckpointError(f"checkpoint {folder} has no {name}; save it with IVLRModel.save_pretrained")
     try:
         meta = json.loads((folder / CONFIG_FILE).read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{folder / CONFIG_FILE} is not an IVLR config: not JSON ({exc})") from exc
+    _check_required(meta, folder / CONFIG_FILE)
+    try:
         config = IVLRConfig.from_dict(meta["ivlr"])
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder / CONFIG_FILE} is not an IVLR config: {exc}") from exc
     if meta.get("format", 1) != FORMAT:
         raise CheckpointError(
@@ -80,6 +84,26 @@ def read_config(folder: str | os.PathLike) -> tuple[dict[str, Any], IVLRConfig]:
             "retrain or convert it with the ivlr-gym version that wrote it"
         )
     return meta, config
+
+
+REQUIRED = ("ivlr", "backbone", "codec")
+"""Sections of a checkpoint's ``config.json`` without which no model can be built."""
+REQUIRED_IVLR = ("variant", "observation_keys")
+"""``ivlr`` fields that decide the model's behaviour but not its weights' shapes: a default in
+their place would load a no_trace checkpoint as ``full``, or drop the wrist camera, silently."""
+
+
+def _check_required(meta: Any, where: Path) -> None:
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{where} is not an IVLR checkpoint config (a JSON object), got {type(meta).__name__}")
+    missing = [k for k in REQUIRED if not isinstance(meta.get(k), dict)]
+    if not missing:
+        missing = [f"ivlr.{k}" for k in REQUIRED_IVLR if k not in meta["ivlr"]]
+    if missing:
+        raise CheckpointError(
+            f"{where} has no {', '.join(missing)}: the checkpoint does not say what model it is "
+            "(no default stands in for it); save it again with IVLRModel.save_pretrained"
+        )
 
 
 def load_pretrained(cls: type["IVLRModel"], folder: str | os.PathLike, variant: str | None = None) -> "IVLRModel":

@@ -193,6 +193,11 @@ class TrainConfig:
         for name in ("batch_size", "max_steps", "save_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval.policy_kwargs:  # now, not at the first evaluation thousands of steps in
+            from ivlr_gym.entry_points import IVLR_POLICY, load_entry_point
+            from ivlr_gym.errors import check_kwargs
+
+            check_kwargs(load_entry_point(IVLR_POLICY), self.eval.policy_kwargs, "eval.policy_kwargs")
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
@@ -208,12 +213,14 @@ class TrainConfig:
         if not path.is_file():
             raise FileNotFoundError(f"training config {path} does not exist")
         text = path.read_text()
-        if path.suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text) or {}
-        else:
-            data = json.loads(text)
+        try:
+            data = (yaml_load(text) if path.suffix in (".yaml", ".yml") else json.loads(text)) or {}
+        except ValueError as exc:  # JSONDecodeError
+            raise ValueError(f"{path} is not valid JSON: {exc}") from exc
+        except Exception as exc:
+            if type(exc).__module__.startswith("yaml"):
+                raise ValueError(f"{path} is not valid YAML: {exc}") from exc
+            raise
         if not isinstance(data, dict):
             raise ValueError(f"{path}: a training config is a mapping of fields, got {type(data).__name__}")
         return cls.from_dict(data)
@@ -230,14 +237,143 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
     kwargs = {}
     for key, value in data.items():
         hint = hints[key]
-        kwargs[key] = _build(hint, value, f"{where}{key}.") if dataclasses.is_dataclass(hint) else value
-    return cls(**kwargs)
+        kwargs[key] = _build(hint, value, f"{where}{key}.") if dataclasses.is_dataclass(hint) else _convert(hint, value, where + key)
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a __post_init__ comparing what the hints cannot say (e.g. Any)
+        raise ValueError(f"config section {where.rstrip('.') or 'root'!r}: {exc}") from exc
+
+
+RANGES: dict[str, tuple[float | None, float | None]] = {
+    "seed": (0, None), "batch_size": (1, None), "max_steps": (1, None), "max_epochs": (1, None),
+    "save_every": (1, None), "log_every": (1, None), "keep_checkpoints": (0, None), "threads": (1, None),
+    "data.num_workers": (0, None), "data.codec_fit_steps": (0, None), "data.codec_fit_frames": (1, None),
+    "data.codec_fit_batch": (1, None), "data.codec_seed": (0, None),
+    "optim.lr": (0, None), "optim.backbone_lr": (0, None), "optim.action_lr": (0, None), "optim.min_lr": (0, None),
+    "optim.warmup_steps": (0, None), "optim.eps": (0, None), "optim.weight_decay": (0, None), "optim.grad_clip": (0, None),
+    "eval.every": (1, None), "eval.seed": (0, None),
+}  # fmt: skip
+"""Inclusive bounds (None: open) of the numeric fields, checked by :func:`_convert` (the
+dataclasses' own ``__post_init__`` checks the relations between fields)."""
+
+
+def _convert(hint: Any, value: Any, name: str) -> Any:
+    """``value`` as the field's declared type: YAML text that reads as a number (``5e-4``, which
+    YAML 1.1 leaves a string; ``"6"``) becomes the number, an integral float an int; anything
+    else that does not fit is a ValueError naming the field, the value and the type."""
+    try:
+        out = _as(hint, value)
+    except (TypeError, ValueError):
+        raise ValueError(f"config field {name}={value!r}: expected {_describe_type(hint)}") from None
+    lo, hi = RANGES.get(name, (None, None))
+    if isinstance(out, (int, float)) and not isinstance(out, bool):
+        if (lo is not None and out < lo) or (hi is not None and out > hi):
+            bounds = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+            raise ValueError(f"config field {name}={value!r}: must be {bounds}")
+    return out
+
+
+def _as(hint: Any, value: Any) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any or hint is object:
+        return value
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        members = [a for a in args if a is not type(None)]
+        for a in members:  # the member the value already is, before any conversion
+            if _is(a, value):
+                return _as(a, value)
+        for a in members:
+            try:
+                return _as(a, value)
+            except (TypeError, ValueError):
+                continue
+        raise ValueError(value)
+    if hint is type(None):
+        if value is None:
+            return None
+        raise ValueError(value)
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+            return value.strip().lower() == "true"
+        raise ValueError(value)
+    if hint is int:
+        if isinstance(value, bool):
+            raise ValueError(value)
+        if isinstance(value, int):
+            return value
+        number = float(value) if isinstance(value, (str, float)) else None
+        if number is None or not number.is_integer():
+            raise ValueError(value)
+        return int(number)
+    if hint is float:
+        if isinstance(value, bool):
+            raise ValueError(value)
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            return float(value)
+        raise ValueError(value)
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise ValueError(value)
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(value)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ValueError(value)
+            return tuple(_as(a, v) for a, v in zip(args, value))
+        item = args[0] if args else Any
+        items = [_as(item, v) for v in value]
+        return tuple(items) if origin is tuple else items
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise ValueError(value)
+        return value
+    return value  # a type the hints do not spell out: the dataclass checks it
+
+
+def _is(hint: Any, value: Any) -> bool:
+    base = typing.get_origin(hint) or hint
+    if base is float:
+        return isinstance(value, float)
+    if base in (int, bool, str, list, tuple, dict):
+        return isinstance(value, base) and not (base is int and isinstance(value, bool))
+    return False
+
+
+def _describe_type(hint: Any) -> str:
+    text = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(hint)
+    if text:
+        return text
+    return str(hint).replace("typing.", "").replace("NoneType", "null")
+
+
+def yaml_load(text: str) -> Any:
+    """``yaml.safe_load`` that reads ``5e-4`` and ``1e5`` as numbers (YAML 1.2; PyYAML follows
+    YAML 1.1, which needs a dot in a float: ``5.0e-4``)."""
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:\d[\d_]*(?:\.\d*)?|\.\d+)[eE][-+]?\d+$"),
+        list("-+0123456789."),
+    )
+    return yaml.load(text, Loader=Loader)
 
 
 def apply_overrides(config: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
     """``["optim.lr=1e-3", "data.demos=demos/x.hdf5"]`` → a new config (values parsed as YAML)."""
-    import yaml
-
     data = config.to_dict()
     for item in overrides:
         key, sep, raw = item.partition("=")
@@ -251,5 +387,8 @@ def apply_overrides(config: TrainConfig, overrides: Sequence[str]) -> TrainConfi
             node = node[part]
         if parts[-1] not in node and not (len(parts) > 2 and parts[-2] in ("overrides", "env_kwargs", "policy_kwargs")):
             raise ValueError(f"override {item!r}: unknown field {key!r}; known here: {sorted(node)}")
-        node[parts[-1]] = yaml.safe_load(raw)
+        try:
+            node[parts[-1]] = yaml_load(raw)
+        except Exception as exc:
+            raise ValueError(f"override {item!r}: the value is not YAML ({exc})") from exc
     return TrainConfig.from_dict(data)

@@ -341,8 +341,11 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
-    with path.open("a") as f:
-        f.write(json.dumps(record) + "\n")
+    """One line per step: a torn tail (a kill mid-write) is repaired first, and lines of steps
+    this record's run redoes (a resume from an earlier checkpoint) are replaced."""
+    from ivlr_gym.jsonl import append_jsonl
+
+    append_jsonl(path, record, key="step", fsync=False)
 
 
 class _Evaluator:
