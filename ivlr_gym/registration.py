@@ -90,20 +90,26 @@ def make(env_id: str, **kwargs: Any) -> gym.Env:
 
 
 def make_adapter(kind: str, key: str, **kwargs: Any) -> gym.Env:
-    """Build the unwrapped suite adapter (imports its simulator)."""
+    """Build the unwrapped suite adapter (imports its simulator); a make kwarg of the wrong type
+    for the adapter's parameter (``wrist="flase"``) is an error naming it."""
+    from ivlr_gym.errors import check_types
+
     if kind == "libero":
-        from ivlr_gym.envs.libero import LiberoEnv
+        from ivlr_gym.envs.libero import LiberoEnv as cls
 
-        return LiberoEnv(suite=key, **kwargs)
-    if kind == "maniskill":
-        from ivlr_gym.envs.maniskill import ManiSkillEnv
+        kwargs = {"suite": key, **kwargs}
+    elif kind == "maniskill":
+        from ivlr_gym.envs.maniskill import ManiSkillEnv as cls
 
-        return ManiSkillEnv(task=key, **kwargs)
-    if kind == "simpler":
-        from ivlr_gym.envs.simpler import SimplerWidowXEnv
+        kwargs = {"task": key, **kwargs}
+    elif kind == "simpler":
+        from ivlr_gym.envs.simpler import SimplerWidowXEnv as cls
 
-        return SimplerWidowXEnv(task=key, **kwargs)
-    raise ValueError(f"unknown adapter kind {kind!r}")
+        kwargs = {"task": key, **kwargs}
+    else:
+        raise ValueError(f"unknown adapter kind {kind!r}")
+    check_types(cls, kwargs, f"gym.make kwarg of {cls.__name__}")
+    return cls(**kwargs)
 
 
 def make_env(

@@ -20,6 +20,7 @@ import pytest
 import ivlr_gym
 from conftest import FakeSuiteEnv
 from ivlr_gym.data.demo import Demo, DemoFormatError, write_demos
+from ivlr_gym.envs.base import SuiteEnv
 from ivlr_gym.errors import IVLRError, TraceFormatError
 from ivlr_gym.evaluation import EvalConfig, merge_results, read_records
 from ivlr_gym.model.persistence import CheckpointError
@@ -221,6 +222,9 @@ CASES = [
     ("stress-parameter-type", _eval_config(stress="trace_mask:rate=high"), ValueError, r"rate='high': expected a float"),
     ("stress-out-of-range-before-out", _stress_out_of_range, ValueError, r"rate must be in \[0, 1\]"),
     ("env-kwarg-failing-at-reset", _late_env_kwarg, TypeError, r"unexpected keyword argument.*wirst"),
+    ("env-image-size-as-text", lambda tmp: (lambda: SuiteEnv(["a"], None, "big", 10)), ValueError, r"image_size='big'"),
+    ("env-negative-budget", lambda tmp: (lambda: FakeSuiteEnv(max_episode_steps=-5)), ValueError, r"max_episode_steps=-5"),
+    ("make-kwarg-of-wrong-type", lambda tmp: (lambda: ivlr_gym.make("IVLR-ManiSkill-PickCube-v0", wrist="flase")), ValueError, r"ManiSkillEnv: wrist='flase' \(str\) is not bool"),
     ("unknown-task", lambda tmp: (lambda: run_fake(tmp / "out", tasks=[7])), ValueError, r"tasks \[7\] are not tasks of Fake"),
     ("out-of-another-evaluation", _evaluate_into_other, ValueError, r"another evaluation .*seed"),
     ("out-of-other-policy-settings", _evaluate_with_other_policy_settings, ValueError, r"another evaluation .*policy_settings"),
