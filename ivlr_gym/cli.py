@@ -46,10 +46,12 @@ def _check_policy_kwargs(spec: str, cls: type, kwargs: dict[str, Any], checkpoin
     """Unknown ``--policy-kwarg`` names fail before anything is loaded, with the known ones."""
     import inspect
 
-    from ivlr_gym.errors import check_kwargs
+    from ivlr_gym.errors import check_kwargs, check_types
 
     loader = set(inspect.signature(cls.from_pretrained).parameters) if checkpoint and hasattr(cls, "from_pretrained") else set()
-    check_kwargs(cls, {k: v for k, v in kwargs.items() if k not in loader}, f"--policy-kwarg of policy {spec!r}")
+    own = {k: v for k, v in kwargs.items() if k not in loader}
+    check_kwargs(cls, own, f"--policy-kwarg of policy {spec!r}")
+    check_types(cls, own, f"--policy-kwarg of policy {spec!r}")
 
 
 def parse_tasks(text: str | None) -> list[int] | None:

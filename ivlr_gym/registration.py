@@ -89,25 +89,41 @@ def make(env_id: str, **kwargs: Any) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
+def _adapter_class(kind: str) -> type:
+    if kind == "libero":
+        from ivlr_gym.envs.libero import LiberoEnv
+
+        return LiberoEnv
+    if kind == "maniskill":
+        from ivlr_gym.envs.maniskill import ManiSkillEnv
+
+        return ManiSkillEnv
+    if kind == "simpler":
+        from ivlr_gym.envs.simpler import SimplerWidowXEnv
+
+        return SimplerWidowXEnv
+    raise ValueError(f"unknown adapter kind {kind!r}")
+
+
+def check_make_kwargs(env_id: str, kwargs: dict[str, Any], what: str = "env_kwargs") -> None:
+    """Check ``gym.make(env_id, **kwargs)``'s adapter kwargs by name and type without building
+    the env (no simulator starts): for configs that make the env much later (training's
+    validation env). Kwargs an adapter passes on to its simulator are checked when it is built."""
+    from ivlr_gym.errors import check_kwargs, check_types
+
+    cls = _adapter_class(check_env_id(env_id).kind)
+    own = {k: v for k, v in kwargs.items() if k not in ("trace_generator", "max_stages", "keyframe_size")}
+    check_kwargs(cls, own, f"{what} of {env_id}")
+    check_types(cls, own, f"{what} of {env_id}")
+
+
 def make_adapter(kind: str, key: str, **kwargs: Any) -> gym.Env:
     """Build the unwrapped suite adapter (imports its simulator); a make kwarg of the wrong type
     for the adapter's parameter (``wrist="flase"``) is an error naming it."""
     from ivlr_gym.errors import check_types
 
-    if kind == "libero":
-        from ivlr_gym.envs.libero import LiberoEnv as cls
-
-        kwargs = {"suite": key, **kwargs}
-    elif kind == "maniskill":
-        from ivlr_gym.envs.maniskill import ManiSkillEnv as cls
-
-        kwargs = {"task": key, **kwargs}
-    elif kind == "simpler":
-        from ivlr_gym.envs.simpler import SimplerWidowXEnv as cls
-
-        kwargs = {"task": key, **kwargs}
-    else:
-        raise ValueError(f"unknown adapter kind {kind!r}")
+    cls = _adapter_class(kind)
+    kwargs = {"suite" if kind == "libero" else "task": key, **kwargs}
     check_types(cls, kwargs, f"gym.make kwarg of {cls.__name__}")
     return cls(**kwargs)
 

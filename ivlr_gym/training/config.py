@@ -195,9 +195,15 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.eval.policy_kwargs:  # now, not at the first evaluation thousands of steps in
             from ivlr_gym.entry_points import IVLR_POLICY, load_entry_point
-            from ivlr_gym.errors import check_kwargs
+            from ivlr_gym.errors import check_kwargs, check_types
 
-            check_kwargs(load_entry_point(IVLR_POLICY), self.eval.policy_kwargs, "eval.policy_kwargs")
+            policy = load_entry_point(IVLR_POLICY)
+            check_kwargs(policy, self.eval.policy_kwargs, "eval.policy_kwargs")
+            check_types(policy, self.eval.policy_kwargs, "eval.policy_kwargs")
+        if self.eval.env:  # the validation env is made at the first evaluation: its kwargs are checked now
+            from ivlr_gym.registration import check_make_kwargs
+
+            check_make_kwargs(self.eval.env, self.eval.env_kwargs, "eval.env_kwargs")
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
