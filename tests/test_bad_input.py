@@ -420,3 +420,12 @@ def test_a_record_glued_to_a_torn_one_by_an_older_version_is_recovered(tmp_path,
     rerun = CountingPolicy()
     run_fake(tmp_path, policy=rerun, episodes=2)
     assert rerun.resets == 0 and not [w for w in recwarn if "unreadable" in str(w.message)]
+
+
+def test_ivlr_policy_kwargs_are_part_of_the_identity():
+    from ivlr_gym.evaluation.runner import policy_settings
+    from policies.ivlr import IVLRPolicy
+
+    assert policy_settings(IVLRPolicy.from_pretrained(SHIPPED / "no_trace")) == {}
+    tuned = IVLRPolicy.from_pretrained(SHIPPED / "no_trace", n_action_steps=4, temperature=0.5)
+    assert policy_settings(tuned) == {"n_action_steps": 4, "temperature": 0.5}
