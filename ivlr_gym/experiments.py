@@ -39,7 +39,13 @@ class Setting:
     stress: tuple[str, ...] = ()
     needs_trace: bool = False
     """Meaningless for a policy that reads no trace (its cell is left empty)."""
+    trace_source: str = "self"
+    """The trace the policy acts on (:attr:`ivlr_gym.EvalConfig.trace_source`): its own, or the
+    scripted expert's pseudo-trace of the same episode (``oracle``: the ceiling of a perfect planner)."""
 
+
+ORACLE_SETTING = Setting("oracle_trace", needs_trace=True, trace_source="oracle")
+"""The base protocol acting on the oracle trace: beside each trace variant's base cell in Table 3."""
 
 DEFAULT_SETTINGS = (
     Setting("base"),
@@ -47,9 +53,10 @@ DEFAULT_SETTINGS = (
     Setting("trace_mask_text_30", ("trace_mask:rate=0.3,mode=text",), needs_trace=True),
     Setting("trace_mask_visual_30", ("trace_mask:rate=0.3,mode=visual",), needs_trace=True),
     Setting("stale_trace", ("stale_trace",)),
+    ORACLE_SETTING,
 )
 """The paper's stress tests (2 cm end-effector perturbation, 30 % trace masking in text and in
-visual mode) and the stale trace beyond it."""
+visual mode), the stale trace beyond it, and the oracle-trace ceiling."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +118,8 @@ def expert_for(env_id: str) -> str | None:
         return "maniskill-expert"
     if env_id.startswith("IVLR-Libero"):
         return "libero-expert"
+    if env_id.startswith("IVLR-SimplerWidowX-"):
+        return "simpler-expert"
     return None
 
 
@@ -126,6 +135,8 @@ def cell_folder(root: Path, row: Row, env_id: str, setting: Setting, seed: int, 
         "stress": [StressSpec.parse(s).describe() for s in setting.stress],
         "seed": seed,
     }
+    if setting.trace_source != "self":  # older cells keep their folders
+        key["trace_source"] = setting.trace_source
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return root / _slug(env_id) / _slug(row.name) / f"{setting.name}-{digest}"
 
@@ -171,6 +182,7 @@ def run_grid(
                     result = ivlr_gym.evaluate(
                         policy, env, episodes=episodes, seed=seed, out_dir=folder, workers=workers,
                         shard=shard, stress=list(setting.stress), progress=progress, on_error="record",
+                        trace_source=setting.trace_source,
                         env_kwargs=kwargs if isinstance(env, str) else None,
                     )  # fmt: skip
                     cells.append(summarise(result, row, env_id, setting, folder, variant))
@@ -429,16 +441,20 @@ def suites_table(cells: Sequence[Cell], setting: str = "base") -> str:
 
 def ablation_table(cells: Sequence[Cell], setting: str = "base") -> str:
     """Table 3: the IVLR trace variants side by side (rows in the paper's order; replicate
-    groups as one row each)."""
-    ivlr = [c for c in cells if c.kind == "ivlr" and c.setting == setting]
+    groups as one row each); where oracle-trace cells exist, each env's column gets its
+    oracle-trace column beside it (the ceiling a perfect planner would give the same decoder)."""
+    ivlr = [c for c in cells if c.kind == "ivlr" and c.setting in (setting, ORACLE_SETTING.name)]
     order = {v: i for i, v in enumerate(TRACE_VARIANTS)}
     entries = sorted(_entries(ivlr), key=lambda e: order.get(e.variant or "", 99))
     envs = _ordered([c.env_id for c in ivlr])
+    columns = [(e, setting, _short(e)) for e in envs]
+    if any(c.setting == ORACLE_SETTING.name for c in ivlr):
+        columns = [col for e in envs for col in ((e, setting, _short(e)), (e, ORACLE_SETTING.name, f"{_short(e)} (oracle trace)"))]
     table = _Table(ivlr)
-    lines = ["| Variant | Trace | " + " | ".join(_short(e) for e in envs) + " |", "|---|---" + "|---" * len(envs) + "|"]
+    lines = ["| Variant | Trace | " + " | ".join(c[2] for c in columns) + " |", "|---|---" + "|---" * len(columns) + "|"]
     for entry in entries:
         trace = {"full": "text + keyframes", "text_only": "text", "vision_only": "keyframes", "no_trace": "none"}.get(entry.variant or "", "?")
-        lines.append(f"| {entry.label} | {trace} | " + " | ".join(table.text(entry, e, setting) for e in envs) + " |")
+        lines.append(f"| {entry.label} | {trace} | " + " | ".join(table.text(entry, e, s) for e, s, _ in columns) + " |")
     lines += _note(entries)
     missing = [v for v in TRACE_VARIANTS if v not in {c.variant for c in ivlr}]
     if missing:

@@ -30,7 +30,7 @@ def test_quick_run_prints_the_papers_tables(tmp_path, capsys):
     spec.loader.exec_module(script)
     full = ROOT / "checkpoints/pushcube/full"
     out = tmp_path / "cmp"
-    args = ["--checkpoint", str(full), "--quick", "--settings", "base,trace_mask_visual_30", "--out", str(out), "--no-progress"]
+    args = ["--checkpoint", str(full), "--quick", "--settings", "base,trace_mask_visual_30,oracle_trace", "--out", str(out), "--no-progress"]
     assert script.main(args) == 0
     text = capsys.readouterr().out
     main = table_cells(text, "### Main results")
@@ -38,6 +38,8 @@ def test_quick_run_prints_the_papers_tables(tmp_path, capsys):
     assert all(CELL.match(r[1]) and r[1].endswith("n=2") for r in main)
     ablation = table_cells(text, "### Ablation")
     assert ablation[0][:2] == ["IVLR-full", "text + keyframes"] and CELL.match(ablation[0][2])
+    header = text.split("### Ablation", 1)[1].split("\n| ", 1)[1].split("\n", 1)[0]
+    assert "(oracle trace)" in header and CELL.match(ablation[0][3])  # the ceiling beside the base cell
     stress = {r[0]: r[1:] for r in table_cells(text, "### Stress tests")}
     assert CELL.match(stress["IVLR-full"][1]) and "Δ" in stress["IVLR-full"][1]
     assert stress["random"][1] == "–"  # masking a trace nobody reads is not a result
