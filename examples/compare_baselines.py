@@ -66,12 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[ex.Row] = []
     hint = None
     expanded = ex.expand_checkpoints(checkpoints)
-    sizes = {g: sum(1 for _, h, _ in expanded if h == g) for _, g, _ in expanded}
     labels: dict[str, str] = {}  # replicate group folder → its row label
     for ckpt, group, train_seed in expanded:
         policy = IVLRPolicy.from_pretrained(ckpt)
         hint = hint or policy.model.env_hint
-        if group is None or sizes[group] < 2:  # one seed alone is an ordinary row
+        if group is None:  # a seed<N> run stays in its replicate group even alone: its cells keep their folders
             rows.append(ex.Row(policy.name, "ivlr", ckpt, kind="ivlr"))
             continue
         if group not in labels:

@@ -172,8 +172,8 @@ def run_grid(
             for row in rows:
                 policy = row.build()
                 _warn_if_selected_on(policy, seed, log)
-                reads_trace = hasattr(policy, "generate_trace")
                 variant = getattr(getattr(getattr(policy, "model", None), "config", None), "variant", None)
+                reads_trace = hasattr(policy, "generate_trace") and variant != "no_trace"  # no_trace ignores any trace
                 for setting in settings:
                     if setting.needs_trace and not reads_trace:
                         continue
@@ -391,7 +391,7 @@ def _entries(cells: Sequence[Cell]) -> list[_Entry]:
             out[key].members.append(c.row)
     for e in out.values():
         if e.group:
-            e.label = f"{e.label} ({len(e.members)} seeds)"
+            e.label = f"{e.label} ({len(e.members)} seed{'s' if len(e.members) > 1 else ''})"
     return list(out.values())
 
 
