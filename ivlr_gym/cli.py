@@ -6,6 +6,7 @@ import argparse
 import importlib
 import json
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -64,8 +65,15 @@ def parse_tasks(text: str | None) -> list[int] | None:
         raise ValueError(f"--tasks expects comma-separated task ids such as 0,3, got {text!r}") from None
 
 
+LOOKS_LIKE_JSON = re.compile(r"^\s*([\[{\"]|[-+]?\.?\d)")
+"""A value that starts like a JSON number, list, object or string: it must parse as one."""
+
+
 def parse_env_kwargs(pairs: Sequence[str] | None, flag: str = "--env-kwarg") -> dict[str, Any]:
-    """``["task_id=3", "image_size=224"]`` → {"task_id": 3, "image_size": 224} (JSON values, else str)."""
+    """``["task_id=3", "image_size=224", "stage=stand-in"]`` → {"task_id": 3, "image_size": 224,
+    "stage": "stand-in"}: JSON values; a bare word is a string. A value that starts like a number,
+    list, object or quoted string but is not valid JSON (``0,5``, ``[64``, ``1e``) is an error —
+    never silently a string."""
     import json
 
     out: dict[str, Any] = {}
@@ -75,7 +83,9 @@ def parse_env_kwargs(pairs: Sequence[str] | None, flag: str = "--env-kwarg") -> 
             raise SystemExit(f"{flag} expects key=value, got {pair!r}")
         try:
             out[key] = json.loads(value)
-        except json.JSONDecodeError:
+        except json.JSONDecodeError as exc:
+            if LOOKS_LIKE_JSON.match(value):
+                raise ValueError(f"{flag} {pair!r}: {value!r} is not valid JSON ({exc.msg}); quote text as '\"...\"'") from None
             out[key] = value
     return out
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -232,21 +233,41 @@ class ManiSkillExpert(ChunkedPolicy):
         replay.state = harness.get_state_dict()
         solve = self._solver()
         best: Plan | None = None
-        for _ in range(max(1, self.attempts)):
+        errors: list[str] = []
+        for attempt in range(max(1, self.attempts)):
             replay.reset(seed=seed)
             self._check_same_state(harness, replay.unwrapped)
             try:
                 with _screw_falls_back_to_rrt(), contextlib.redirect_stdout(io.StringIO()):
                     solve(replay, seed=seed, debug=False, vis=False)
-            except Exception:  # noqa: BLE001  (a planner failure must not end the episode)
-                pass
+            except Exception as exc:  # noqa: BLE001  (a planner failure must not end the episode: recorded)
+                errors.append(f"attempt {attempt + 1}: {type(exc).__name__}: {exc}")
             plan = replay.plan
             plan.success = to_bool(replay.unwrapped.evaluate()["success"])
             if best is None or (plan.success and not best.success) or len(best) == 0:
                 best = plan
             if plan.success:
                 break
+        self._planner_errors = errors
+        if not best.success:
+            reason = "; ".join(errors) if errors else (
+                "the motion planner raised nothing, but its plan does not reach the task's success in the planning env"
+            )
+            self.failure = f"{self._env.backend_id} seed {seed}: {reason}"
+            warnings.warn(f"ManiSkillExpert planning failed: {self.failure}", RuntimeWarning, stacklevel=2)
         return best
+
+    def episode_extra(self) -> dict[str, Any]:
+        """What this episode's record carries about the expert (``evaluate`` merges it into the
+        record's ``extra``): ``expert_failure`` — why the planner failed (the exception text of
+        each attempt, or that the plan misses the goal) — and ``expert_planner_errors`` when an
+        attempt raised before another one succeeded. Empty when planning went through."""
+        extra: dict[str, Any] = {}
+        if self.failure:
+            extra["expert_failure"] = self.failure
+        elif self._planner_errors:
+            extra["expert_planner_errors"] = list(self._planner_errors)
+        return extra
 
     @staticmethod
     def _check_same_state(harness, twin) -> None:
@@ -258,6 +279,9 @@ class ManiSkillExpert(ChunkedPolicy):
     # ---- acting ---------------------------------------------------------------------------
     def _reset_episode(self, seed: int | None) -> None:
         self.plan = None
+        self.failure: str | None = None
+        """Why this episode's plan failed (None: it reached success in the planning env)."""
+        self._planner_errors: list[str] = []
         self._ptr = 0
         self._waited = 0
         self._grasp: tuple[np.ndarray, Rotation] | None = None

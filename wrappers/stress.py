@@ -18,6 +18,7 @@ same whichever worker or shard runs it.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -294,9 +295,14 @@ class StressSpec:
 
 
 def _value(text: str) -> Any:
+    """A stress parameter's value: int, float, true/false/none, else a word (``mode=visual``);
+    something that starts like a number but is not one (``rate=0,3``, ``rate=.3x``) is an error
+    naming it, never a string."""
     for cast in (int, float):
         try:
             return cast(text)
         except ValueError:
             pass
+    if re.match(r"^[-+]?\.?\d", text):
+        raise ValueError(f"stress parameter value {text!r} starts like a number but is not one")
     return {"true": True, "false": False, "none": None}.get(text.lower(), text)

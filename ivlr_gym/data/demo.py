@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Sequence
@@ -622,7 +623,7 @@ def _read_maniskill(
     meta, episodes = _maniskill_episodes(path, f)
     env_info = meta.get("env_info") or {}
     env_id = str(env_info.get("env_id", ""))
-    instruction = str(meta.get("instruction") or _default_instruction(env_id))
+    instruction = str(meta.get("instruction") or _default_instruction(env_id, path))
     wanted = None if ids is None else set(ids)
     demos = []
     for name, ep in episodes:
@@ -669,11 +670,19 @@ def _read_maniskill(
     return demos
 
 
-def _default_instruction(env_id: str) -> str:
-    if not env_id:
+def _default_instruction(env_id: str, path: Path) -> str:
+    """The harness instruction of a ManiSkill trajectory file's task; a file whose JSON names no
+    instruction and no task the harness knows gets "" with a warning naming the file — a demo
+    never loses its instruction silently."""
+    from ivlr_gym.envs.maniskill import INSTRUCTIONS  # numpy-only; the simulator loads only in make
+
+    instruction = INSTRUCTIONS.get(env_id)
+    if instruction is None:
+        warnings.warn(
+            f"{path}: no 'instruction' in its JSON and env_id {env_id or '(none recorded)'!r} is not a task the "
+            f"harness knows ({', '.join(sorted(INSTRUCTIONS))}); its demos get an empty instruction",
+            UserWarning,
+            stacklevel=3,
+        )
         return ""
-    try:  # numpy-only module; the simulator is imported only when an env is made
-        from ivlr_gym.envs.maniskill import INSTRUCTIONS
-    except Exception:  # pragma: no cover - the adapter module failed to import
-        return ""
-    return INSTRUCTIONS.get(env_id, "")
+    return instruction

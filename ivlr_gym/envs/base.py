@@ -144,6 +144,13 @@ class SuiteEnv(gym.Env):
     def num_tasks(self) -> int:
         return len(self.task_names)
 
+    @property
+    def control_freq(self) -> float:
+        """Control steps per second (one action per step), the rate an episode's video plays at.
+        Adapters read it from their backend (LIBERO 20 Hz, ManiSkill tabletop 20 Hz, Bridge
+        WidowX 5 Hz); an adapter without one uses ``metadata["render_fps"]``."""
+        return float(self.metadata["render_fps"])
+
     def request_images(self, on: bool) -> None:
         """Render cameras on the following steps (True) or skip them (False)."""
         self._render_next = bool(on)

@@ -36,7 +36,9 @@ in [-1, 1] (the controller scales by 0.05 m and 0.5 rad), gripper −1 open / +1
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,6 +47,17 @@ import numpy as np
 from ivlr_gym.contract import quat_to_axis_angle
 from ivlr_gym.envs.base import EpisodeSpec, ObjectLayout, SuiteEnv
 from ivlr_gym.envs.renderers import ensure_mujoco_gl
+
+
+logger = logging.getLogger(__name__)
+
+
+def harmless_close_error(exc: BaseException) -> bool:
+    """Whether an error of robosuite's ``close`` is the known-harmless kind: PyOpenGL's EGL/GL
+    errors while the offscreen context is torn down (the context is gone either way), or any
+    error while the interpreter is finalising (module globals already cleared). Anything else is
+    logged by :meth:`LiberoEnv.close`."""
+    return sys.is_finalizing() or type(exc).__module__.split(".")[0] == "OpenGL"
 
 
 @dataclass(frozen=True)
@@ -186,6 +199,11 @@ class LiberoEnv(SuiteEnv):
         if self._sim is None:
             raise RuntimeError("no LIBERO task is loaded yet: call reset() first")
         return self._sim
+
+    @property
+    def control_freq(self) -> float:
+        """robosuite's control frequency of the loaded task (LIBERO: 20 Hz)."""
+        return float(self.backend.env.control_freq)
 
     def _set_camera_observables(self, on: bool) -> None:
         observables = self._sim.env._observables
@@ -435,7 +453,8 @@ class LiberoEnv(SuiteEnv):
         if self._sim is not None:
             try:
                 self._sim.close()
-            except Exception:  # robosuite's EGL teardown may raise on interpreter exit
-                pass
+            except Exception as exc:  # noqa: BLE001  (only the known-harmless ones stay quiet)
+                if not harmless_close_error(exc):
+                    logger.warning("closing LIBERO task %s raised %s: %s", self._sim_task, type(exc).__name__, exc)
             self._sim = None
             self._sim_task = None

@@ -229,6 +229,11 @@ class ManiSkillEnv(SuiteEnv):
         """The unwrapped ManiSkill ``BaseEnv`` (batched torch API, one env)."""
         return self._ms
 
+    @property
+    def control_freq(self) -> float:
+        """The task's own control frequency (20 Hz tabletop, 5 Hz Bridge twins)."""
+        return float(self.backend.control_freq)
+
     def _instruction(self, task_id: int) -> str:
         return self._task_instruction
 

@@ -85,6 +85,24 @@ def prepare_env(env: gym.Env, policy: Any, stress: tuple[StressTest, ...] = (), 
     return env
 
 
+SUCCESS_KEYS = ("success", "success_once", "success_now")
+"""What every adapter's step info must hold (``SuiteEnv.step`` writes them): the episode's
+success under the suite's rule, whether any step succeeded, and the last step's success."""
+
+
+def success_info(info: dict[str, Any], base: Any) -> dict[str, Any]:
+    """The last step's success keys; an adapter (or a wrapper) that drops one is an error naming
+    it — never a silent 0 in the table."""
+    missing = [k for k in SUCCESS_KEYS if k not in info]
+    if missing:
+        raise KeyError(
+            f"{type(base).__name__} (suite {getattr(base, 'suite', '?')!r}) returned step info without "
+            f"{', '.join(missing)}; every ivlr_gym adapter's step() must report {', '.join(SUCCESS_KEYS)} "
+            "(SuiteEnv.step does: does a wrapper replace info?)"
+        )
+    return {k: info[k] for k in SUCCESS_KEYS}
+
+
 def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig, env_id: str) -> EpisodeRecord:
     """Roll out one episode of the protocol; images are rendered only when someone reads them."""
     base: SuiteEnv = env.unwrapped
@@ -107,6 +125,7 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
         done = terminated or truncated
         if config.video:
             frames.append(_frame(obs))
+    success_keys = success_info(info, base)
     record = EpisodeRecord(
         env_id=env_id,
         suite=base.suite,
@@ -114,11 +133,11 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
         task_name=base.task_name,
         episode=spec.episode,
         seed=spec.seed,
-        success=bool(info.get("success", False)),
+        success=bool(success_keys["success"]),
         length=steps,
         grasp=info.get("grasp"),
-        success_once=bool(info.get("success_once", info.get("success", False))),
-        success_at_end=bool(info.get("success_now", info.get("success", False))),
+        success_once=bool(success_keys["success_once"]),
+        success_at_end=bool(success_keys["success_now"]),
         success_rule=getattr(base, "success_rule", None),
         trace_seconds=trace_seconds,
         policy_ms_per_step=1000.0 * policy_seconds / max(steps, 1),
@@ -129,6 +148,9 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
     )
     if info.get("stress"):
         record.extra["stress"] = info["stress"]
+    extra = getattr(policy, "episode_extra", None)  # e.g. why a scripted expert's planner failed
+    if extra is not None:
+        record.extra.update(extra())
     torch = sys.modules.get("torch")  # a torch policy's closed loop can change with the thread count
     if torch is not None:
         record.extra["torch_threads"] = torch.get_num_threads()
@@ -137,7 +159,7 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
         if config.video and frames:
             import imageio.v2 as imageio
 
-            imageio.mimsave(f"{stem}.mp4", frames, fps=20, macro_block_size=1)
+            imageio.mimsave(f"{stem}.mp4", frames, fps=base.control_freq, macro_block_size=1)  # real time
             record.video = f"{stem.name}.mp4"
         if config.storyboard and (trace is not None or "oracle_trace" in reset_info):
             rows = storyboard_rows(reset_info, config.trace_source)

@@ -13,6 +13,7 @@ import json
 import math
 import os
 import signal
+import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -423,11 +424,16 @@ class _StopFlag:
     def __init__(self) -> None:
         self.requested = False
         self._old = {}
+        if threading.current_thread() is not threading.main_thread():
+            warnings.warn(
+                "training runs off the main thread, where Python cannot install signal handlers: "
+                "SIGTERM/Ctrl-C will not save a checkpoint before stopping (the last periodic one stays)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return
         for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
-                self._old[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread
-                pass
+            self._old[sig] = signal.signal(sig, self._handle)
 
     def _handle(self, signum, frame) -> None:
         if self.requested and signum == signal.SIGINT:
