@@ -46,6 +46,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--settings", default=",".join(s.name for s in ex.DEFAULT_SETTINGS),
                    help=f"comma-separated subset of {[s.name for s in ex.DEFAULT_SETTINGS]}")  # fmt: skip
     p.add_argument("--episodes", type=int, default=50, help="episodes per cell")
+    p.add_argument("--oracle-episodes", type=int, default=None,
+                   help="episodes of the oracle_trace cells (default --episodes; the expert plays each one first)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="2 episodes per cell: a smoke run of the whole grid")
     p.add_argument("--no-expert", action="store_true", help="leave out the scripted-expert row")
     p.add_argument("--no-random", action="store_true", help="leave out the random row")

@@ -205,16 +205,28 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
     trace, _ = model.generate_trace(instruction, ctx8.obs0, generator=torch.Generator().manual_seed(0), max_stages=8)
     gen_s = time.perf_counter() - start
     rows.append(("trace generation, tiny preset (8 stages max)",
-                 {"seconds": gen_s, "stages": float(len(trace)), "flow_steps": float(model.config.flow_steps), "ratio": float("nan")}))
-    rows.append(("closed-loop actions/s, tiny preset (K = 8 per decode)",
-                 {"decode_ms": 1e3 * t8, "ratio": model.config.chunk_size / t8}))
+                 {"seconds": gen_s, "stages": float(len(trace)), "flow_steps": float(model.config.flow_steps),
+                  "ratio": float("nan")}))
+    rows.append(
+        (
+            "closed-loop actions/s, tiny preset (K = 8 per decode)",
+            {"decode_ms": 1e3 * t8, "ratio": model.config.chunk_size / t8},
+        )
+    )
     for name in ("tiny", "showo2-1.5b"):
         counts = count_parameters_meta(preset(name), vocab_size=len(tok) if name == "tiny" else None)
-        rows.append((f"parameters, {name} preset (millions)", {k: v / 1e6 for k, v in counts.items() if k != "total"} | {"ratio": counts["total"] / 1e6}))
+        rows.append(
+            (
+                f"parameters, {name} preset (millions)",
+                {k: v / 1e6 for k, v in counts.items() if k != "total"} | {"ratio": counts["total"] / 1e6},
+            )
+        )
     return rows
 
 
-def bench_collect(task_id: int = 0, pairs: int = 2, per_block: int = 2, image_size: int = 128, workers: int = 2) -> dict[str, float]:
+def bench_collect(
+    task_id: int = 0, pairs: int = 2, per_block: int = 2, image_size: int = 128, workers: int = 2
+) -> dict[str, float]:
     """LIBERO-Long demos/hour with both cameras: render every step while acting (live) vs act
     camera-free and render the stored states in worker processes (deferred, overlapped with the
     next episode's acting). Blocks of ``per_block`` init states alternate the order; the
@@ -281,7 +293,10 @@ def _first_state(env: Any, task_id: int) -> np.ndarray:
 
 
 def bench_latency(
-    presets: Sequence[str] = ("tiny",), devices: Sequence[str] | None = None, checkpoint: str | None = None, repeats: int = 3
+    presets: Sequence[str] = ("tiny",),
+    devices: Sequence[str] | None = None,
+    checkpoint: str | None = None,
+    repeats: int = 3,
 ) -> list[tuple[str, dict[str, float]]]:
     """The paper's latency paragraph (§4.5: ≈ 10 s trace generation, then 10 Hz): per preset
     and device, the seconds to generate a full trace, the time to the first action (trace +
@@ -362,7 +377,11 @@ def main(what: str, args: Any) -> int:
     if what == "train":
         from ivlr_gym.bench_train import bench_train
 
-        _print_rows(bench_train(args.demos or "demos/stackcube/stackcube_64.hdf5", pairs=args.pairs, memory_demos=args.memory_demos))
+        _print_rows(
+            bench_train(
+                args.demos or "demos/stackcube/stackcube_64.hdf5", pairs=args.pairs, memory_demos=args.memory_demos
+            )
+        )
         return 0
     if what == "lerobot":
         from ivlr_gym.bench_lerobot import bench_lerobot
@@ -381,9 +400,19 @@ def main(what: str, args: Any) -> int:
     if what != "env":
         raise SystemExit(f"unknown benchmark {what!r}")
     rows: list[tuple[str, dict[str, float]]] = []
-    rows.append(("overhead ManiSkill StackCube (state)", bench_overhead("IVLR-ManiSkill-StackCube-v0", args.steps, pairs=16, wrist=False)))
+    rows.append(
+        (
+            "overhead ManiSkill StackCube (state)",
+            bench_overhead("IVLR-ManiSkill-StackCube-v0", args.steps, pairs=16, wrist=False),
+        )
+    )
     if not args.skip_libero:
-        rows.append(("overhead LIBERO-Long task 0 (no cameras)", bench_overhead("IVLR-LiberoLong-v0", min(args.steps, 60), pairs=8, task_id=0)))
+        rows.append(
+            (
+                "overhead LIBERO-Long task 0 (no cameras)",
+                bench_overhead("IVLR-LiberoLong-v0", min(args.steps, 60), pairs=8, task_id=0),
+            )
+        )
         rows.append(("render on demand LIBERO-Long (1/8 vs 1/1)", bench_render_on_demand(min(args.steps, 80))))
     if not args.skip_parallel:
         rows.append(("parallel eval ManiSkill PickCube, steady state (2 vs 1 workers)", bench_parallel(args.episodes)))

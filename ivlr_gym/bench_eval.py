@@ -131,10 +131,10 @@ def bench_eval_env(
     """
     import gymnasium as gym
 
-    from ivlr_gym.registration import register_envs
     from ivlr_gym.entry_points import IVLR_POLICY, load_entry_point
     from ivlr_gym.evaluation import evaluate
     from ivlr_gym.evaluation.runner import prepare_env
+    from ivlr_gym.registration import register_envs
 
     register_envs()
     kwargs = {**EVAL_ENVS.get(env_id, {}), **make_kwargs}
@@ -152,7 +152,10 @@ def bench_eval_env(
     out_dir = tempfile.mkdtemp(prefix="ivlr-bench-eval-")
     try:
         t0 = time.perf_counter()
-        result = evaluate(policy, env, episodes=episodes, seed=seed, out_dir=out_dir, storyboard=True, video=video, progress=False, on_error="raise")
+        result = evaluate(
+            policy, env, episodes=episodes, seed=seed, out_dir=out_dir, storyboard=True, video=video,
+            progress=False, on_error="raise",
+        )  # fmt: skip
         wall = time.perf_counter() - t0
     finally:
         timer.restore()
@@ -190,7 +193,8 @@ def print_eval(rows: list[tuple[str, dict[str, Any]]]) -> None:
     for env_id, r in rows:
         per = r["per_episode_s"]
         cells = " | ".join(f"{per[p]:.3f}" for p in PARTS)
-        print(f"| {env_id} | {r['episodes']} × {r['steps'] / max(r['episodes'], 1):.0f} | {per['wall']:.3f} | {cells} | "
+        steps = r["steps"] / max(r["episodes"], 1)
+        print(f"| {env_id} | {r['episodes']} × {steps:.0f} | {per['wall']:.3f} | {cells} | "
               f"**{r['ratio']:.3f}** ({r['ratio_without_reset']:.3f}) |")  # fmt: skip
     for env_id, r in rows:
         print(f"{env_id}: {r['calls']['rendering']} render calls, {r['ms_per_render_call']:.1f} ms each; "
@@ -230,16 +234,20 @@ def profile_maniskill_render(image_size: int = 64, repeats: int = 10, wrist: boo
 
     # the adapter's render vs ManiSkill's own sensor path (what the adapter called before the
     # wrist camera drew without its housing): same frames, ABBA pairs
-    per = lambda fn: (lambda: _median_ms(fn, 2) / 1e3)  # noqa: E731
+    per = lambda fn: lambda: _median_ms(fn, 2) / 1e3  # noqa: E731
     old, new, ratio = paired(per(ms._get_obs_sensor_data), per(base._render), pairs=max(2, repeats // 2))
     out.update(maniskill_sensor_path_ms=1e3 * old, adapter_render_ms=1e3 * new, adapter_vs_maniskill_ratio=ratio)
-    out["update_render_ms"] = _median_ms(lambda: scene.update_render(update_sensors=True, update_human_render_cameras=False), repeats)
+    out["update_render_ms"] = _median_ms(
+        lambda: scene.update_render(update_sensors=True, update_human_render_cameras=False), repeats
+    )
     for i, cam in enumerate(cams):
         out[f"cam{i}_take_picture_ms"] = _median_ms(cam.camera.take_picture, repeats)
         textures = [t for t, mods in names[i].items() if "rgb" in mods]
         out[f"cam{i}_get_picture_ms"] = _median_ms(lambda cam=cam, t=textures: cam.camera.get_picture(t), repeats)
         data = cam.get_obs(position=False, segmentation=False)
-        out[f"cam{i}_to_numpy_ms"] = _median_ms(lambda d=data: np.ascontiguousarray(d["rgb"][0].cpu().numpy(), dtype=np.uint8), repeats)
+        out[f"cam{i}_to_numpy_ms"] = _median_ms(
+            lambda d=data: np.ascontiguousarray(d["rgb"][0].cpu().numpy(), dtype=np.uint8), repeats
+        )
         out[f"cam{i}_get_obs_ms"] = _median_ms(lambda cam=cam: cam.get_obs(position=False, segmentation=False), repeats)
     housing = [b for b, _ in base._wrist_housing()]
     for i, cam in enumerate(cams):
@@ -252,7 +260,9 @@ def profile_maniskill_render(image_size: int = 64, repeats: int = 10, wrist: boo
     for sub in scene.sub_scenes:
         for body in sub.render_system.render_bodies:
             name = body.entity.name if body.entity is not None else "?"
-            tris[name] = tris.get(name, 0) + sum(len(p.get_triangles()) for s in body.render_shapes for p in getattr(s, "parts", []))
+            tris[name] = tris.get(name, 0) + sum(
+                len(p.get_triangles()) for s in body.render_shapes for p in getattr(s, "parts", [])
+            )
     out["scene_triangles_k"] = sum(tris.values()) / 1e3
     out["housing_triangles_k"] = tris.get(base.WRIST_MOUNT_HIDDEN, 0) / 1e3
     shader = cams[0].config.shader_config
@@ -272,8 +282,8 @@ def profile_libero_render(image_size: int = 128, repeats: int = 10) -> dict[str,
     import gymnasium as gym
     import mujoco
 
-    from ivlr_gym.registration import register_envs
     from ivlr_gym.envs.libero import CAMERAS
+    from ivlr_gym.registration import register_envs
 
     register_envs()
     env = gym.make("IVLR-LiberoLong-v0", task_id=0, image_size=image_size)
@@ -292,7 +302,8 @@ def profile_libero_render(image_size: int = 128, repeats: int = 10) -> dict[str,
         viewport = mujoco.MjrRect(0, 0, w, h)
         m, d = sim.model._model, sim.data._data
         out[f"{key}_update_scene_ms"] = _median_ms(
-            lambda: mujoco.mjv_updateScene(m, d, ctx.vopt, ctx.pert, ctx.cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn), repeats
+            lambda: mujoco.mjv_updateScene(m, d, ctx.vopt, ctx.pert, ctx.cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn),
+            repeats,
         )
         out[f"{key}_mjr_render_ms"] = _median_ms(lambda: mujoco.mjr_render(viewport, ctx.scn, ctx.con), repeats)
         rgb = np.empty((h, w, 3), np.uint8)
@@ -311,7 +322,9 @@ def profile_libero_render(image_size: int = 128, repeats: int = 10) -> dict[str,
         out[f"{flag.lower()}s_on"] = float(was)
         ctx.scn.flags[f] = 0
         try:
-            out[f"wrist_image_mjr_render_without_{flag.lower()}s_ms"] = _median_ms(lambda: mujoco.mjr_render(viewport, ctx.scn, ctx.con), repeats)
+            out[f"wrist_image_mjr_render_without_{flag.lower()}s_ms"] = _median_ms(
+                lambda: mujoco.mjr_render(viewport, ctx.scn, ctx.con), repeats
+            )
         finally:
             ctx.scn.flags[f] = was
     zero = np.zeros(7, np.float32)

@@ -53,11 +53,17 @@ def bench_decode(n_demos: int = 6, pairs: int = 6) -> list[tuple[str, dict[str, 
         times = sorted(decode() for _ in range(pairs))
         size = demos[0].obs["agentview_rgb"].shape[1]
         rows = [(f"decode one mp4 camera stream ({size} px, AV1, {frames} frames), frames/s",
-                 {"frames": float(frames), "seconds": times[len(times) // 2], "ratio": frames / times[len(times) // 2]})]  # fmt: skip
+                 {"frames": float(frames), "seconds": times[len(times) // 2],
+                  "ratio": frames / times[len(times) // 2]})]  # fmt: skip
         t_h5 = lambda: _timed(lambda: read_demos(h5))  # noqa: E731
         t_lr = lambda: _timed(lambda: read_lerobot(root))  # noqa: E731
         a, b, ratio = paired(t_h5, t_lr, pairs=pairs)
-        rows.append(("read all demos (2 cameras + tables), LeRobot folder vs HDF5 (s)", {"hdf5_s": a, "lerobot_s": b, "ratio": ratio}))
+        rows.append(
+            (
+                "read all demos (2 cameras + tables), LeRobot folder vs HDF5 (s)",
+                {"hdf5_s": a, "lerobot_s": b, "ratio": ratio},
+            )
+        )
         return rows
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -80,7 +86,9 @@ def bench_training(demos: str, pairs: int = 6, steps: int = 4) -> list[tuple[str
     from ivlr_gym.training.loop import build_dataset, build_model, make_loader
 
     if not Path(demos).is_file() or not default_traces_path(demos).is_file():
-        raise SystemExit(f"{demos} (with traces.jsonl beside it) is needed: ivlr-gym collect … && ivlr-gym traces build {demos}")
+        raise SystemExit(
+            f"{demos} (with traces.jsonl beside it) is needed: ivlr-gym collect … && ivlr-gym traces build {demos}"
+        )
     tmp = Path(tempfile.mkdtemp(prefix="ivlr-bench-lerobot-train-"))
     try:
         root = write_lerobot(tmp / "lerobot", read_demos(demos))

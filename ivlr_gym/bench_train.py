@@ -52,7 +52,9 @@ def _reference_samples(dataset, plans, demos_path: str, limit: int) -> list:
     for plan in plans:
         ep = dataset.episodes[plan.episode]
         demo = read_demos(demos_path, keys=sorted(set(keys.values())), ids=[ep.demo_id])[0]
-        frames = {k: convert_frames(demo.obs[src], ep.convention, dataset.cfg.image_convention) for k, src in keys.items()}
+        frames = {
+            k: convert_frames(demo.obs[src], ep.convention, dataset.cfg.image_convention) for k, src in keys.items()
+        }
         keyframes = [None if k is None else frames["image"][k] for k in ep.keyframes]
         for t in plan.steps:
             samples.append(
@@ -68,13 +70,12 @@ def _reference_samples(dataset, plans, demos_path: str, limit: int) -> list:
 
 
 def bench_train(demos: str, pairs: int = 6, memory_demos: int = 500) -> list[tuple[str, dict[str, float]]]:
-    import torch
 
     from ivlr_gym.bench import paired
+    from ivlr_gym.model.sequence import collate
     from ivlr_gym.training.data import load_episodes
     from ivlr_gym.training.loop import build_dataset, build_model, make_loader
     from ivlr_gym.training.optim import make_optimizer
-    from ivlr_gym.model.sequence import collate
 
     if not Path(demos).is_file():
         raise SystemExit(
@@ -110,7 +111,8 @@ def bench_train(demos: str, pairs: int = 6, memory_demos: int = 500) -> list[tup
     a, b, ratio = paired(t_packed, t_reference, pairs=pairs)
     rows.append((
         "training samples/s, packed trainer vs per-sample compute_losses (tiny, both cameras)",
-        {"packed_sps": 1 / a, "per_sample_sps": 1 / b, "queries_per_row": float(cfg.data.queries_per_row), "ratio": ratio},
+        {"packed_sps": 1 / a, "per_sample_sps": 1 / b, "queries_per_row": float(cfg.data.queries_per_row),
+         "ratio": ratio},
     ))  # fmt: skip
     a, b, ratio = paired(t_packed, t_unpacked, pairs=pairs)
     rows.append(("training samples/s, packed vs the same rows unpacked (cached latents both)",

@@ -39,7 +39,9 @@ def load_policy(spec: str, checkpoint: str | None = None, kwargs: dict[str, Any]
             raise SystemExit(f"policy {spec!r} has no from_pretrained; --checkpoint goes with e.g. --policy ivlr")
         return cls.from_pretrained(checkpoint, **kwargs)
     if hasattr(cls, "from_pretrained") and spec == "ivlr":
-        raise SystemExit("--policy ivlr needs --checkpoint DIR (a folder written by save_pretrained or `ivlr-gym train`)")
+        raise SystemExit(
+            "--policy ivlr needs --checkpoint DIR (a folder written by save_pretrained or `ivlr-gym train`)"
+        )
     return cls(**kwargs)
 
 
@@ -49,7 +51,11 @@ def _check_policy_kwargs(spec: str, cls: type, kwargs: dict[str, Any], checkpoin
 
     from ivlr_gym.errors import check_kwargs, check_types
 
-    loader = set(inspect.signature(cls.from_pretrained).parameters) if checkpoint and hasattr(cls, "from_pretrained") else set()
+    loader = (
+        set(inspect.signature(cls.from_pretrained).parameters)
+        if checkpoint and hasattr(cls, "from_pretrained")
+        else set()
+    )
     own = {k: v for k, v in kwargs.items() if k not in loader}
     check_kwargs(cls, own, f"--policy-kwarg of policy {spec!r}")
     check_types(cls, own, f"--policy-kwarg of policy {spec!r}")
@@ -85,7 +91,9 @@ def parse_env_kwargs(pairs: Sequence[str] | None, flag: str = "--env-kwarg") -> 
             out[key] = json.loads(value)
         except json.JSONDecodeError as exc:
             if LOOKS_LIKE_JSON.match(value):
-                raise ValueError(f"{flag} {pair!r}: {value!r} is not valid JSON ({exc.msg}); quote text as '\"...\"'") from None
+                raise ValueError(
+                    f"{flag} {pair!r}: {value!r} is not valid JSON ({exc.msg}); quote text as '\"...\"'"
+                ) from None
             out[key] = value
     return out
 
@@ -109,7 +117,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     policies = [load_policy(args.policy, ckpt, kwargs) for ckpt in (args.checkpoint or [None])]
     hint = _env_hint(policies)
     env_id = args.env or (hint or {}).get("id") or DEFAULT_ENV
-    env_kwargs = {**((hint or {}).get("kwargs", {}) if hint and hint.get("id") == env_id else {}), **parse_env_kwargs(args.env_kwarg)}
+    env_kwargs = {
+        **((hint or {}).get("kwargs", {}) if hint and hint.get("id") == env_id else {}),
+        **parse_env_kwargs(args.env_kwarg),
+    }
     tasks = parse_tasks(args.tasks)
     results = []
     for policy in policies:
@@ -167,7 +178,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    for flag, value, low in (("-n", args.n, 1), ("--seed", args.seed, 0), ("--image-size", args.image_size, 8), ("--workers", args.workers, 1)):
+    for flag, value, low in (
+        ("-n", args.n, 1),
+        ("--seed", args.seed, 0),
+        ("--image-size", args.image_size, 8),
+        ("--workers", args.workers, 1),
+    ):
         if value < low:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
     check_output(args.out, "--out")
@@ -228,7 +244,10 @@ def _cmd_convert_lerobot(args: argparse.Namespace) -> int:
     )  # fmt: skip
     info = read_info(root).info
     cams = "PNG" if args.images else f"mp4 {args.codec}"
-    print(f"{info['total_episodes']} demos, {info['total_frames']} frames → {root} (LeRobotDataset v3.0, cameras as {cams})")
+    print(
+        f"{info['total_episodes']} demos, {info['total_frames']} frames → {root} "
+        f"(LeRobotDataset v3.0, cameras as {cams})"
+    )
     return 0
 
 
@@ -239,7 +258,9 @@ def _cmd_convert_showo2(args: argparse.Namespace) -> int:
         args.checkpoint, args.llm, vae=args.vae, variant=args.variant, semantic_heads=args.semantic_heads
     )
     out = model.save_pretrained(args.out)
-    print(f"Show-o2 {args.checkpoint} → {out} ({model.num_parameters() / 1e9:.3f} B parameters, variant {args.variant})")
+    print(
+        f"Show-o2 {args.checkpoint} → {out} ({model.num_parameters() / 1e9:.3f} B parameters, variant {args.variant})"
+    )
     return 0
 
 
@@ -248,7 +269,7 @@ def _cmd_traces_show(args: argparse.Namespace) -> int:
 
     check_output(args.out, "--out")
     jsonl = args.traces or default_traces_path(args.file)
-    (demo, trace), = load_traces(jsonl, args.file, ids=[args.demo])
+    ((demo, trace),) = load_traces(jsonl, args.file, ids=[args.demo])
     trace.storyboard(args.out)
     print(f"{demo.demo_id}: {len(trace)} stages → {args.out}")
     for i, stage in enumerate(trace.stages):
@@ -297,9 +318,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
             seeds = parse_seeds(args.seeds)
         except ValueError as exc:
             raise SystemExit(str(exc)) from exc
-        results = train_replicates(cfg, seeds, resume=args.resume, progress=not args.no_progress, parallel=args.parallel)
+        results = train_replicates(
+            cfg, seeds, resume=args.resume, progress=not args.no_progress, parallel=args.parallel
+        )
         for seed, result in zip(seeds, results):
-            print(f"seed {seed}: trained {result.step} steps → {result.last}" + (f" (best: {result.best})" if result.best else ""))
+            print(
+                f"seed {seed}: trained {result.step} steps → {result.last}"
+                + (f" (best: {result.best})" if result.best else "")
+            )
         return 0
     if args.parallel != 1:
         raise SystemExit("--parallel K runs K of the --seeds at once; give --seeds too (e.g. --seeds 0,1,2)")
@@ -330,8 +356,15 @@ def _add_data_commands(sub: Any) -> None:
 
     def build_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("file", help="demo .hdf5 or LeRobotDataset folder")
-        p.add_argument("--out", default=None, help="output .jsonl (default traces.jsonl beside the file, or inside the folder)")
-        p.add_argument("--lerobot-mapping", default=None, help="LeRobotDataset: a known mapping (lerobot-libero, openpi-libero) or a .json of LeRobotMapping fields (default: detected)")
+        p.add_argument(
+            "--out", default=None, help="output .jsonl (default traces.jsonl beside the file, or inside the folder)"
+        )
+        p.add_argument(
+            "--lerobot-mapping",
+            default=None,
+            help="LeRobotDataset: a known mapping (lerobot-libero, openpi-libero) or a .json of LeRobotMapping "
+            "fields (default: detected)",
+        )
         p.add_argument("--captioner", default=None, help="privileged (default) or vlm (needs --vlm-path)")
         p.add_argument("--vlm-path", default=None, help="local model folder of --captioner vlm (e.g. Qwen2.5-VL)")
         p.add_argument("--min-interval", type=int, default=None, help="UVD minimum stage length (frames)")
@@ -349,7 +382,9 @@ def _add_data_commands(sub: Any) -> None:
     sh.add_argument("--out", required=True, help="PNG path")
     sh.add_argument("--traces", default=None, help="traces .jsonl (default traces.jsonl beside the file)")
     sh.set_defaults(fn=_cmd_traces_show)
-    sc = trs.add_parser("score", help="score a checkpoint's own traces against the scripted expert's (oracle) traces, without acting")
+    sc = trs.add_parser(
+        "score", help="score a checkpoint's own traces against the scripted expert's (oracle) traces, without acting"
+    )
     sc.add_argument("--checkpoint", required=True, help="policy folder (from_pretrained)")
     sc.add_argument("--policy", default="ivlr", help="policy short name or module:Class (default ivlr)")
     sc.add_argument("--policy-kwarg", action="append", metavar="KEY=VALUE", help="passed to the policy (repeatable)")
@@ -368,15 +403,24 @@ def _add_data_commands(sub: Any) -> None:
     lr.add_argument("demos", help="demo .hdf5 (or a LeRobotDataset folder, re-written as v3.0)")
     lr.add_argument("out", help="output folder")
     lr.add_argument("--fps", type=int, default=None, help="frames per second (default: the demos' own, else 20)")
-    lr.add_argument("--images", action="store_true", help="store cameras as PNG in the parquet (lossless) instead of mp4")
-    lr.add_argument("--codec", default="libsvtav1", help="video encoder (default libsvtav1, LeRobot's; libx264 also works)")
+    lr.add_argument(
+        "--images", action="store_true", help="store cameras as PNG in the parquet (lossless) instead of mp4"
+    )
+    lr.add_argument(
+        "--codec", default="libsvtav1", help="video encoder (default libsvtav1, LeRobot's; libx264 also works)"
+    )
     lr.add_argument("--robot-type", default=None, help="info.json robot_type (e.g. panda)")
     lr.add_argument("--overwrite", action="store_true")
     lr.set_defaults(fn=_cmd_convert_lerobot)
     so = cvs.add_parser("showo2", help="released Show-o2 1.5B checkpoint → IVLR save_pretrained folder")
     so.add_argument("checkpoint", help="Show-o2 folder (config.json + pytorch_model.bin or safetensors)")
     so.add_argument("out", help="output folder (IVLRModel.from_pretrained reads it)")
-    so.add_argument("--llm", default=None, help="the Qwen2.5-1.5B(-Instruct) folder Show-o2 was built from (config + tokenizer; default: the checkpoint's llm_model_path if local)")
+    so.add_argument(
+        "--llm",
+        default=None,
+        help="the Qwen2.5-1.5B(-Instruct) folder Show-o2 was built from (config + tokenizer; default: the "
+        "checkpoint's llm_model_path if local)",
+    )
     so.add_argument("--vae", required=True, help="Wan2.1 VAE as a diffusers AutoencoderKLWan folder")
     so.add_argument("--variant", default="full", help="full, text_only, vision_only or no_trace")
     so.add_argument("--semantic-heads", type=int, default=16, help="attention heads of the SigLIP path (so400m: 16)")
@@ -385,7 +429,9 @@ def _add_data_commands(sub: Any) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ivlr-gym", description=__doc__)
-    parser.add_argument("--debug", action="store_true", help=f"show an error's traceback (anywhere on the line; or {DEBUG_ENV}=1)")
+    parser.add_argument(
+        "--debug", action="store_true", help=f"show an error's traceback (anywhere on the line; or {DEBUG_ENV}=1)"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     sub.add_parser("list-envs", help="print every registered env id").set_defaults(fn=_cmd_list)
@@ -400,9 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint", action="append", default=None,
         help="policy folder for from_pretrained (e.g. --policy ivlr); repeat it to compare checkpoints",
     )  # fmt: skip
-    ev.add_argument(
-        "--policy-kwarg", action="append", metavar="KEY=VALUE", help="passed to the policy (repeatable)"
-    )
+    ev.add_argument("--policy-kwarg", action="append", metavar="KEY=VALUE", help="passed to the policy (repeatable)")
     ev.add_argument("--episodes", type=int, default=None, help="trials per task (default: protocol)")
     ev.add_argument("--tasks", default=None, help="comma-separated task ids (default: all)")
     ev.add_argument("--seed", type=int, default=0)
@@ -422,7 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="passed to gym.make (repeatable)")
     ev.add_argument(
         "--stress", action="append", metavar="KIND[:K=V,...]",
-        help="stress wrapper (repeatable): ee_perturbation, trace_mask, stale_trace, e.g. trace_mask:rate=0.3,mode=visual",
+        help="stress wrapper (repeatable): ee_perturbation, trace_mask, stale_trace, "
+        "e.g. trace_mask:rate=0.3,mode=visual",
     )  # fmt: skip
     ev.set_defaults(fn=_cmd_eval)
 
@@ -433,19 +478,31 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
     bn.add_argument("what", choices=["env", "model", "collect", "train", "latency", "lerobot", "eval", "render"])
-    bn.add_argument("--preset", default=None, help="latency: comma-separated presets (default tiny; showo2-1.5b is slow on a CPU)")
-    bn.add_argument("--checkpoint", default=None, help="latency: time this checkpoint instead of a preset; eval: the policy (default checkpoints/pushcube/full)")
-    bn.add_argument("--env", action="append", default=None, help="eval: env id (repeatable; default PushCube and LIBERO-Long task 0)")
+    bn.add_argument(
+        "--preset", default=None, help="latency: comma-separated presets (default tiny; showo2-1.5b is slow on a CPU)"
+    )
+    bn.add_argument(
+        "--checkpoint",
+        default=None,
+        help="latency: time this checkpoint instead of a preset; eval: the policy (default checkpoints/pushcube/full)",
+    )
+    bn.add_argument(
+        "--env",
+        action="append",
+        default=None,
+        help="eval: env id (repeatable; default PushCube and LIBERO-Long task 0)",
+    )
     bn.add_argument("--eval-episodes", type=int, default=2, help="eval: episodes per env")
-    bn.add_argument("--step-budget", type=int, default=None, help="eval: steps per episode (default the suite's budget)")
+    bn.add_argument(
+        "--step-budget", type=int, default=None, help="eval: steps per episode (default the suite's budget)"
+    )
     bn.add_argument(
         "--demos", default=None,
-        help="train/lerobot: demo file with traces.jsonl beside it (default demos/stackcube/stackcube_64.hdf5 for train, demos/pushcube/pushcube_64.hdf5 for lerobot)",
+        help="train/lerobot: demo file with traces.jsonl beside it (default demos/stackcube/stackcube_64.hdf5 "
+        "for train, demos/pushcube/pushcube_64.hdf5 for lerobot)",
     )  # fmt: skip
     bn.add_argument("--pairs", type=int, default=6, help="train: timing pairs per ratio")
-    bn.add_argument(
-        "--memory-demos", type=int, default=500, help="train: demos of the peak-memory run (0: skip it)"
-    )
+    bn.add_argument("--memory-demos", type=int, default=500, help="train: demos of the peak-memory run (0: skip it)")
     bn.add_argument("--steps", type=int, default=100, help="steps per timing block")
     bn.add_argument("--episodes", type=int, default=24, help="episodes for the parallel benchmark")
     bn.add_argument("--skip-libero", action="store_true")
@@ -457,9 +514,12 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--resume", action="store_true", help="continue from the out_dir's last checkpoint")
     tn.add_argument(
         "--seeds", default=None, metavar="0,1,2",
-        help="train one run per seed into <out_dir>/seed<N>/, all on the same data and codec (data.codec_seed: the first seed unless set)",
+        help="train one run per seed into <out_dir>/seed<N>/, all on the same data and codec "
+        "(data.codec_seed: the first seed unless set)",
     )  # fmt: skip
-    tn.add_argument("--parallel", type=int, default=1, metavar="K", help="with --seeds: K seeds at once, one process each")
+    tn.add_argument(
+        "--parallel", type=int, default=1, metavar="K", help="with --seeds: K seeds at once, one process each"
+    )
     tn.add_argument("--no-progress", action="store_true")
     tn.set_defaults(fn=_cmd_train)
     _add_data_commands(sub)

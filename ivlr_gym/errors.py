@@ -71,7 +71,11 @@ def check_types(target: object, kwargs: dict, what: str) -> None:
     for key, value in kwargs.items():
         hint = hints.get(key)
         if hint is not None and not _matches(hint, value):
-            shown = hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "").replace("NoneType", "None")
+            shown = (
+                hint.__name__
+                if isinstance(hint, type)
+                else str(hint).replace("typing.", "").replace("NoneType", "None")
+            )
             raise ValueError(f"{what}: {key}={value!r} ({type(value).__name__}) is not {shown}")
 
 

@@ -157,8 +157,13 @@ def run_grid(
     env_kwargs: dict[str, dict[str, Any]] | None = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    setting_episodes: dict[str, int] | None = None,
 ) -> list[Cell]:
-    """Evaluate every (row, env, setting) cell through :func:`ivlr_gym.evaluate` (resumable)."""
+    """Evaluate every (row, env, setting) cell through :func:`ivlr_gym.evaluate` (resumable).
+
+    ``setting_episodes`` gives some settings fewer (or more) episodes than ``episodes`` — e.g.
+    the oracle-trace cells, where the scripted expert plays every episode first; a cell's
+    first n episodes are the same episodes whatever n is."""
     import ivlr_gym
     from ivlr_gym.registration import make
 
@@ -180,7 +185,8 @@ def run_grid(
                     folder = cell_folder(root, row, env_id, setting, seed, kwargs)
                     log(f"[compare] {row.name} · {env_id} · {setting.name} → {folder}")
                     result = ivlr_gym.evaluate(
-                        policy, env, episodes=episodes, seed=seed, out_dir=folder, workers=workers,
+                        policy, env, episodes=(setting_episodes or {}).get(setting.name, episodes), seed=seed,
+                        out_dir=folder, workers=workers,
                         shard=shard, stress=list(setting.stress), progress=progress, on_error="record",
                         trace_source=setting.trace_source,
                         env_kwargs=kwargs if isinstance(env, str) else None,

@@ -203,7 +203,8 @@ def fixed_batch(model, rows, seed: int = 0):
             first = queries[0]
             row = model.new_row()
             obs0 = model.encode_images(np.asarray(first.obs0)[None])[0] if model.config.uses_trace else None
-            row.prefix(model.tokens(first.instruction), obs0, model.stage_inputs(first, noise=True, generator=gen), predict=True)
+            stages = model.stage_inputs(first, noise=True, generator=gen)
+            row.prefix(model.tokens(first.instruction), obs0, stages, predict=True)
             for q in queries:
                 row.query(model.observation_tokens(q.obs), q.state)
                 row.action_target(*pad_chunk(q.actions, model.config.chunk_size))
@@ -313,11 +314,19 @@ def part_decode_shipped(device: str, root: Path = CHECKPOINT_ROOT) -> dict[str, 
                 dev_actions = model.decode_actions(model.build_prefix(ctx), obs, state)
                 dev_trace, _ = model.generate_trace(INSTRUCTION, obs0, generator=torch.Generator().manual_seed(0))
             diff = float(np.abs(dev_actions - cpu_actions).max())
-            entry.update(variant=model.config.variant, stages=len(trace), max_abs_action_diff=diff, equal=diff <= ACTION_ATOL)
+            entry.update(
+                variant=model.config.variant, stages=len(trace), max_abs_action_diff=diff, equal=diff <= ACTION_ATOL
+            )
             entry["trace_captions_equal"] = [s.caption for s in trace.stages] == [s.caption for s in dev_trace.stages]
-            pairs = [(a.keyframe, b.keyframe) for a, b in zip(trace.stages, dev_trace.stages) if a.keyframe is not None and b.keyframe is not None]
+            pairs = [
+                (a.keyframe, b.keyframe)
+                for a, b in zip(trace.stages, dev_trace.stages)
+                if a.keyframe is not None and b.keyframe is not None
+            ]
             if pairs:
-                entry["keyframe_mean_abs_diff_255"] = float(np.mean([np.abs(a.astype(int) - b.astype(int)).mean() for a, b in pairs]))
+                entry["keyframe_mean_abs_diff_255"] = float(
+                    np.mean([np.abs(a.astype(int) - b.astype(int)).mean() for a, b in pairs])
+                )
         except Exception as exc:  # noqa: BLE001  (one checkpoint's failure keeps the others)
             entry["error"] = _describe(exc)
         out[folder.name] = entry
@@ -325,7 +334,9 @@ def part_decode_shipped(device: str, root: Path = CHECKPOINT_ROOT) -> dict[str, 
     return out
 
 
-def part_inference(device: str, preset_name: str, dtype_name: str, max_stages: int, decodes: int = 10) -> dict[str, Any]:
+def part_inference(
+    device: str, preset_name: str, dtype_name: str, max_stages: int, decodes: int = 10
+) -> dict[str, Any]:
     """Peak memory, trace generation time and closed-loop action rate of ``preset_name``."""
     torch = _torch()
     from ivlr_gym.model.sequence import Context
@@ -353,7 +364,9 @@ def part_inference(device: str, preset_name: str, dtype_name: str, max_stages: i
         with Timer(model, "_sample_keyframe", device) as kf, Timer(model, "_feed_token", device) as tok:
             sync(device)
             t0 = time.perf_counter()
-            trace, _ = model.generate_trace(INSTRUCTION, obs0, generator=torch.Generator().manual_seed(r), max_stages=max_stages)
+            trace, _ = model.generate_trace(
+                INSTRUCTION, obs0, generator=torch.Generator().manual_seed(r), max_stages=max_stages
+            )
             sync(device)
             t1 = time.perf_counter()
         cache = model.build_prefix(Context.from_trace(INSTRUCTION, obs0, trace))
@@ -365,7 +378,8 @@ def part_inference(device: str, preset_name: str, dtype_name: str, max_stages: i
         sync(device)
         t3 = time.perf_counter()
         runs.append({
-            "trace_s": t1 - t0, "stages": len(trace), "keyframes": kf.calls, "keyframe_s_each": kf.seconds / max(kf.calls, 1),
+            "trace_s": t1 - t0, "stages": len(trace), "keyframes": kf.calls,
+            "keyframe_s_each": kf.seconds / max(kf.calls, 1),
             "caption_tokens": tok.calls, "token_ms_each": 1e3 * tok.seconds / max(tok.calls, 1),
             "first_action_s": t2 - t0, "decode_ms": 1e3 * (t3 - t2) / decodes,
         })  # fmt: skip
@@ -397,7 +411,9 @@ def part_train_step(device: str, preset_name: str, timeout_s: float, batch_rows:
         cmd = launch + module[1:]  # accelerate launch runs `-m ivlr_gym.gpu_check ...` under torchrun
     else:
         cmd = module
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path.cwd()), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(Path.cwd()), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    )
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
@@ -415,7 +431,7 @@ def part_train_step(device: str, preset_name: str, timeout_s: float, batch_rows:
 
 def train_step_child(device: str, preset_name: str, batch_rows: int) -> dict[str, Any]:
     """Runs inside the child: build, (FSDP-)prepare, two optimiser steps through ``update()``."""
-    torch = _torch()
+    _torch()
     from accelerate import Accelerator
     from accelerate.utils import DistributedType
 
@@ -427,14 +443,22 @@ def train_step_child(device: str, preset_name: str, batch_rows: int) -> dict[str
     accelerator = Accelerator(cpu=not cuda, mixed_precision="bf16" if cuda else "no")
     fsdp = accelerator.distributed_type == DistributedType.FSDP
     out: dict[str, Any] = {"preset": preset_name, "distributed_type": str(accelerator.distributed_type),
-                           "num_processes": accelerator.num_processes, "mixed_precision": accelerator.mixed_precision}  # fmt: skip
+                           "num_processes": accelerator.num_processes,
+                           "mixed_precision": accelerator.mixed_precision}  # fmt: skip
     reset_peak(device)
     t0 = time.perf_counter()
     model = build_model(preset_name, str(accelerator.device)).train()
     out["build_s"] = time.perf_counter() - t0
     stages = 3 if preset_name == "showo2-1.5b" else 2
-    batch = fixed_batch(model, synthetic_samples(model, n=batch_rows, stages=stages, queries=8))  # latents cached, as training does
-    out["batch"] = {"rows": batch_rows, "stages": stages, "queries": batch.num_queries, "positions": int(batch.kind.shape[1])}
+    batch = fixed_batch(
+        model, synthetic_samples(model, n=batch_rows, stages=stages, queries=8)
+    )  # latents cached, as training does
+    out["batch"] = {
+        "rows": batch_rows,
+        "stages": stages,
+        "queries": batch.num_queries,
+        "positions": int(batch.kind.shape[1]),
+    }
     if not fsdp:  # under FSDP accelerate applies activation checkpointing itself (fsdp_activation_checkpointing)
         apply_checkpointing(model)
     cfg = TrainConfig()
@@ -466,7 +490,9 @@ def apply_checkpointing(model) -> int:
     def wrap(module):
         return checkpoint_wrapper(module, checkpoint_impl=CheckpointImpl.NO_REENTRANT)
 
-    apply_activation_checkpointing(model, checkpoint_wrapper_fn=wrap, check_fn=lambda m: type(m).__name__ in CHECKPOINTED_LAYERS)
+    apply_activation_checkpointing(
+        model, checkpoint_wrapper_fn=wrap, check_fn=lambda m: type(m).__name__ in CHECKPOINTED_LAYERS
+    )
     return sum(type(m).__name__ == "CheckpointWrapper" for m in model.modules())
 
 
@@ -488,8 +514,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "gpu_check.json"
     device = args.device
-    report: dict[str, Any] = {"device": device, "preset": args.preset, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                              "tolerances": {"loss_rtol": LOSS_RTOL, "action_atol": ACTION_ATOL}, "parts": {}}  # fmt: skip
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    report: dict[str, Any] = {"device": device, "preset": args.preset, "started": started,
+                              "tolerances": {"loss_rtol": LOSS_RTOL, "action_atol": ACTION_ATOL},
+                              "parts": {}}  # fmt: skip
     parts: list[tuple[str, Callable[[], dict[str, Any]]]] = [
         ("environment", lambda: part_environment(device)),
         ("train_tiny", lambda: part_train_tiny(device, args.steps)),
@@ -512,7 +540,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         report["parts"][name] = result
         report["seconds"] = time.perf_counter() - t_all
         path.write_text(json.dumps(report, indent=2, default=str))
-        print(f"[gpu_check] {name}: {'ERROR ' + result['error'] if 'error' in result else 'done'} ({result['seconds']:.1f} s)", flush=True)
+        print(
+            f"[gpu_check] {name}: {'ERROR ' + result['error'] if 'error' in result else 'done'} "
+            f"({result['seconds']:.1f} s)",
+            flush=True,
+        )
     report["errors"] = sorted(k for k, v in report["parts"].items() if "error" in v)
     report["seconds"] = time.perf_counter() - t_all
     path.write_text(json.dumps(report, indent=2, default=str))
@@ -523,11 +555,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gpu_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
-    p.add_argument("--preset", default=None, help="model of the inference/train_step parts (default: showo2-1.5b on cuda, tiny on cpu)")
-    p.add_argument("--dtype", default=None, choices=["bf16", "fp32"], help="inference weights (default bf16 on cuda, fp32 on cpu)")
-    p.add_argument("--out", default=os.environ.get("OUT") or "runs/gpu_check", help="folder of gpu_check.json (default $OUT)")
-    p.add_argument("--steps", type=int, default=None, help="train_tiny steps per precision (default 20 on cuda, 3 on cpu)")
-    p.add_argument("--max-stages", type=int, default=None, help="trace stages at most (default 4 for showo2-1.5b, 2 tiny)")
+    p.add_argument(
+        "--preset",
+        default=None,
+        help="model of the inference/train_step parts (default: showo2-1.5b on cuda, tiny on cpu)",
+    )
+    p.add_argument(
+        "--dtype", default=None, choices=["bf16", "fp32"], help="inference weights (default bf16 on cuda, fp32 on cpu)"
+    )
+    p.add_argument(
+        "--out", default=os.environ.get("OUT") or "runs/gpu_check", help="folder of gpu_check.json (default $OUT)"
+    )
+    p.add_argument(
+        "--steps", type=int, default=None, help="train_tiny steps per precision (default 20 on cuda, 3 on cpu)"
+    )
+    p.add_argument(
+        "--max-stages", type=int, default=None, help="trace stages at most (default 4 for showo2-1.5b, 2 tiny)"
+    )
     p.add_argument("--batch-rows", type=int, default=1, help="train_step rows (8 action queries each)")
     p.add_argument("--train-step-timeout", type=float, default=300.0, help="seconds the train_step child may take")
     p.add_argument("--skip", action="append", help="a part to skip (repeatable)")

@@ -146,7 +146,9 @@ def make_env(
     return wrapper(env, trace_generator, **trace_options(trace_generator, max_stages, keyframe_size))
 
 
-def trace_options(generator: Any, max_stages: int | None, keyframe_size: tuple[int, int] | int | None) -> dict[str, Any]:
+def trace_options(
+    generator: Any, max_stages: int | None, keyframe_size: tuple[int, int] | int | None
+) -> dict[str, Any]:
     """The trace wrapper's ``max_stages``/``keyframe_size``: what the generator declares (an
     IVLR policy: its model's stage count and image size), else what was passed, else the
     wrapper's defaults (8 stages, 64 px). Passing a value the generator contradicts is an error:

@@ -199,7 +199,8 @@ def grasp_candidates(
             for s in np.unique(np.clip([0.0, -0.01, 0.01, -0.02, 0.02, -0.03, 0.03], -half, half)):
                 xy = u * mid[i] + v * ((pv.max() + pv.min()) / 2 + s)
                 cost = (w[i] - w.min()) * 20 + abs(s) * 10
-                out.append((cost, Grasp(np.array([xy[0], xy[1], z]), wrap_yaw(th[i] - np.pi / 2, current_yaw), "centre")))
+                yaw = wrap_yaw(th[i] - np.pi / 2, current_yaw)
+                out.append((cost, Grasp(np.array([xy[0], xy[1], z]), yaw, "centre")))
         return [g for _, g in sorted(out, key=lambda t: t[0])]
     # Wide and hollow: straddle the rim. The rim is the top few millimetres of the object.
     rim = cloud[cloud[:, 2] >= top - 0.012]
@@ -392,7 +393,9 @@ class LiberoExpert(ChunkedPolicy):
             else:
                 surface = centre[2] + size[2]
                 slot = self._slots.get(goal.obj)
-                centre[:2] = slot if slot is not None else self._free_spot(goal, centre[:2], axes[:2, :2], size[:2], surface)
+                centre[:2] = (
+                    slot if slot is not None else self._free_spot(goal, centre[:2], axes[:2, :2], size[:2], surface)
+                )
             narrow = axes if size[0] > 1.5 * size[1] or size[1] > 1.5 * size[0] else None
             if narrow is not None:
                 narrow = narrow[:, int(np.argmin(size[:2]))]
@@ -431,9 +434,7 @@ class LiberoExpert(ChunkedPolicy):
         obj = self._cloud(goal.obj)
         foot = obj[:, :2] - self._body_pos(goal.obj)[:2]
         others = [
-            c[c[:, 2] > surface + 0.01][:, :2]
-            for n in inner.objects_dict
-            if n != goal.obj and len(c := self._cloud(n))
+            c[c[:, 2] > surface + 0.01][:, :2] for n in inner.objects_dict if n != goal.obj and len(c := self._cloud(n))
         ]
         others = [o for o in others if len(o)]
         if not others:
@@ -462,7 +463,12 @@ class LiberoExpert(ChunkedPolicy):
         return np.array([0, 0, 0, 0, 0, 0, grip], np.float32)
 
     def _move(
-        self, pos: np.ndarray, yaw: float, grip: float, speed: float | None = None, tol: float | None = None,
+        self,
+        pos: np.ndarray,
+        yaw: float,
+        grip: float,
+        speed: float | None = None,
+        tol: float | None = None,
         max_steps: int = 80,
     ) -> Iterator[np.ndarray]:
         """Servo the grip site to ``pos`` with hand yaw ``yaw`` until within ``tol``."""
@@ -639,7 +645,8 @@ class LiberoExpert(ChunkedPolicy):
         ]
         cands = grasp_candidates(cloud, robot_xy=self._robot_xy(), current_yaw=self._yaw(), table_z=table)
         cands = [
-            g for g in cands
+            g
+            for g in cands
             if not any(np.linalg.norm(g.pos - t.pos) < 0.01 and abs(wrap_yaw(g.yaw - t.yaw)) < 0.2 for t in self._tried)
         ]
         if not cands:

@@ -36,7 +36,6 @@ from ivlr_gym.contract import GRIPPER_OPEN
 from ivlr_gym.envs.maniskill import POS_SCALE, ROT_SCALE, to_bool, to_numpy
 from policies.base import ChunkedPolicy
 
-
 SOLUTIONS = {
     "StackCube-v1": "solveStackCube",
     "StackPyramid-v1": "solveStackPyramid",

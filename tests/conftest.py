@@ -28,7 +28,9 @@ class FakeSuiteEnv(SuiteEnv):
 
     def __init__(self, success_at: int = 5, max_episode_steps: int = 10, tasks: int = 2,
                  success_until: int | None = None, success_rule: str | None = None):
-        super().__init__([f"task{i}" for i in range(tasks)], None, (16, 16), max_episode_steps, success_rule=success_rule)
+        super().__init__(
+            [f"task{i}" for i in range(tasks)], None, (16, 16), max_episode_steps, success_rule=success_rule
+        )
         self.success_at = success_at
         self.success_until = success_until  # success holds on steps [success_at, success_until): done, then undone
         self.renders = 0

@@ -55,7 +55,9 @@ def test_mask_trace_for_the_stress_test():
     for a, b in zip(trace.stages, out.stages):  # stage order: unmasked words stay in place
         assert all(w in (MASK_TOKEN, v) for v, w in zip(a.caption.split(), b.caption.split()))
     tok = build_word_tokenizer(["grasp the red cube"])
-    assert tok(f"grasp {MASK_TOKEN} red", add_special_tokens=False).input_ids[1] == tok.convert_tokens_to_ids(MASK_TOKEN)
+    assert tok(f"grasp {MASK_TOKEN} red", add_special_tokens=False).input_ids[1] == tok.convert_tokens_to_ids(
+        MASK_TOKEN
+    )
 
 
 def test_latent_shift_moves_the_latent_and_is_off_at_zero():

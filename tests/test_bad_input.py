@@ -18,12 +18,13 @@ import numpy as np
 import pytest
 
 import ivlr_gym
-from conftest import FakeSuiteEnv
 from ivlr_gym.data.demo import Demo, DemoFormatError, write_demos
 from ivlr_gym.envs.base import SuiteEnv
 from ivlr_gym.errors import IVLRError, TraceFormatError
 from ivlr_gym.evaluation import EvalConfig, merge_results, read_records
 from ivlr_gym.model.persistence import CheckpointError
+
+from conftest import FakeSuiteEnv
 from policy_helpers import CountingPolicy
 
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "pushcube"
@@ -31,11 +32,16 @@ SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "pushcube"
 
 # ---- helpers --------------------------------------------------------------------------------
 def hashes(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def run_fake(out: Path | None, policy: Any = None, env: Any = None, **options: Any):
-    return ivlr_gym.evaluate(policy or CountingPolicy(), env or FakeSuiteEnv(tasks=1), episodes=options.pop("episodes", 2),
+    episodes = options.pop("episodes", 2)
+    return ivlr_gym.evaluate(policy or CountingPolicy(), env or FakeSuiteEnv(tasks=1), episodes=episodes,
                              out_dir=out, progress=False, **options)  # fmt: skip
 
 
@@ -92,7 +98,7 @@ def _override(*items: str):
 
 
 def _eval_config(**options: Any):
-    return lambda tmp: (lambda: EvalConfig(**options))
+    return lambda tmp: lambda: EvalConfig(**options)
 
 
 def _evaluate_into_other(tmp: Path):
@@ -210,42 +216,142 @@ CASES = [
     ("yaml-unknown-field", _yaml("optim:\n  lrr: 1e-4\n"), ValueError, r"optim\.lrr"),
     ("yaml-syntax", _yaml("optim: [\n"), ValueError, r"train\.yaml is not valid YAML"),
     ("override-not-a-number", _override("optim.lr=abc"), ValueError, r"optim\.lr='abc'"),
-    ("override-policy-kwarg-typo", _override("eval.policy_kwargs.n_action_step=4"), ValueError, r"eval\.policy_kwargs: no setting 'n_action_step'\. Did you mean 'n_action_steps'"),
-    ("override-policy-kwarg-type", _override('eval.policy_kwargs.n_action_steps="4"'), ValueError, r"eval\.policy_kwargs: n_action_steps='4' \(str\) is not int \| None"),
-    ("override-env-kwarg-typo", _override("eval.env=IVLR-LiberoLong-v0", "eval.env_kwargs.image_sise=64"), ValueError, r"eval\.env_kwargs of IVLR-LiberoLong-v0: no setting 'image_sise'\. Did you mean 'image_size'"),
-    ("override-env-kwarg-type", _override("eval.env=IVLR-ManiSkill-PushCube-v0", "eval.env_kwargs.wrist=flase"), ValueError, r"eval\.env_kwargs of IVLR-ManiSkill-PushCube-v0: wrist='flase' \(str\) is not bool"),
-    ("override-unknown-env", _override("eval.env=IVLR-ManiSkill-PushCub-v0"), IVLRError, r"unknown env id 'IVLR-ManiSkill-PushCub-v0'\. Did you mean IVLR-ManiSkill-PushCube-v0"),
+    (
+        "override-policy-kwarg-typo",
+        _override("eval.policy_kwargs.n_action_step=4"),
+        ValueError,
+        r"eval\.policy_kwargs: no setting 'n_action_step'\. Did you mean 'n_action_steps'",
+    ),
+    (
+        "override-policy-kwarg-type",
+        _override('eval.policy_kwargs.n_action_steps="4"'),
+        ValueError,
+        r"eval\.policy_kwargs: n_action_steps='4' \(str\) is not int \| None",
+    ),
+    (
+        "override-env-kwarg-typo",
+        _override("eval.env=IVLR-LiberoLong-v0", "eval.env_kwargs.image_sise=64"),
+        ValueError,
+        r"eval\.env_kwargs of IVLR-LiberoLong-v0: no setting 'image_sise'\. Did you mean 'image_size'",
+    ),
+    (
+        "override-env-kwarg-type",
+        _override("eval.env=IVLR-ManiSkill-PushCube-v0", "eval.env_kwargs.wrist=flase"),
+        ValueError,
+        r"eval\.env_kwargs of IVLR-ManiSkill-PushCube-v0: wrist='flase' \(str\) is not bool",
+    ),
+    (
+        "override-unknown-env",
+        _override("eval.env=IVLR-ManiSkill-PushCub-v0"),
+        IVLRError,
+        r"unknown env id 'IVLR-ManiSkill-PushCub-v0'\. Did you mean IVLR-ManiSkill-PushCube-v0",
+    ),
     ("override-list-for-str", _override("model.variant=[1]"), ValueError, r"model\.variant=\[1\]: expected a string"),
     ("eval-negative-seed", _eval_config(seed=-1), ValueError, r"seed must be >= 0"),
     ("eval-negative-episodes", _eval_config(episodes=-2), ValueError, r"episodes must be >= 1"),
     ("eval-bool-as-text", _eval_config(progress="no"), TypeError, r"EvalConfig\.progress must be bool, got 'no'"),
-    ("eval-timeout-as-text", _eval_config(episode_timeout="5"), TypeError, r"EvalConfig\.episode_timeout must be float"),
+    (
+        "eval-timeout-as-text",
+        _eval_config(episode_timeout="5"),
+        TypeError,
+        r"EvalConfig\.episode_timeout must be float",
+    ),
     ("eval-video-without-out", _eval_config(video=True), ValueError, r"video=True writes files into out_dir"),
-    ("eval-env-kwargs-not-dict", _eval_config(env_kwargs=["wrist"]), TypeError, r"EvalConfig\.env_kwargs must be a dict"),
-    ("stress-misspelled-parameter", _eval_config(stress="trace_mask:rat=0.3"), ValueError, r"no parameter 'rat'\. Did you mean 'rate'"),
-    ("stress-parameter-type", _eval_config(stress="trace_mask:rate=high"), ValueError, r"rate='high': expected a float"),
+    (
+        "eval-env-kwargs-not-dict",
+        _eval_config(env_kwargs=["wrist"]),
+        TypeError,
+        r"EvalConfig\.env_kwargs must be a dict",
+    ),
+    (
+        "stress-misspelled-parameter",
+        _eval_config(stress="trace_mask:rat=0.3"),
+        ValueError,
+        r"no parameter 'rat'\. Did you mean 'rate'",
+    ),
+    (
+        "stress-parameter-type",
+        _eval_config(stress="trace_mask:rate=high"),
+        ValueError,
+        r"rate='high': expected a float",
+    ),
     ("stress-out-of-range-before-out", _stress_out_of_range, ValueError, r"rate must be in \[0, 1\]"),
     ("env-kwarg-failing-at-reset", _late_env_kwarg, TypeError, r"unexpected keyword argument.*wirst"),
-    ("env-image-size-as-text", lambda tmp: (lambda: SuiteEnv(["a"], None, "big", 10)), ValueError, r"image_size='big'"),
-    ("env-negative-budget", lambda tmp: (lambda: FakeSuiteEnv(max_episode_steps=-5)), ValueError, r"max_episode_steps=-5"),
-    ("make-kwarg-of-wrong-type", lambda tmp: (lambda: ivlr_gym.make("IVLR-ManiSkill-PickCube-v0", wrist="flase")), ValueError, r"ManiSkillEnv: wrist='flase' \(str\) is not bool"),
-    ("unknown-task", lambda tmp: (lambda: run_fake(tmp / "out", tasks=[7])), ValueError, r"tasks \[7\] are not tasks of Fake"),
+    ("env-image-size-as-text", lambda tmp: lambda: SuiteEnv(["a"], None, "big", 10), ValueError, r"image_size='big'"),
+    (
+        "env-negative-budget",
+        lambda tmp: lambda: FakeSuiteEnv(max_episode_steps=-5),
+        ValueError,
+        r"max_episode_steps=-5",
+    ),
+    (
+        "make-kwarg-of-wrong-type",
+        lambda tmp: lambda: ivlr_gym.make("IVLR-ManiSkill-PickCube-v0", wrist="flase"),
+        ValueError,
+        r"ManiSkillEnv: wrist='flase' \(str\) is not bool",
+    ),
+    (
+        "unknown-task",
+        lambda tmp: lambda: run_fake(tmp / "out", tasks=[7]),
+        ValueError,
+        r"tasks \[7\] are not tasks of Fake",
+    ),
     ("out-of-another-evaluation", _evaluate_into_other, ValueError, r"another evaluation .*seed"),
-    ("out-of-other-policy-settings", _evaluate_with_other_policy_settings, ValueError, r"another evaluation .*policy_settings"),
+    (
+        "out-of-other-policy-settings",
+        _evaluate_with_other_policy_settings,
+        ValueError,
+        r"another evaluation .*policy_settings",
+    ),
     ("out-without-identity", _evaluate_into_unidentified, ValueError, r"episode records but no config\.json"),
     ("merge-missing-shard", _merge_missing, FileNotFoundError, r"b_typo: no such folder"),
     ("merge-mixed-identities", _merge_mixed, ValueError, r"different evaluations \(seed: 0 vs 1\)"),
     ("merge-shard-without-identity", _merge_unidentified, ValueError, r"merge shard .*b: it has no config\.json"),
-    ("merge-into-another-evaluation", _merge_into_other, ValueError, r"merge into .*other: it holds another evaluation"),
+    (
+        "merge-into-another-evaluation",
+        _merge_into_other,
+        ValueError,
+        r"merge into .*other: it holds another evaluation",
+    ),
     ("checkpoint-without-variant", _checkpoint("ivlr.variant"), CheckpointError, r"config\.json has no ivlr\.variant"),
-    ("checkpoint-without-observation-keys", _checkpoint("ivlr.observation_keys"), CheckpointError, r"no ivlr\.observation_keys"),
+    (
+        "checkpoint-without-observation-keys",
+        _checkpoint("ivlr.observation_keys"),
+        CheckpointError,
+        r"no ivlr\.observation_keys",
+    ),
     ("checkpoint-without-backbone", _checkpoint("backbone"), CheckpointError, r"config\.json has no backbone"),
     ("checkpoint-without-codec", _checkpoint("codec"), CheckpointError, r"config\.json has no codec"),
-    ("demo-other-image-size", _demo_append(size=16), DemoFormatError, r"d\.hdf5 holds demos with cameras \[agentview_rgb 8x8x3.*\]; demo 'demo_2' has \[agentview_rgb 16x16x3"),
-    ("demo-other-camera-set", _demo_append(wrist=False), DemoFormatError, r"eye_in_hand_rgb 8x8x3\]; demo 'demo_2' has \[agentview_rgb 8x8x3\]"),
-    ("demo-other-env", _demo_append(env_id="IVLR-ManiSkill-StackCube-v0"), DemoFormatError, r"'IVLR-ManiSkill-PushCube-v0'; demo 'demo_2' is of 'IVLR-ManiSkill-StackCube-v0'"),
-    ("collect-other-image-size", _collect_other_size, DemoFormatError, r"d\.hdf5 holds demos collected with image_size=64.*image_size=128"),
-    ("traces-line-without-stages", _traces_without_stages, TraceFormatError, r"traces\.jsonl:1: field 'stages' is missing"),
+    (
+        "demo-other-image-size",
+        _demo_append(size=16),
+        DemoFormatError,
+        r"d\.hdf5 holds demos with cameras \[agentview_rgb 8x8x3.*\]; demo 'demo_2' has \[agentview_rgb 16x16x3",
+    ),
+    (
+        "demo-other-camera-set",
+        _demo_append(wrist=False),
+        DemoFormatError,
+        r"eye_in_hand_rgb 8x8x3\]; demo 'demo_2' has \[agentview_rgb 8x8x3\]",
+    ),
+    (
+        "demo-other-env",
+        _demo_append(env_id="IVLR-ManiSkill-StackCube-v0"),
+        DemoFormatError,
+        r"'IVLR-ManiSkill-PushCube-v0'; demo 'demo_2' is of 'IVLR-ManiSkill-StackCube-v0'",
+    ),
+    (
+        "collect-other-image-size",
+        _collect_other_size,
+        DemoFormatError,
+        r"d\.hdf5 holds demos collected with image_size=64.*image_size=128",
+    ),
+    (
+        "traces-line-without-stages",
+        _traces_without_stages,
+        TraceFormatError,
+        r"traces\.jsonl:1: field 'stages' is missing",
+    ),
     ("truncated-parquet", _truncated_parquet, IVLRError, r"file-000\.parquet is not a readable parquet file"),
 ]
 
@@ -263,8 +369,14 @@ def test_bad_input_is_refused_and_changes_nothing(tmp_path, setup, error, messag
 CLI_CASES = [
     (["merge", "{tmp}/nope", "--out", "{tmp}/m"], "nope: no such folder"),
     (["eval", "--policy", "random", "--env", "IVLR-ManiSkill-PickCube-v0", "--seed", "-1"], "seed must be >= 0"),
-    (["eval", "--policy", "random", "--env", "IVLR-ManiSkill-PickCube-v0", "--episodes", "-1"], "episodes must be >= 1"),
-    (["eval", "--policy", "random", "--policy-kwarg", "sed=3"], "policy 'random': no setting 'sed'. Did you mean 'seed'"),
+    (
+        ["eval", "--policy", "random", "--env", "IVLR-ManiSkill-PickCube-v0", "--episodes", "-1"],
+        "episodes must be >= 1",
+    ),
+    (
+        ["eval", "--policy", "random", "--policy-kwarg", "sed=3"],
+        "policy 'random': no setting 'sed'. Did you mean 'seed'",
+    ),
     (["eval", "--policy", "random", "--json", "{tmp}/file.txt/r.json"], "--json {tmp}/file.txt/r.json: cannot create"),
     (["eval", "--policy", "random", "--out", "{tmp}/file.txt"], "--out {tmp}/file.txt: is a file, not a folder"),
     (["eval", "--policy", "random", "--tasks", "0;3"], "--tasks expects comma-separated task ids"),
@@ -273,7 +385,9 @@ CLI_CASES = [
 ]
 
 
-@pytest.mark.parametrize("argv, message", CLI_CASES, ids=[" ".join(a[:2]) + f" #{i}" for i, (a, _) in enumerate(CLI_CASES)])
+@pytest.mark.parametrize(
+    "argv, message", CLI_CASES, ids=[" ".join(a[:2]) + f" #{i}" for i, (a, _) in enumerate(CLI_CASES)]
+)
 def test_cli_error_is_one_message_and_nonzero_exit(tmp_path, capsys, monkeypatch, argv, message):
     from ivlr_gym.cli import main
 
@@ -382,7 +496,9 @@ def test_yaml_numbers_are_numbers():
     assert yaml_load("lr: 5e-4\nsteps: 1e3\nname: e5") == {"lr": 5e-4, "steps": 1000.0, "name": "e5"}
     cfg = TrainConfig.from_dict({"optim": {"lr": "5e-4"}, "max_steps": "6", "save_every": 1e3})
     assert cfg.optim.lr == 5e-4 and cfg.max_steps == 6 and cfg.save_every == 1000 and isinstance(cfg.save_every, int)
-    assert apply_overrides(cfg, ["optim.lr=1e-3", "eval.policy_kwargs.temperature=5e-1"]).eval.policy_kwargs == {"temperature": 0.5}
+    assert apply_overrides(cfg, ["optim.lr=1e-3", "eval.policy_kwargs.temperature=5e-1"]).eval.policy_kwargs == {
+        "temperature": 0.5
+    }
 
 
 def test_a_copy_of_a_real_run_folder_is_untouched_by_refusals(tmp_path):
@@ -408,7 +524,8 @@ def test_a_misspelled_make_kwarg_fails_before_the_folder_is_pinned(tmp_path):
         ivlr_gym.evaluate(CountingPolicy(), "IVLR-ManiSkill-PickCube-v0", env_kwargs={"wirst": False, "step_budget": 2},
                           episodes=1, out_dir=out, progress=False, on_error="record")  # fmt: skip
     assert not (out / "config.json").exists() and not (out / "episodes.jsonl").exists()
-    result = ivlr_gym.evaluate(CountingPolicy(), "IVLR-ManiSkill-PickCube-v0", env_kwargs={"wrist": False, "step_budget": 2},
+    result = ivlr_gym.evaluate(CountingPolicy(), "IVLR-ManiSkill-PickCube-v0",
+                               env_kwargs={"wrist": False, "step_budget": 2},
                                episodes=1, out_dir=out, progress=False)  # fmt: skip
     assert len(result.records) == 1 and result.records[0].error is None
 

@@ -5,7 +5,6 @@ CI-sized: 2 StackCube demos at 64x64 without the wrist camera, collected once pe
 import json
 
 import gymnasium as gym
-
 import numpy as np
 import pytest
 
@@ -88,7 +87,11 @@ def test_traces_jsonl_round_trip_and_cli(demo_file, tmp_path):
     lines = [json.loads(t) for t in jsonl.read_text().splitlines()]
     assert [line["demo_id"] for line in lines] == ["demo_0", "demo_1"]
     assert lines[0]["annotator"] == "privileged-state"
-    assert lines[0]["preprocessing"] == {"camera": "agentview_rgb", "view_transform": "none", "frame_shape": [64, 64, 3]}
+    assert lines[0]["preprocessing"] == {
+        "camera": "agentview_rgb",
+        "view_transform": "none",
+        "frame_shape": [64, 64, 3],
+    }
     pairs = load_traces(jsonl, demo_file)
     for (demo, trace), line in zip(pairs, lines):
         assert trace.to_records() == line["stages"]
@@ -103,6 +106,20 @@ def test_traces_jsonl_round_trip_and_cli(demo_file, tmp_path):
     # CLI
     png = tmp_path / "board.png"
     assert cli_main(["traces", "build", str(demo_file), "--out", str(tmp_path / "t.jsonl")]) == 0
-    assert cli_main(["traces", "show", str(demo_file), "--demo", "demo_1", "--out", str(png),
-                     "--traces", str(tmp_path / "t.jsonl")]) == 0
+    assert (
+        cli_main(
+            [
+                "traces",
+                "show",
+                str(demo_file),
+                "--demo",
+                "demo_1",
+                "--out",
+                str(png),
+                "--traces",
+                str(tmp_path / "t.jsonl"),
+            ]
+        )
+        == 0
+    )
     assert png.stat().st_size > 0

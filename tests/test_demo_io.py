@@ -104,14 +104,22 @@ def test_original_libero_file_loads_and_keeps_attrs(tmp_path):
              "language_instruction": "turn on the stove"}
         )
         data.attrs["macros_image_convention"] = "opengl"
-        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation", "env_kwargs": {}})
+        data.attrs["env_args"] = json.dumps(
+            {"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation", "env_kwargs": {}}
+        )
         data.attrs["bddl_file_name"] = "libero/bddl_files/libero_90/KITCHEN_SCENE3_turn_on_the_stove.bddl"
         for k in (0, 1):
             g = data.create_group(f"demo_{k}")
             obs = g.create_group("obs")
             obs.create_dataset("agentview_rgb", data=np.full((t, 8, 8, 3), k, np.uint8))
             obs.create_dataset("eye_in_hand_rgb", data=np.zeros((t, 8, 8, 3), np.uint8))
-            for key, dim in (("gripper_states", 2), ("joint_states", 7), ("ee_states", 6), ("ee_pos", 3), ("ee_ori", 3)):
+            for key, dim in (
+                ("gripper_states", 2),
+                ("joint_states", 7),
+                ("ee_states", 6),
+                ("ee_pos", 3),
+                ("ee_ori", 3),
+            ):
                 obs.create_dataset(key, data=np.ones((t, dim)))
             g.create_dataset("actions", data=np.zeros((t, 7)))
             g.create_dataset("states", data=np.zeros((t, 45)))
@@ -182,7 +190,8 @@ def write_maniskill(path, t: int = 6, episodes: int = 2, json_file: bool = True)
             g.create_dataset("obs/extra/tcp_pose", data=rng.normal(size=(t + 1, 7)).astype(np.float32))
             g.create_dataset(
                 "obs/sensor_data/base_camera/rgb",
-                data=rng.integers(0, 256, (t + 1, 8, 8, 3), dtype=np.uint8), compression="gzip",
+                data=rng.integers(0, 256, (t + 1, 8, 8, 3), dtype=np.uint8),
+                compression="gzip",
             )
             g.create_dataset("obs/sensor_param/base_camera/intrinsic_cv", data=np.ones((t + 1, 3, 3), np.float32))
             g.create_dataset("actions", data=rng.uniform(-1, 1, (t, 7)).astype(np.float32))
@@ -192,13 +201,26 @@ def write_maniskill(path, t: int = 6, episodes: int = 2, json_file: bool = True)
             g.create_dataset("env_states/actors/cubeA", data=np.ones((t + 1, 13), np.float32))
             g.create_dataset("env_states/articulations/panda", data=np.ones((t + 1, 31), np.float32))
             g.create_dataset("rewards", data=np.zeros(t, np.float32))
-            eps.append(dict(episode_id=k, episode_seed=k, control_mode="pd_ee_delta_pose",
-                            elapsed_steps=t, reset_kwargs={"seed": k}, success=True))
+            eps.append(
+                dict(
+                    episode_id=k,
+                    episode_seed=k,
+                    control_mode="pd_ee_delta_pose",
+                    elapsed_steps=t,
+                    reset_kwargs={"seed": k},
+                    success=True,
+                )
+            )
     if json_file:
         meta = dict(
-            env_info=dict(env_id="StackCube-v1", max_episode_steps=200,
-                          env_kwargs=dict(obs_mode="rgb", control_mode="pd_ee_delta_pose")),
-            commit_info={}, episodes=eps, source_type="motionplanning",
+            env_info=dict(
+                env_id="StackCube-v1",
+                max_episode_steps=200,
+                env_kwargs=dict(obs_mode="rgb", control_mode="pd_ee_delta_pose"),
+            ),
+            commit_info={},
+            episodes=eps,
+            source_type="motionplanning",
         )
         path.with_suffix(".json").write_text(json.dumps(meta))
 

@@ -7,7 +7,8 @@ import pytest
 
 import ivlr_gym
 from ivlr_gym.envs.base import episode_seed
-from ivlr_gym.evaluation import EvalConfig, EvaluationError, EvalResult, merge_results, read_records
+from ivlr_gym.evaluation import EvalConfig, EvalResult, EvaluationError, merge_results, read_records
+
 from policy_helpers import CountingPolicy, CrashOnEpisode, HangsOnEpisode, ImageChecker, RaisesPolicy
 
 pytestmark = pytest.mark.maniskill
@@ -31,7 +32,9 @@ def test_records_seeds_and_table(pick_env, tmp_path):
     assert len(lines) == 3 and json.loads(lines[0])["env_id"] == ENV
     table = result.table()
     assert "| CountingPolicy | 0.0 |" in table and "Success rule: `once`" in table  # ManiSkill's protocol
-    assert "| ManiSkill-PickCube | 0: PickCube | 3 | 0.0 | 0.0 | 0.0 | 0.0 | 12.0 |" in table  # success, once, at end, grasp
+    assert (
+        "| ManiSkill-PickCube | 0: PickCube | 3 | 0.0 | 0.0 | 0.0 | 0.0 | 12.0 |" in table
+    )  # success, once, at end, grasp
     assert json.loads(result.to_json())["suites"]["ManiSkill-PickCube"]["episodes"] == 3
     import torch  # outcomes of a torch policy can depend on it (float sums): every record says it
 
@@ -64,14 +67,18 @@ def test_rerun_reproduces_table(pick_env):
 
 def test_shards_merge_to_the_full_run(pick_env, tmp_path):
     for i in range(2):
-        ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=3, out_dir=tmp_path / f"s{i}", shard=f"{i}/2", progress=False)
+        ivlr_gym.evaluate(
+            CountingPolicy(), pick_env, episodes=3, out_dir=tmp_path / f"s{i}", shard=f"{i}/2", progress=False
+        )
     assert [r.episode for r in read_records(tmp_path / "s0")] == [0, 2]
     merged = merge_results([tmp_path / "s0", tmp_path / "s1"], tmp_path / "all")
     assert sorted(r.episode for r in merged.records) == [0, 1, 2]
     assert len(EvalResult.load(tmp_path / "all").records) == 3
     with pytest.raises(ValueError, match="i/n"):
         ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=1, shard="2", progress=False)
-    ivlr_gym.evaluate(CountingPolicy(), pick_env, episodes=3, out_dir=tmp_path / "s9", shard="1/2", seed=5, progress=False)
+    ivlr_gym.evaluate(
+        CountingPolicy(), pick_env, episodes=3, out_dir=tmp_path / "s9", shard="1/2", seed=5, progress=False
+    )
     with pytest.raises(ValueError, match=r"different evaluations \(seed: 0 vs 5\)"):
         merge_results([tmp_path / "s0", tmp_path / "s9"])
 
@@ -122,7 +129,9 @@ def test_a_worker_dying_right_after_its_report_costs_no_episode(tmp_path, monkey
     from ivlr_gym.evaluation.runner import DIE_AFTER_REPORT_ENV
 
     monkeypatch.setenv(DIE_AFTER_REPORT_ENV, "0")
-    result = ivlr_gym.evaluate(CountingPolicy(), ENV, episodes=4, workers=2, out_dir=tmp_path, progress=False, env_kwargs=FAST)
+    result = ivlr_gym.evaluate(
+        CountingPolicy(), ENV, episodes=4, workers=2, out_dir=tmp_path, progress=False, env_kwargs=FAST
+    )
     assert sorted(r.episode for r in result.records) == [0, 1, 2, 3]
     assert all(r.error is None and r.length == 12 for r in result.records), [r.error for r in result.records]
     assert len(read_records(tmp_path)) == 4
@@ -147,7 +156,9 @@ def test_video_and_storyboard_files(tmp_path):
 
     env = gym.make(ENV, trace_generator=ListTraceGenerator(2), **FAST)
     try:
-        result = ivlr_gym.evaluate(CountingPolicy(), env, episodes=1, out_dir=tmp_path, video=True, storyboard=True, progress=False)
+        result = ivlr_gym.evaluate(
+            CountingPolicy(), env, episodes=1, out_dir=tmp_path, video=True, storyboard=True, progress=False
+        )
     finally:
         env.close()
     rec = result.records[0]
@@ -158,8 +169,22 @@ def test_video_and_storyboard_files(tmp_path):
 def test_cli_eval_prints_table(tmp_path, capsys):
     from ivlr_gym.cli import main
 
-    args = ["eval", "--env", ENV, "--policy", "random", "--episodes", "1", "--no-progress", "--out", str(tmp_path),
-            "--env-kwarg", "wrist=false", "--env-kwarg", "step_budget=5"]
+    args = [
+        "eval",
+        "--env",
+        ENV,
+        "--policy",
+        "random",
+        "--episodes",
+        "1",
+        "--no-progress",
+        "--out",
+        str(tmp_path),
+        "--env-kwarg",
+        "wrist=false",
+        "--env-kwarg",
+        "step_budget=5",
+    ]
     assert main(args) == 0
     assert "| ManiSkill-PickCube | 0: PickCube | 1 | 0.0 |" in capsys.readouterr().out
 
@@ -176,8 +201,9 @@ def test_failed_episodes_are_rerun_on_resume(pick_env, tmp_path):
 
 
 def test_worker_that_cannot_build_the_env_stops_the_run():
-    from conftest import ListTraceGenerator
     from wrappers import TraceWrapper
+
+    from conftest import ListTraceGenerator
 
     env = TraceWrapper(gym.make(ENV, **FAST), ListTraceGenerator())  # a spec gymnasium cannot rebuild
     with pytest.raises(EvaluationError, match="could not build the env"):

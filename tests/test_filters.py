@@ -59,7 +59,11 @@ def test_good_records_pass_and_load_as_trace():
 
 def test_invalid_json_rejected_fenced_json_accepted():
     fenced = "Here is the annotation:\n```json\n" + json.dumps(rec(0)) + "\n```"
-    listed = "```\n" + json.dumps([rec(1, "lift the alphabet soup", keyframe=20), rec(2, "grasp the basket", ["basket"])]) + "\n```"
+    listed = (
+        "```\n"
+        + json.dumps([rec(1, "lift the alphabet soup", keyframe=20), rec(2, "grasp the basket", ["basket"])])
+        + "\n```"
+    )
     kept, report = run([fenced, listed, "{'stage_id': 0, caption: oops}", '{"stage_id": 3,}'])
     assert [r["keyframe_index"] for r in kept] == [10, 20, 10]
     assert report.counts[INVALID_JSON] == 2 and report.rejected[0] == (None, INVALID_JSON)
@@ -107,11 +111,13 @@ def test_duplicates_separated_by_a_rejected_stage_still_merge():
 
 
 def test_objects_not_in_scene_rejected_fuzzy_names_kept():
-    kept, report = run([
-        rec(0, "grasp the soup can", ["alphabet_soup"]),       # scene: alphabet_soup_1
-        rec(1, "grasp the sauce", ["tomato sause"]),           # typo
-        rec(2, "grasp the red mug", ["red mug"]),              # hallucinated
-    ])
+    kept, report = run(
+        [
+            rec(0, "grasp the soup can", ["alphabet_soup"]),  # scene: alphabet_soup_1
+            rec(1, "grasp the sauce", ["tomato sause"]),  # typo
+            rec(2, "grasp the red mug", ["red mug"]),  # hallucinated
+        ]
+    )
     assert [r["caption"] for r in kept] == ["grasp the soup can", "grasp the sauce"]
     assert report.rejected == [(2, NOT_IN_SCENE)] and "red mug" in report.details[0]
     assert match_object("alphabet soup", SCENE) == "alphabet_soup_1"
@@ -122,19 +128,22 @@ def test_objects_not_in_scene_rejected_fuzzy_names_kept():
 def test_objects_not_in_instruction_rejected():
     kept, report = run([rec(0, "grasp the ketchup", ["ketchup"]), rec(1)])
     assert len(kept) == 1 and report.rejected == [(0, NOT_IN_INSTRUCTION)]
-    kept, report = run([rec(0, "grasp the ketchup", ["ketchup"], relation="")],
-                       config=FilterConfig(check_instruction=False))
+    kept, report = run(
+        [rec(0, "grasp the ketchup", ["ketchup"], relation="")], config=FilterConfig(check_instruction=False)
+    )
     assert report.rejected == [(0, NO_TASK_OBJECT)]  # still names nothing the task needs
     assert mentioned_in("akita_black_bowl_1", "pick up the black bowl and place it on the plate")
     assert not mentioned_in("white mug", "pick up the black bowl and place it on the plate")
 
 
 def test_gripper_only_needs_task_object_or_relation():
-    kept, report = run([
-        rec(0, "close the gripper", ["gripper"]),
-        rec(1, "close the gripper around the soup", ["gripper", "alphabet soup"]),
-        rec(2, "lift the gripper above the basket", ["gripper"], "open", "above the basket"),
-    ])
+    kept, report = run(
+        [
+            rec(0, "close the gripper", ["gripper"]),
+            rec(1, "close the gripper around the soup", ["gripper", "alphabet soup"]),
+            rec(2, "lift the gripper above the basket", ["gripper"], "open", "above the basket"),
+        ]
+    )
     assert [r["caption"] for r in kept] == ["close the gripper around the soup", "lift the gripper above the basket"]
     assert report.rejected == [(0, NO_TASK_OBJECT)]
 

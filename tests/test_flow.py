@@ -34,7 +34,9 @@ def test_training_on_the_loss_target_then_sampling_reaches_the_data():
     third lands on a two-mode data distribution (a reversed or mis-scaled target would not)."""
     torch.manual_seed(0)
     modes = torch.tensor([[-2.0, 0.0], [2.0, 0.0]])
-    net = torch.nn.Sequential(torch.nn.Linear(3, 64), torch.nn.SiLU(), torch.nn.Linear(64, 64), torch.nn.SiLU(), torch.nn.Linear(64, 2))
+    net = torch.nn.Sequential(
+        torch.nn.Linear(3, 64), torch.nn.SiLU(), torch.nn.Linear(64, 64), torch.nn.SiLU(), torch.nn.Linear(64, 2)
+    )
     velocity = lambda x, t: net(torch.cat([x, t.reshape(-1, 1, 1).expand(x.shape[0], x.shape[1], 1)], -1))  # noqa: E731
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     gen = torch.Generator().manual_seed(0)
@@ -46,10 +48,14 @@ def test_training_on_the_loss_target_then_sampling_reaches_the_data():
         loss.backward()
         opt.step()
     with torch.no_grad():
-        out = ode_sample(lambda x, t: velocity(x, t.expand(x.shape[0])), torch.randn(512, 1, 2, generator=gen), steps=20)[:, 0]
+        out = ode_sample(
+            lambda x, t: velocity(x, t.expand(x.shape[0])), torch.randn(512, 1, 2, generator=gen), steps=20
+        )[:, 0]
     nearest = torch.cdist(out, modes).min(dim=1)
     # here: median 0.11, 90th percentile 0.25; with noisy_latents' time reversed 0.27 and 0.45
-    assert float(nearest.values.median()) < 0.18 and float(nearest.values.quantile(0.9)) < 0.35, nearest.values.quantile(torch.tensor([0.5, 0.9]))
+    assert float(nearest.values.median()) < 0.18 and float(nearest.values.quantile(0.9)) < 0.35, (
+        nearest.values.quantile(torch.tensor([0.5, 0.9]))
+    )
     share = float((nearest.indices == 0).float().mean())
     assert 0.3 < share < 0.7, share  # both modes, not one
 

@@ -101,7 +101,9 @@ def test_video_round_trip_within_codec_tolerance_and_v30_layout(originals, tmp_p
     rows = np.concatenate([np.concatenate([d.actions, np.r_[[0.0] * 6, d.actions[-1, -1:]][None]]) for d in originals])
     assert np.allclose(stats["action"]["mean"], rows.mean(0)) and stats["action"]["count"] == [len(rows)]
     tasks = pq.read_table(root / "meta/tasks.parquet")
-    assert tasks.column_names == ["task_index", "task"] and json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    assert tasks.column_names == ["task_index", "task"] and json.loads(tasks.schema.metadata[b"pandas"])[
+        "index_columns"
+    ] == ["task"]
 
 
 def _v21_folder(root, frames, states, actions, task, features_extra=None, version="v2.1"):
@@ -109,32 +111,55 @@ def _v21_folder(root, frames, states, actions, task, features_extra=None, versio
     episodes.jsonl, tasks.jsonl; LIBERO feature names of lerobot/libero."""
     n = len(actions)
     info = {
-        "codebase_version": version, "robot_type": "panda", "total_episodes": 1, "total_frames": n, "total_tasks": 1,
-        "total_videos": 1, "total_chunks": 1, "chunks_size": 1000, "fps": 10, "splits": {"train": "0:1"},
+        "codebase_version": version,
+        "robot_type": "panda",
+        "total_episodes": 1,
+        "total_frames": n,
+        "total_tasks": 1,
+        "total_videos": 1,
+        "total_chunks": 1,
+        "chunks_size": 1000,
+        "fps": 10,
+        "splits": {"train": "0:1"},
         "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
         "features": {
-            "observation.images.image": {"dtype": "video", "shape": [64, 64, 3], "names": ["height", "width", "channel"]},
+            "observation.images.image": {
+                "dtype": "video",
+                "shape": [64, 64, 3],
+                "names": ["height", "width", "channel"],
+            },
             "observation.state": {"dtype": "float32", "shape": [8], "names": None},
             "action": {"dtype": "float32", "shape": [actions.shape[1]], "names": None},
-            **{k: {"dtype": "int64" if k != "timestamp" else "float32", "shape": [1], "names": None}
-               for k in ("timestamp", "frame_index", "episode_index", "index", "task_index")},
+            **{
+                k: {"dtype": "int64" if k != "timestamp" else "float32", "shape": [1], "names": None}
+                for k in ("timestamp", "frame_index", "episode_index", "index", "task_index")
+            },
         },
     }
     (root / "meta").mkdir(parents=True)
     (root / "meta/info.json").write_text(json.dumps(info))
     (root / "meta/episodes.jsonl").write_text(json.dumps({"episode_index": 0, "tasks": [task], "length": n}) + "\n")
     (root / "meta/tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": task}) + "\n")
-    table = pa.table({
-        "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(states.reshape(-1)), 8),
-        "action": pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), actions.shape[1]),
-        "timestamp": pa.array(np.arange(n, dtype=np.float32) / 10), "frame_index": pa.array(np.arange(n)),
-        "episode_index": pa.array(np.zeros(n, np.int64)), "index": pa.array(np.arange(n)),
-        "task_index": pa.array(np.zeros(n, np.int64)),
-    })
+    table = pa.table(
+        {
+            "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(states.reshape(-1)), 8),
+            "action": pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), actions.shape[1]),
+            "timestamp": pa.array(np.arange(n, dtype=np.float32) / 10),
+            "frame_index": pa.array(np.arange(n)),
+            "episode_index": pa.array(np.zeros(n, np.int64)),
+            "index": pa.array(np.arange(n)),
+            "task_index": pa.array(np.zeros(n, np.int64)),
+        }
+    )
     (root / "data/chunk-000").mkdir(parents=True)
     pq.write_table(table, root / "data/chunk-000/episode_000000.parquet")
-    write_video(root / "videos/chunk-000/observation.images.image/episode_000000.mp4", frames, 10, VideoEncoding(codec="libx264"))
+    write_video(
+        root / "videos/chunk-000/observation.images.image/episode_000000.mp4",
+        frames,
+        10,
+        VideoEncoding(codec="libx264"),
+    )
 
 
 def test_v21_folder_reads_with_libero_conventions(tmp_path):
@@ -156,8 +181,9 @@ def test_v21_folder_reads_with_libero_conventions(tmp_path):
 
 def test_openpi_v20_folder_with_png_images(tmp_path):
     """physical-intelligence/libero's layout: PNG structs in the parquet, `state`/`actions`."""
-    from PIL import Image
     import io
+
+    from PIL import Image
 
     root = tmp_path / "openpi"
     n = 5
@@ -167,30 +193,56 @@ def test_openpi_v20_folder_with_png_images(tmp_path):
         buf = io.BytesIO()
         Image.fromarray(im).save(buf, format="PNG")
         png.append({"bytes": buf.getvalue(), "path": None})
-    info = {"codebase_version": "v2.0", "fps": 10, "chunks_size": 1000,
-            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet", "video_path": None,
-            "features": {"image": {"dtype": "image", "shape": [32, 32, 3]}, "wrist_image": {"dtype": "image", "shape": [32, 32, 3]},
-                         "state": {"dtype": "float32", "shape": [8]}, "actions": {"dtype": "float32", "shape": [7]},
-                         "task_index": {"dtype": "int64", "shape": [1]}, "episode_index": {"dtype": "int64", "shape": [1]}}}
+    info = {
+        "codebase_version": "v2.0",
+        "fps": 10,
+        "chunks_size": 1000,
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": None,
+        "features": {
+            "image": {"dtype": "image", "shape": [32, 32, 3]},
+            "wrist_image": {"dtype": "image", "shape": [32, 32, 3]},
+            "state": {"dtype": "float32", "shape": [8]},
+            "actions": {"dtype": "float32", "shape": [7]},
+            "task_index": {"dtype": "int64", "shape": [1]},
+            "episode_index": {"dtype": "int64", "shape": [1]},
+        },
+    }
     (root / "meta").mkdir(parents=True)
     (root / "meta/info.json").write_text(json.dumps(info))
-    (root / "meta/episodes.jsonl").write_text(json.dumps({"episode_index": 0, "tasks": ["open the drawer"], "length": n}) + "\n")
+    (root / "meta/episodes.jsonl").write_text(
+        json.dumps({"episode_index": 0, "tasks": ["open the drawer"], "length": n}) + "\n"
+    )
     (root / "meta/tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "open the drawer"}) + "\n")
     acts = np.tile(np.array([0, 0, 0, 0, 0, 0, 1], np.float32), (n, 1))
     struct = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    table = pa.table({"image": pa.array(png, struct), "wrist_image": pa.array(png[::-1], struct),
-                      "state": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(8 * n, np.float32)), 8),
-                      "actions": pa.FixedSizeListArray.from_arrays(pa.array(acts.reshape(-1)), 7),
-                      "task_index": pa.array(np.zeros(n, np.int64)), "episode_index": pa.array(np.zeros(n, np.int64))})
+    table = pa.table(
+        {
+            "image": pa.array(png, struct),
+            "wrist_image": pa.array(png[::-1], struct),
+            "state": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(8 * n, np.float32)), 8),
+            "actions": pa.FixedSizeListArray.from_arrays(pa.array(acts.reshape(-1)), 7),
+            "task_index": pa.array(np.zeros(n, np.int64)),
+            "episode_index": pa.array(np.zeros(n, np.int64)),
+        }
+    )
     (root / "data/chunk-000").mkdir(parents=True)
     pq.write_table(table, root / "data/chunk-000/episode_000000.parquet")
     (demo,) = read_lerobot(root)
-    assert np.array_equal(demo.obs["agentview_rgb"], np.stack(img)) and np.array_equal(demo.obs["eye_in_hand_rgb"], np.stack(img[::-1]))
+    assert np.array_equal(demo.obs["agentview_rgb"], np.stack(img)) and np.array_equal(
+        demo.obs["eye_in_hand_rgb"], np.stack(img[::-1])
+    )
     assert demo.metadata["lerobot_mapping"]["action"] == "actions" and np.array_equal(demo.actions, acts)
     # the same folder read as if its actions used ManiSkill's sign (+1 opens): converted to the harness's
-    mapping = LeRobotMapping(cameras={"image": "agentview_rgb"}, action="actions", state="state", gripper="open_positive")
+    mapping = LeRobotMapping(
+        cameras={"image": "agentview_rgb"}, action="actions", state="state", gripper="open_positive"
+    )
     (flipped,) = read_lerobot(root, mapping=mapping)
-    assert np.array_equal(flipped.actions[:, -1], -acts[:, -1]) and set(flipped.obs) == {"agentview_rgb", "ee_states", "gripper_states"}
+    assert np.array_equal(flipped.actions[:, -1], -acts[:, -1]) and set(flipped.obs) == {
+        "agentview_rgb",
+        "ee_states",
+        "gripper_states",
+    }
 
 
 def test_gripper_conventions():
@@ -205,9 +257,16 @@ def test_gripper_conventions():
 def test_bad_folders_are_named(tmp_path):
     rng = np.random.default_rng(1)
     frames = np.zeros((4, 64, 64, 3), np.uint8)
-    _v21_folder(tmp_path / "joint", frames, rng.normal(size=(4, 8)).astype(np.float32),
-                rng.normal(size=(4, 14)).astype(np.float32), "bimanual")
-    with pytest.raises(LeRobotFormatError, match=r"action feature 'action' has shape \[14\].*observation.images.image video"):
+    _v21_folder(
+        tmp_path / "joint",
+        frames,
+        rng.normal(size=(4, 8)).astype(np.float32),
+        rng.normal(size=(4, 14)).astype(np.float32),
+        "bimanual",
+    )
+    with pytest.raises(
+        LeRobotFormatError, match=r"action feature 'action' has shape \[14\].*observation.images.image video"
+    ):
         read_lerobot(tmp_path / "joint")
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="meta/info.json does not exist"):
@@ -216,7 +275,10 @@ def test_bad_folders_are_named(tmp_path):
         read_demos(tmp_path / "empty")
     _v21_folder(tmp_path / "noseq", frames, np.zeros((4, 8), np.float32), np.zeros((4, 7), np.float32), "x")
     info = json.loads((tmp_path / "noseq/meta/info.json").read_text())
-    info["features"] = {"observation.images.front": info["features"]["observation.images.image"], "action": info["features"]["action"]}
+    info["features"] = {
+        "observation.images.front": info["features"]["observation.images.image"],
+        "action": info["features"]["action"],
+    }
     (tmp_path / "noseq/meta/info.json").write_text(json.dumps(info))
     with pytest.raises(LeRobotFormatError, match="no known feature layout.*observation.images.front"):
         read_lerobot(tmp_path / "noseq")
@@ -245,7 +307,13 @@ def test_traces_and_training_data_from_a_folder_equal_the_hdf5s(h5, originals, t
     a = load_episodes(DataConfig(demos=str(h5_copy)))
     b = load_episodes(DataConfig(demos=str(root)))
     for x, y in zip(a, b):
-        assert (x.demo_id, x.instruction, x.convention, x.captions, x.keyframes) == (y.demo_id, y.instruction, y.convention, y.captions, y.keyframes)
+        assert (x.demo_id, x.instruction, x.convention, x.captions, x.keyframes) == (
+            y.demo_id,
+            y.instruction,
+            y.convention,
+            y.captions,
+            y.keyframes,
+        )
         assert np.array_equal(x.actions, y.actions) and np.array_equal(x.states, y.states)
 
 
@@ -261,10 +329,16 @@ def test_cli_convert_and_train_on_the_folder(h5, tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode != 0 and "exists; pass overwrite=True (--overwrite)" in res.stderr
     build_traces(out)
-    cfg = TrainConfig.from_dict({
-        "out_dir": str(tmp_path / "run"), "batch_size": 2, "max_steps": 3, "log_every": 1, "save_every": 1000,
-        "data": {"demos": str(out), "queries_per_row": 2, "codec_fit_steps": 5, "codec_fit_frames": 50},
-        "model": {"overrides": {"observation_keys": ["image", "wrist_image"], "max_stages": 4}},
-    })
+    cfg = TrainConfig.from_dict(
+        {
+            "out_dir": str(tmp_path / "run"),
+            "batch_size": 2,
+            "max_steps": 3,
+            "log_every": 1,
+            "save_every": 1000,
+            "data": {"demos": str(out), "queries_per_row": 2, "codec_fit_steps": 5, "codec_fit_frames": 50},
+            "model": {"overrides": {"observation_keys": ["image", "wrist_image"], "max_stages": 4}},
+        }
+    )
     result = train(cfg, progress=False)
     assert result.step == 3 and (tmp_path / "run" / "metrics.jsonl").is_file()

@@ -38,9 +38,18 @@ def _box_cloud(size, yaw=0.0, centre=(0.0, 0.0, 0.0)):
 
 def test_parse_goals_keeps_order_and_reports_the_rest():
     goals, rest = parse_goals(
-        [["On", "a_1", "plate_1"], ["Turnon", "flat_stove_1"], ["In", "b_1", "basket_1_contain_region"], ["Open", "microwave_1"]]
+        [
+            ["On", "a_1", "plate_1"],
+            ["Turnon", "flat_stove_1"],
+            ["In", "b_1", "basket_1_contain_region"],
+            ["Open", "microwave_1"],
+        ]
     )
-    assert goals == [PlaceGoal("on", "a_1", "plate_1"), TurnOnGoal("flat_stove_1"), PlaceGoal("in", "b_1", "basket_1_contain_region")]
+    assert goals == [
+        PlaceGoal("on", "a_1", "plate_1"),
+        TurnOnGoal("flat_stove_1"),
+        PlaceGoal("in", "b_1", "basket_1_contain_region"),
+    ]
     assert rest == [["Open", "microwave_1"]]
 
 
@@ -65,7 +74,9 @@ def test_narrow_box_is_grasped_across_its_narrow_side(yaw):
 
 def test_wide_ring_is_grasped_on_the_rim_nearest_the_robot():
     ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
-    ring = np.concatenate([np.stack([0.055 * np.cos(ang), 0.055 * np.sin(ang), np.full_like(ang, z)], 1) for z in (0.0, 0.05)])
+    ring = np.concatenate(
+        [np.stack([0.055 * np.cos(ang), 0.055 * np.sin(ang), np.full_like(ang, z)], 1) for z in (0.0, 0.05)]
+    )
     g = grasp_candidates(ring, robot_xy=np.array([-0.6, 0.0]), table_z=0.0)[0]
     assert g.kind == "rim"
     np.testing.assert_allclose(g.pos[:2], [-0.047, 0.0], atol=1e-3)  # on the wall, robot side

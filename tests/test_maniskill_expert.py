@@ -1,12 +1,12 @@
 """The privileged ManiSkill expert reaches success through evaluate(): proof that success
 accounting works end to end on the real simulator."""
 
-import gymnasium as gym
 import pytest
 
 import ivlr_gym
 from ivlr_gym.evaluation import read_records
 from policies import ManiSkillExpert
+
 from policy_helpers import CountingPolicy
 
 pytestmark = pytest.mark.maniskill

@@ -22,13 +22,17 @@ def rng_images(n, seed=0, size=64):
 
 def tiny(variant="full", **kw) -> IVLRModel:
     torch.manual_seed(0)
-    return IVLRModel(preset("tiny", variant=variant, max_stages=3, flow_steps=3, **kw), build_word_tokenizer(TEXTS)).eval()
+    return IVLRModel(
+        preset("tiny", variant=variant, max_stages=3, flow_steps=3, **kw), build_word_tokenizer(TEXTS)
+    ).eval()
 
 
 def sample(seed=0, actions=True) -> TraceSample:
     o0, k1, k2, o = rng_images(4, seed)
     acts = np.random.default_rng(seed).normal(size=(8, 7)).astype(np.float32) if actions else None
-    return TraceSample(INSTR, o0, ["grasp the bowl", "place the bowl on the plate"], [k1, k2], o, np.zeros(8), actions=acts)
+    return TraceSample(
+        INSTR, o0, ["grasp the bowl", "place the bowl on the plate"], [k1, k2], o, np.zeros(8), actions=acts
+    )
 
 
 def _row_with_noise_and_two_queries(m, seed=0):
@@ -63,7 +67,9 @@ def test_segmented_attention_keeps_private_segments_private():
         kind, noisy = batch.kind[0], batch.noisy[0]
         first_noisy = int(torch.nonzero(noisy)[0])
         out = changed(first_noisy)
-        later_shared = [i for i in range(first_noisy + m.n_img, prefix_len) if not noisy[i] and batch.segment[0, i] == 0]
+        later_shared = [
+            i for i in range(first_noisy + m.n_img, prefix_len) if not noisy[i] and batch.segment[0, i] == 0
+        ]
         assert torch.equal(out[later_shared], base[later_shared])  # no shared position sees a noisy copy
         assert torch.equal(out[prefix_len:], base[prefix_len:])  # nor does a query
         assert (out[first_noisy + 1] - base[first_noisy + 1]).abs().max() > 1e-4  # its own block does
@@ -129,7 +135,12 @@ def test_a_masked_keyframe_ends_its_stage_with_eoc_in_every_variant_with_caption
     m = tiny()
     o0, k1 = [m.encode_images(x[None])[0] for x in rng_images(2)]
     row = m.new_row()
-    row.prefix(m.tokens(INSTR), o0, [StageInput(m.tokens("grasp the bowl"), None), StageInput(m.tokens("lift"), k1)], predict=True)
+    row.prefix(
+        m.tokens(INSTR),
+        o0,
+        [StageInput(m.tokens("grasp the bowl"), None), StageInput(m.tokens("lift"), k1)],
+        predict=True,
+    )
     cols = row.columns()
     text = cols["token"][cols["kind"] == KIND_TEXT].tolist()
     ids = m.special
@@ -266,8 +277,16 @@ def test_backbone_from_a_local_hf_directory(tmp_path):
     from transformers import Qwen2Config, Qwen2ForCausalLM
 
     tok = build_word_tokenizer(TEXTS)
-    lm = Qwen2ForCausalLM(Qwen2Config(vocab_size=len(tok), hidden_size=64, intermediate_size=128, num_hidden_layers=1,
-                                      num_attention_heads=4, num_key_value_heads=2))
+    lm = Qwen2ForCausalLM(
+        Qwen2Config(
+            vocab_size=len(tok),
+            hidden_size=64,
+            intermediate_size=128,
+            num_hidden_layers=1,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+        )
+    )
     lm.save_pretrained(tmp_path / "qwen")
     tok.save_pretrained(tmp_path / "qwen")
     m = IVLRModel.from_backbone(tmp_path / "qwen", preset("tiny"))
@@ -281,16 +300,17 @@ def test_backbone_from_a_local_hf_directory(tmp_path):
 
 
 def test_policy_acts_on_the_trace_in_obs_and_renders_on_decode_steps():
-    from conftest import FakeSuiteEnv
     from policies import IVLRPolicy
     from wrappers import TraceWrapper
 
-    from conftest import ListTraceGenerator
+    from conftest import FakeSuiteEnv, ListTraceGenerator
 
     policy = IVLRPolicy(tiny(chunk_size=4))
     generated, _ = policy.model.generate_trace(INSTR, rng_images(1)[0])  # its own traces are valid obs too
     Trace.from_obs(generated.to_obs(3, (64, 64)))
-    env = TraceWrapper(FakeSuiteEnv(success_at=99, max_episode_steps=50), ListTraceGenerator(2), max_stages=3, keyframe_size=32)
+    env = TraceWrapper(
+        FakeSuiteEnv(success_at=99, max_episode_steps=50), ListTraceGenerator(2), max_stages=3, keyframe_size=32
+    )
     policy.reset(seed=0)
     obs, info = env.reset(seed=0)
     assert Trace.from_obs(obs).stages[0].caption == info["trace"].stages[0].caption
@@ -307,7 +327,9 @@ def test_model_with_the_wan_vae_codec():
 
     torch.manual_seed(0)
     codec = WanVAECodec.from_config(WanVAECodec.tiny_config())
-    m = IVLRModel(preset("tiny", max_stages=1, flow_steps=2, codec=codec.config_dict()), build_word_tokenizer(TEXTS), codec=codec).eval()
+    m = IVLRModel(
+        preset("tiny", max_stages=1, flow_steps=2, codec=codec.config_dict()), build_word_tokenizer(TEXTS), codec=codec
+    ).eval()
     trace, _ = m.generate_trace(INSTR, rng_images(1)[0])
     assert all(s.keyframe is None or s.keyframe.shape == (64, 64, 3) for s in trace.stages)
     losses = m.compute_losses([sample(0)])
@@ -319,17 +341,19 @@ def test_sb3_predict_keeps_a_context_per_env_and_resets_it():
 
     policy = IVLRPolicy(tiny(chunk_size=2))
     o = rng_images(3, 5, size=32)
-    from ivlr_gym.contract import encode_text
-
     from ivlr_gym import Stage
+    from ivlr_gym.contract import encode_text
 
     trace = Trace([Stage("grasp the bowl", o[0])]).to_obs(3, (32, 32))
 
     def batch(images):
         n = len(images)
-        return {"image": np.stack(images), "state": np.zeros((n, 8), np.float32),
-                "instruction": np.stack([encode_text(INSTR, 256)] * n),
-                **{k: np.stack([v] * n) for k, v in trace.items()}}
+        return {
+            "image": np.stack(images),
+            "state": np.zeros((n, 8), np.float32),
+            "instruction": np.stack([encode_text(INSTR, 256)] * n),
+            **{k: np.stack([v] * n) for k, v in trace.items()},
+        }
 
     policy.predict(batch([o[0], o[1]]), episode_start=np.array([True, True]))
     first = {slot: ctx.obs0.copy() for slot, ctx in policy._contexts.items()}
@@ -374,7 +398,7 @@ def test_state_rotation_is_continuous_where_axis_angle_flips():
 def test_latency_bench_reports_trace_first_action_and_rate():
     from ivlr_gym.bench import bench_latency
 
-    (name, row), = bench_latency(("tiny",), devices=["cpu"], repeats=1)
+    ((name, row),) = bench_latency(("tiny",), devices=["cpu"], repeats=1)
     assert "tiny" in name and "cpu" in name
     assert 0 < row["trace_s"] < row["first_action_s"] and row["decode_ms"] > 0
     assert row["stages"] >= 1 and np.isclose(row["ratio"], 8 / (row["decode_ms"] / 1e3))

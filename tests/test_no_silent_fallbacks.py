@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import ivlr_gym
+
 from conftest import FakeSuiteEnv
 from policy_helpers import CountingPolicy
 
@@ -91,7 +92,9 @@ def _maniskill_file(path, env_id: str):
         g.create_dataset("obs/sensor_data/base_camera/rgb", data=np.zeros((3, 8, 8, 3), np.uint8))
         g.create_dataset("actions", data=np.zeros((2, 7), np.float32))
         g.create_dataset("success", data=np.array([False, True]))
-    meta = dict(env_info=dict(env_id=env_id, env_kwargs={}), episodes=[dict(episode_id=0, episode_seed=0, elapsed_steps=2)])
+    meta = dict(
+        env_info=dict(env_id=env_id, env_kwargs={}), episodes=[dict(episode_id=0, episode_seed=0, elapsed_steps=2)]
+    )
     path.with_suffix(".json").write_text(json.dumps(meta))
 
 
@@ -184,7 +187,10 @@ def test_cli_kwarg_that_is_not_valid_json_is_an_error(value):
 def test_cli_reports_the_bad_kwarg_in_one_line(capsys):
     from ivlr_gym.cli import main
 
-    assert main(["eval", "--env", "IVLR-ManiSkill-PushCube-v0", "--policy", "random", "--env-kwarg", "image_size=6 4"]) == 1
+    assert (
+        main(["eval", "--env", "IVLR-ManiSkill-PushCube-v0", "--policy", "random", "--env-kwarg", "image_size=6 4"])
+        == 1
+    )
     assert "not valid JSON" in capsys.readouterr().err
 
 
@@ -207,6 +213,8 @@ def test_video_fps_is_the_suites_control_frequency(tmp_path):
     import imageio.v2 as imageio
 
     assert FakeSuiteEnv().control_freq == 20.0  # SuiteEnv's default: metadata["render_fps"]
-    ivlr_gym.evaluate(CountingPolicy(), _SlowControlEnv(tasks=1), episodes=1, out_dir=tmp_path, video=True, progress=False)
+    ivlr_gym.evaluate(
+        CountingPolicy(), _SlowControlEnv(tasks=1), episodes=1, out_dir=tmp_path, video=True, progress=False
+    )
     (video,) = tmp_path.glob("*.mp4")
     assert imageio.get_reader(video).get_meta_data()["fps"] == pytest.approx(5.0)

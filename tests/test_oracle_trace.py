@@ -105,7 +105,9 @@ def test_oracle_trace_is_the_experts_rollout_of_the_same_episode(tmp_path):
             ivlr_gym.evaluate(policy, env, episodes=1, out_dir=tmp_path / "self", trace_source="oracle", progress=False)
 
         out = tmp_path / "oracle"
-        result = ivlr_gym.evaluate(policy, env, episodes=1, out_dir=out, trace_source="oracle", storyboard=True, progress=False)
+        result = ivlr_gym.evaluate(
+            policy, env, episodes=1, out_dir=out, trace_source="oracle", storyboard=True, progress=False
+        )
         (rec,) = result.records
         assert rec.error is None and rec.trace_source == "oracle"
         assert "IVLR-full (oracle trace)" in result.table()

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import ivlr_gym
-from conftest import FakeSuiteEnv
 from ivlr_gym import SetupError, UnknownEnvError
 from ivlr_gym.envs import renderers
 from ivlr_gym.envs.base import SuiteEnv
@@ -25,7 +24,8 @@ def test_every_suite_is_registered():
 def test_import_is_cheap_and_one_directional():
     code = (
         "import sys, ivlr_gym; "
-        "heavy = [m for m in ('mani_skill', 'libero', 'robosuite', 'torch', 'wrappers', 'policies') if m in sys.modules]; "
+        "heavy = [m for m in ('mani_skill', 'libero', 'robosuite', 'torch', 'wrappers', 'policies') "
+        "if m in sys.modules]; "
         "print(heavy)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

@@ -20,7 +20,9 @@ def env():
 
 def _reference_frames(base) -> dict[str, np.ndarray]:
     data = base.backend._get_obs_sensor_data()  # ManiSkill's own path, as the adapter used before
-    return {key: np.ascontiguousarray(to_numpy(data[cam]["rgb"]), dtype=np.uint8) for key, cam in base.camera_keys.items()}
+    return {
+        key: np.ascontiguousarray(to_numpy(data[cam]["rgb"]), dtype=np.uint8) for key, cam in base.camera_keys.items()
+    }
 
 
 def test_frames_bit_identical_to_maniskill_sensor_path(env):

@@ -77,7 +77,9 @@ def test_seeds_differ_in_weights_and_share_data_and_codec(tmp_path):
         ckpt.resolve_model_dir(root)
 
     # resumable per seed: seed 1 continues, seed 2 starts (on the folder's codec), seed 0 is kept
-    results = train_replicates(_config(demos, root, max_steps=3), [1, 2], resume=True, progress=False, log=lambda s: None)
+    results = train_replicates(
+        _config(demos, root, max_steps=3), [1, 2], resume=True, progress=False, log=lambda s: None
+    )
     assert [r.step for r in results] == [3, 3]
     assert ckpt.last_checkpoint(root / "seed0").name == "000002"
     assert json.loads((root / "replicates.json").read_text()) == {
@@ -87,7 +89,10 @@ def test_seeds_differ_in_weights_and_share_data_and_codec(tmp_path):
     with pytest.raises(ValueError, match="data.codec_seed=0"):
         train_replicates(_config(demos, root, **{"data.codec_seed": 5}), [3], progress=False, log=lambda s: None)
     assert ex.expand_checkpoints([root]) == [(str(root / f"seed{s}"), str(root), s) for s in (0, 1, 2)]
-    assert ex.expand_checkpoints([root / "seed1", demos]) == [(str(root / "seed1"), str(root), 1), (str(demos), None, None)]
+    assert ex.expand_checkpoints([root / "seed1", demos]) == [
+        (str(root / "seed1"), str(root), 1),
+        (str(demos), None, None),
+    ]
 
 
 def test_replicate_configs_share_one_codec_seed():
@@ -192,7 +197,13 @@ def test_select_best_needs_30_validation_episodes_on_other_seeds():
 
 @pytest.mark.parametrize(
     "select, has_best, expected",
-    [("last", True, "last"), ("best", True, "best"), ("best", False, "last"), (None, True, "best"), (None, False, "last")],
+    [
+        ("last", True, "last"),
+        ("best", True, "best"),
+        ("best", False, "last"),
+        (None, True, "best"),
+        (None, False, "last"),
+    ],
 )
 def test_run_folder_loads_what_its_select_names(tmp_path, select, has_best, expected):
     model_dirs = {"last": tmp_path / "checkpoints" / "000010" / ckpt.MODEL_DIR, "best": tmp_path / ckpt.BEST}
@@ -233,14 +244,18 @@ def test_training_evaluations_log_their_seeds_and_keep_best_only_when_selected(t
     monkeypatch.setattr(loop, "evaluate", fake_evaluate)
     monkeypatch.setattr(loop, "make", lambda env_id, **kw: type("Env", (), {"close": lambda self: None})())
     monkeypatch.setattr(loop, "load_entry_point", lambda spec: lambda model, **kw: object())
-    cfg = TrainConfig.from_dict({"out_dir": str(tmp_path), "eval": {"env": ENV, "episodes": 30, "seed": 1000, "select": select}})
+    cfg = TrainConfig.from_dict(
+        {"out_dir": str(tmp_path), "eval": {"env": ENV, "episodes": 30, "seed": 1000, "select": select}}
+    )
     evaluator, best = loop._Evaluator(cfg), None
     for step in (10, 20, 30):
         best = evaluator.run(Model(), step, best, Accelerator())
     evaluator.close()
     logged = [json.loads(line) for line in (tmp_path / "eval.jsonl").read_text().splitlines()]
     assert [r["success"] for r in logged] == [0.3, 0.5, 0.4]
-    assert all(r["seed"] == 1000 and r["seeds"] == list(range(11_000, 11_030)) and r["select"] == select for r in logged)
+    assert all(
+        r["seed"] == 1000 and r["seeds"] == list(range(11_000, 11_030)) and r["select"] == select for r in logged
+    )
     if select == "last":
         assert best is None and not (tmp_path / ckpt.BEST).exists()
     else:

@@ -6,14 +6,17 @@ import pytest
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from conftest import ListTraceGenerator
 from policies import RandomPolicy
+
+from conftest import ListTraceGenerator
 
 pytestmark = pytest.mark.maniskill
 
 
 def test_evaluate_policy_on_wrapped_env():
-    env = Monitor(gym.make("IVLR-ManiSkill-PickCube-v0", trace_generator=ListTraceGenerator(2), wrist=False, step_budget=15))
+    env = Monitor(
+        gym.make("IVLR-ManiSkill-PickCube-v0", trace_generator=ListTraceGenerator(2), wrist=False, step_budget=15)
+    )
     try:
         rewards, lengths = evaluate_policy(RandomPolicy(), env, n_eval_episodes=2, return_episode_rewards=True)
     finally:

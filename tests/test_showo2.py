@@ -22,7 +22,7 @@ from ivlr_gym.model.ivlr import IVLRModel, TraceSample
 from ivlr_gym.model.persistence import count_parameters_meta
 from ivlr_gym.model.sequence import Context, collate
 from ivlr_gym.model.showo2 import block_owners
-from ivlr_gym.model.tokenizer import ADDED_TOKENS, build_word_tokenizer
+from ivlr_gym.model.tokenizer import ADDED_TOKENS
 
 WORDS = ["pick", "up", "the", "red", "cube", "grasp", "it", "lift"]
 D, LAYERS, HEADS, KV, FF = 32, 2, 4, 2, 64  # the LM
@@ -56,7 +56,10 @@ def _showo2_state(vocab: int, seed: int = 0) -> dict[str, torch.Tensor]:
     def r(*shape, mean=0.0):
         return mean + 0.2 * torch.randn(*shape, generator=g)
 
-    s: dict[str, torch.Tensor] = {"showo.model.embed_tokens.weight": r(vocab, D), "showo.model.norm.weight": r(D, mean=1)}
+    s: dict[str, torch.Tensor] = {
+        "showo.model.embed_tokens.weight": r(vocab, D),
+        "showo.model.norm.weight": r(D, mean=1),
+    }
     hd = D // HEADS
     for i in range(LAYERS):
         a = f"showo.model.layers.{i}."
@@ -78,7 +81,8 @@ def _showo2_state(vocab: int, seed: int = 0) -> dict[str, torch.Tensor]:
         "time_embed.mlp.0.weight": r(HH, FREQ), "time_embed.mlp.0.bias": r(HH),
         "time_embed.mlp.2.weight": r(HH, HH), "time_embed.mlp.2.bias": r(HH),
         "time_embed_proj.weight": r(D, HH), "time_embed_proj.bias": r(D),
-        "diff_proj.0.weight": r(HH, D), "diff_proj.0.bias": r(HH), "diff_proj.2.weight": r(HH, HH), "diff_proj.2.bias": r(HH),
+        "diff_proj.0.weight": r(HH, D), "diff_proj.0.bias": r(HH),
+        "diff_proj.2.weight": r(HH, HH), "diff_proj.2.bias": r(HH),
         "diffusion_head_b.norm_final.weight": r(HH, mean=1), "diffusion_head_b.linear.weight": r(P * P * C, HH),
         "diffusion_head_b.linear.bias": r(P * P * C), "diffusion_head_b.adaLN_modulation.1.weight": r(2 * HH, HH),
         "diffusion_head_b.adaLN_modulation.1.bias": r(2 * HH),
@@ -88,7 +92,8 @@ def _showo2_state(vocab: int, seed: int = 0) -> dict[str, torch.Tensor]:
         s |= {
             a + "layer_norm1.weight": r(SW, mean=1), a + "layer_norm1.bias": r(SW),
             a + "layer_norm2.weight": r(SW, mean=1), a + "layer_norm2.bias": r(SW),
-            a + "mlp.fc1.weight": r(SF, SW), a + "mlp.fc1.bias": r(SF), a + "mlp.fc2.weight": r(SW, SF), a + "mlp.fc2.bias": r(SW),
+            a + "mlp.fc1.weight": r(SF, SW), a + "mlp.fc1.bias": r(SF),
+            a + "mlp.fc2.weight": r(SW, SF), a + "mlp.fc2.bias": r(SW),
             **{a + f"self_attn.{n}.{w}": r(SW, SW) if w == "weight" else r(SW)
                for n in ("q_proj", "k_proj", "v_proj", "out_proj") for w in ("weight", "bias")},
         }  # fmt: skip
@@ -98,7 +103,8 @@ def _showo2_state(vocab: int, seed: int = 0) -> dict[str, torch.Tensor]:
             a + "self_attn.q_proj.weight": r(HHEADS * HD, HH), a + "self_attn.k_proj.weight": r(HKV * HD, HH),
             a + "self_attn.v_proj.weight": r(HKV * HD, HH), a + "self_attn.o_proj.weight": r(HH, HHEADS * HD),
             a + "self_attn.q_norm.weight": r(HD, mean=1), a + "self_attn.k_norm.weight": r(HD, mean=1),
-            a + "mlp.gate_proj.weight": r(HF, HH), a + "mlp.up_proj.weight": r(HF, HH), a + "mlp.down_proj.weight": r(HH, HF),
+            a + "mlp.gate_proj.weight": r(HF, HH), a + "mlp.up_proj.weight": r(HF, HH),
+            a + "mlp.down_proj.weight": r(HH, HF),
             a + "input_layernorm.weight": r(HH, mean=1), a + "post_attention_layernorm.weight": r(HH, mean=1),
             a + "adaLN_modulation.1.weight": r(6 * HH, HH), a + "adaLN_modulation.1.bias": r(6 * HH),
         }  # fmt: skip
@@ -205,14 +211,25 @@ def test_semantic_branch_matches_showo2_formula(showo2):
         a = f"und_trans.layers.{i}."
         lin = lambda t, n: F.linear(t, s[a + n + ".weight"], s[a + n + ".bias"])  # noqa: E731
         h = _layer_norm(x, s[a + "layer_norm1.weight"], s[a + "layer_norm1.bias"])
-        q, k, v = (lin(h, f"self_attn.{n}").reshape(2, -1, SH, SW // SH).transpose(1, 2) for n in ("q_proj", "k_proj", "v_proj"))
+        q, k, v = (
+            lin(h, f"self_attn.{n}").reshape(2, -1, SH, SW // SH).transpose(1, 2)
+            for n in ("q_proj", "k_proj", "v_proj")
+        )
         att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(SW // SH), -1) @ v
         x = x + lin(att.transpose(1, 2).reshape(2, -1, SW), "self_attn.out_proj")
         h = _layer_norm(x, s[a + "layer_norm2.weight"], s[a + "layer_norm2.bias"])
         x = x + lin(F.gelu(lin(h, "mlp.fc1"), approximate="tanh"), "mlp.fc2")
-    gen = F.conv2d(latents, s["image_embedder_gen.proj.weight"], s["image_embedder_gen.proj.bias"], stride=P).flatten(2).transpose(1, 2)
+    gen = (
+        F.conv2d(latents, s["image_embedder_gen.proj.weight"], s["image_embedder_gen.proj.bias"], stride=P)
+        .flatten(2)
+        .transpose(1, 2)
+    )
     fused = _rms(torch.cat([x, gen], -1), s["fusion_proj.0.weight"], 1e-6)
-    want = F.linear(F.gelu(F.linear(fused, s["fusion_proj.1.weight"], s["fusion_proj.1.bias"])), s["fusion_proj.3.weight"], s["fusion_proj.3.bias"])
+    want = F.linear(
+        F.gelu(F.linear(fused, s["fusion_proj.1.weight"], s["fusion_proj.1.bias"])),
+        s["fusion_proj.3.weight"],
+        s["fusion_proj.3.bias"],
+    )
     with torch.no_grad():
         got = model.image_embedder(latents)
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
@@ -245,11 +262,19 @@ def test_flow_head_matches_showo2_formula(showo2):
     t = torch.tensor([0.37])
     freqs = torch.exp(-math.log(10000) * torch.arange(FREQ // 2).float() / (FREQ // 2))
     sinus = torch.cat([torch.cos(t[:, None] * freqs), torch.sin(t[:, None] * freqs)], -1)
-    temb = F.linear(F.silu(F.linear(sinus, s["time_embed.mlp.0.weight"], s["time_embed.mlp.0.bias"])), s["time_embed.mlp.2.weight"], s["time_embed.mlp.2.bias"])
+    temb = F.linear(
+        F.silu(F.linear(sinus, s["time_embed.mlp.0.weight"], s["time_embed.mlp.0.bias"])),
+        s["time_embed.mlp.2.weight"],
+        s["time_embed.mlp.2.bias"],
+    )
     image = torch.zeros(length, dtype=torch.bool)
     image[before : before + 1 + n] = True  # the timestep token and the block are modulated
     pos, inv = torch.arange(length), _llama3_inv_freq(HD)
-    x = F.linear(F.gelu(F.linear(hidden, s["diff_proj.0.weight"], s["diff_proj.0.bias"])), s["diff_proj.2.weight"], s["diff_proj.2.bias"])
+    x = F.linear(
+        F.gelu(F.linear(hidden, s["diff_proj.0.weight"], s["diff_proj.0.bias"])),
+        s["diff_proj.2.weight"],
+        s["diff_proj.2.bias"],
+    )
 
     def mod(name, k):
         m = F.linear(F.silu(temb), s[name + ".weight"], s[name + ".bias"]).chunk(k, -1)
@@ -263,14 +288,24 @@ def test_flow_head_matches_showo2_formula(showo2):
         q = F.linear(h, s[a + "self_attn.q_proj.weight"]).reshape(length, HHEADS, HD).transpose(0, 1)
         k = F.linear(h, s[a + "self_attn.k_proj.weight"]).reshape(length, HKV, HD).transpose(0, 1)
         v = F.linear(h, s[a + "self_attn.v_proj.weight"]).reshape(length, HKV, HD).transpose(0, 1)
-        q, k = _rope(_rms(q, s[a + "self_attn.q_norm.weight"], 1e-6), pos, inv), _rope(_rms(k, s[a + "self_attn.k_norm.weight"], 1e-6), pos, inv)
+        q, k = (
+            _rope(_rms(q, s[a + "self_attn.q_norm.weight"], 1e-6), pos, inv),
+            _rope(_rms(k, s[a + "self_attn.k_norm.weight"], 1e-6), pos, inv),
+        )
         k, v = k.repeat_interleave(HHEADS // HKV, 0), v.repeat_interleave(HHEADS // HKV, 0)
         att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(HD), -1) @ v  # full attention in this test
         x = x + g1 * F.linear(att.transpose(0, 1).reshape(1, length, -1), s[a + "self_attn.o_proj.weight"])
         h = _rms(x, s[a + "post_attention_layernorm.weight"], 1e-5) * (1 + sc2) + sh2
-        x = x + g2 * F.linear(F.silu(F.linear(h, s[a + "mlp.gate_proj.weight"])) * F.linear(h, s[a + "mlp.up_proj.weight"]), s[a + "mlp.down_proj.weight"])
+        x = x + g2 * F.linear(
+            F.silu(F.linear(h, s[a + "mlp.gate_proj.weight"])) * F.linear(h, s[a + "mlp.up_proj.weight"]),
+            s[a + "mlp.down_proj.weight"],
+        )
     shift, scale = mod("diffusion_head_b.adaLN_modulation.1", 2)[:2]
-    out = F.linear(_rms(x, s["diffusion_head_b.norm_final.weight"], 1e-6) * (1 + scale) + shift, s["diffusion_head_b.linear.weight"], s["diffusion_head_b.linear.bias"])
+    out = F.linear(
+        _rms(x, s["diffusion_head_b.norm_final.weight"], 1e-6) * (1 + scale) + shift,
+        s["diffusion_head_b.linear.weight"],
+        s["diffusion_head_b.linear.bias"],
+    )
     block = out[0, before + 1 : before + 1 + n]  # Show-o2's unpatchify: token k → raster latent pixels 4k … 4k+3
     want = block.reshape(GRID, GRID, P, P, C).reshape(GRID * P * GRID * P, C).T.reshape(C, GRID * P, GRID * P)
 
@@ -280,7 +315,9 @@ def test_flow_head_matches_showo2_formula(showo2):
     patch[0, before + 1 : before + 1 + n] = torch.arange(n)
     with torch.no_grad():
         cond = model.time_embedder.condition(t)
-        raw = model.flow_head(hidden, block_owners(kind, patch), cond, pos[None], torch.ones(1, length, length, dtype=torch.bool))
+        raw = model.flow_head(
+            hidden, block_owners(kind, patch), cond, pos[None], torch.ones(1, length, length, dtype=torch.bool)
+        )
         got = model.unpatchify(model.head_blocks_to_tokens(raw[:, before + 1 : before + 1 + n]))[0]
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
 
@@ -289,7 +326,10 @@ def test_flow_head_matches_showo2_formula(showo2):
     "change, named",
     [
         (lambda s: s.pop("und_trans.layers.1.mlp.fc2.bias"), "und_trans.layers.1.mlp.fc2.bias"),
-        (lambda s: s.__setitem__("und_trans.layers.0.mlp.fc_1.weight", s.pop("und_trans.layers.0.mlp.fc1.weight")), "fc_1"),
+        (
+            lambda s: s.__setitem__("und_trans.layers.0.mlp.fc_1.weight", s.pop("und_trans.layers.0.mlp.fc1.weight")),
+            "fc_1",
+        ),
         (lambda s: s.__setitem__("fusion_proj.3.bias", torch.zeros(D + 1)), "fusion_proj.3.bias"),
         (lambda s: s.__setitem__("vision_tower.extra.weight", torch.zeros(3)), "vision_tower.extra.weight"),
     ],
@@ -397,6 +437,22 @@ def test_cli_converts_with_a_vae_folder(showo2, tmp_path):
     vae = tmp_path / "vae"
     showo2["codec"].vae.save_pretrained(vae)
     out = tmp_path / "ivlr"
-    assert main(["convert", "showo2", str(showo2["folder"]), str(out), "--llm", str(showo2["llm"]), "--vae", str(vae), "--semantic-heads", str(SH)]) == 0
+    assert (
+        main(
+            [
+                "convert",
+                "showo2",
+                str(showo2["folder"]),
+                str(out),
+                "--llm",
+                str(showo2["llm"]),
+                "--vae",
+                str(vae),
+                "--semantic-heads",
+                str(SH),
+            ]
+        )
+        == 0
+    )
     loaded = IVLRModel.from_pretrained(out)
     assert loaded.config.image_embedder == "dual_path" and loaded.config.flow_head_type == "sequence"

@@ -116,14 +116,23 @@ def test_action_conversion_to_bridge_units():
 def test_bridge_metrics_read_success_and_grasp():
     import torch
 
-    info = {"success": torch.tensor([False]), "is_src_obj_grasped": torch.tensor([True]), "consecutive_grasp": torch.tensor([False])}
+    info = {
+        "success": torch.tensor([False]),
+        "is_src_obj_grasped": torch.tensor([True]),
+        "consecutive_grasp": torch.tensor([False]),
+    }
     assert simpler.bridge_metrics(info) == (False, True)
     info = {"success": torch.tensor([True]), "is_src_obj_grasped": torch.tensor([False])}
     assert simpler.bridge_metrics(info) == (True, False)
 
 
 def test_protocol_table():
-    assert {k: v[2] for k, v in simpler.SIMPLER_TASKS.items()} == {"Spoon": 60, "Carrot": 60, "Stack": 60, "Eggplant": 120}
+    assert {k: v[2] for k, v in simpler.SIMPLER_TASKS.items()} == {
+        "Spoon": 60,
+        "Carrot": 60,
+        "Stack": 60,
+        "Eggplant": 120,
+    }
     assert all(f"IVLR-SimplerWidowX-{t}-v0" in ivlr_gym.ENV_IDS for t in simpler.SIMPLER_TASKS)
 
 

@@ -96,7 +96,8 @@ def test_stale_trace_moves_one_object_to_a_free_spot_and_keeps_the_trace(env):
     base = env.unwrapped
     now = base.movable_objects()["cube"]
     assert np.allclose(now, report["to"], atol=1e-4) and abs(now[2] - report["from"][2]) < 1e-4
-    assert np.linalg.norm(now[:2] - obs["state"][:2]) >= 0.05 and np.all(np.abs(now[:2]) <= 0.1)  # free, on the spawn square
+    # free, on the spawn square
+    assert np.linalg.norm(now[:2] - obs["state"][:2]) >= 0.05 and np.all(np.abs(now[:2]) <= 0.1)
     # the trace is the one generated from the unmoved scene, the live frame shows the move
     assert [s.caption for s in info["trace"].stages] == [s.caption for s in plain_info["trace"].stages]
     assert np.array_equal(obs["trace_keyframes"], plain_obs["trace_keyframes"])

@@ -6,11 +6,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from conftest import FakeSuiteEnv
 from ivlr_gym.envs.simpler import SimplerWidowXEnv
 from ivlr_gym.evaluation import EvalConfig, evaluate
 from ivlr_gym.evaluation.runner import evaluation_identity
 from policies import RandomPolicy
+
+from conftest import FakeSuiteEnv
 
 
 def run(rule: str | None, **kw):
@@ -20,7 +21,9 @@ def run(rule: str | None, **kw):
 
 def test_first_success_ends_the_episode():
     _, recs = run(None)
-    assert all(r.success and r.length == 4 and r.success_once and r.success_at_end and r.success_rule == "first" for r in recs)
+    assert all(
+        r.success and r.length == 4 and r.success_once and r.success_at_end and r.success_rule == "first" for r in recs
+    )
 
 
 def test_end_rule_runs_the_budget_and_scores_the_last_step():

@@ -7,9 +7,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import ivlr_gym
-from conftest import FakeSuiteEnv, ListTraceGenerator
 from ivlr_gym import Stage, Trace, TraceGeneratorError
 from wrappers import TraceWrapper, find_trace_wrapper
+
+from conftest import FakeSuiteEnv, ListTraceGenerator
 
 
 def test_spaces_and_fixed_shapes(fake_env):
@@ -149,7 +150,8 @@ def test_trace_options_follow_what_the_generator_declares():
     assert trace_options(Declares(), None, None) == {"max_stages": 6, "keyframe_size": (48, 48)}
     assert trace_options(Declares(), 6, 48) == {"max_stages": 6, "keyframe_size": (48, 48)}
     assert trace_options(ListTraceGenerator(), None, 32) == {"keyframe_size": 32}
-    with pytest.raises(ValueError, match="keyframe_size=64 contradicts the trace generator's own keyframe_size=\\(48, 48\\)"):
+    match = "keyframe_size=64 contradicts the trace generator's own keyframe_size=\\(48, 48\\)"
+    with pytest.raises(ValueError, match=match):
         trace_options(Declares(), None, 64)
     with pytest.raises(ValueError, match="max_stages=8 contradicts"):
         trace_options(Declares(), 8, None)

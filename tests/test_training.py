@@ -133,7 +133,7 @@ def test_self_keyframes_condition_action_rows_and_resume_exactly(demos, tmp_path
     switch = {"self_keyframes.fraction": 1.0, "self_keyframes.start": 2, "self_keyframes.every": 3,
               "self_keyframes.samples": 1, "data.reasoning_fraction": 0.0, "augment.context_mask": False}
     run = dict(max_steps=6, save_every=4, batch_size=2, **switch)
-    whole = train(config(demos, tmp_path / "whole", **run), progress=False)
+    train(config(demos, tmp_path / "whole", **run), progress=False)
     log = [json.loads(line) for line in (tmp_path / "whole" / "self_keyframes.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [2, 5] and all(np.isfinite(r["latent_mse"]) for r in log)
     cut = tmp_path / "cut"
@@ -162,7 +162,8 @@ def test_self_keyframes_condition_action_rows_and_resume_exactly(demos, tmp_path
                 assert not np.allclose(np.asarray(stage.keyframe, np.float32), clean[plan.episode][j])
                 compared += 1
     assert compared > 0
-    off = build_dataset(config(demos, tmp_path / "off"), build_model(config(demos, tmp_path / "off"), episodes, False)[0], episodes, False)
+    off_config = config(demos, tmp_path / "off")
+    off = build_dataset(off_config, build_model(off_config, episodes, False)[0], episodes, False)
     assert off.self_fraction == 0.0
     with pytest.raises(ValueError, match="self_keyframes.fraction"):
         config(demos, tmp_path / "bad", **{"self_keyframes.fraction": 1.5})
@@ -260,7 +261,8 @@ def test_two_process_ddp_on_the_cpu_and_resume_on_one(demos, tmp_path):
     out = tmp_path / "ddp"
     overrides = [
         f"out_dir={out}", f"data.demos={demos}", "data.codec_fit_steps=30", "data.codec_fit_frames=300",
-        "max_steps=3", "save_every=3", "log_every=1", "batch_size=2", "model.overrides.observation_keys=[image, wrist_image]",
+        "max_steps=3", "save_every=3", "log_every=1", "batch_size=2",
+        "model.overrides.observation_keys=[image, wrist_image]",
     ]  # fmt: skip
     torchrun = Path(sys.executable).with_name("torchrun")
     cmd = [str(torchrun), "--nproc_per_node", "2", "-m", "ivlr_gym.cli", "train", "--no-progress"]
@@ -282,7 +284,13 @@ def test_showo2_architecture_trains_through_the_loop(demos, tmp_path):
         "semantic": {"width": 32, "layers": 1, "heads": 2, "intermediate": 64, "positions": 16},
         "sequence_head": {"hidden": 64, "layers": 2, "heads": 4, "kv_heads": 2, "head_dim": 16, "intermediate": 128},
     }  # fmt: skip
-    cfg = config(demos, tmp_path / "run", max_steps=3, **{f"model.overrides.{k}": v for k, v in showo2.items()}, **{"data.reasoning_fraction": 1.0})
+    cfg = config(
+        demos,
+        tmp_path / "run",
+        max_steps=3,
+        **{f"model.overrides.{k}": v for k, v in showo2.items()},
+        **{"data.reasoning_fraction": 1.0},
+    )
     result = train(cfg, progress=False)
     assert result.step == 3
     logged = metrics(tmp_path / "run")

@@ -74,7 +74,11 @@ def _save_random(model_cls, config, processor, folder, eos: int, pad: int) -> No
 
 def build_tiny_llava(folder) -> None:
     from transformers import (
-        CLIPVisionConfig, LlamaConfig, LlavaConfig, LlavaForConditionalGeneration, LlavaProcessor,
+        CLIPVisionConfig,
+        LlamaConfig,
+        LlavaConfig,
+        LlavaForConditionalGeneration,
+        LlavaProcessor,
     )  # fmt: skip
     from transformers.models.clip.image_processing_pil_clip import CLIPImageProcessorPil
 

@@ -3,4 +3,12 @@
 from wrappers.stress import EEPerturbation, StaleTrace, StressSpec, TraceMask
 from wrappers.trace import TraceWrapper, find_trace_wrapper, trace_spaces
 
-__all__ = ["EEPerturbation", "StaleTrace", "StressSpec", "TraceMask", "TraceWrapper", "find_trace_wrapper", "trace_spaces"]
+__all__ = [
+    "EEPerturbation",
+    "StaleTrace",
+    "StressSpec",
+    "TraceMask",
+    "TraceWrapper",
+    "find_trace_wrapper",
+    "trace_spaces",
+]

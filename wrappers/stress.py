@@ -95,7 +95,9 @@ class EEPerturbation(_Stress):
             raise ValueError(f"EEPerturbation distance must be > 0 metres, got {distance}")
         if not 0 < last_fraction <= 1:
             raise ValueError(f"EEPerturbation last_fraction must be in (0, 1], got {last_fraction}")
-        super().__init__(env, seed, distance=distance, first_step=first_step, last_fraction=last_fraction, horizontal=horizontal)
+        super().__init__(
+            env, seed, distance=distance, first_step=first_step, last_fraction=last_fraction, horizontal=horizontal
+        )
         self.distance, self.first_step = float(distance), int(first_step)
         self.last_fraction, self.horizontal = float(last_fraction), bool(horizontal)
         self._at: int | None = None
@@ -153,7 +155,9 @@ class TraceMask(_Stress):
         self.report = {
             "mode": self.mode,
             "rate": self.rate,
-            "masked_words": sum(w == MASK_TOKEN for s in masked.stages for w in s.caption.split()) if self.mode == "text" else 0,
+            "masked_words": sum(w == MASK_TOKEN for s in masked.stages for w in s.caption.split())
+            if self.mode == "text"
+            else 0,
             "words": words,
             "masked_keyframes": keyframes - sum(s.keyframe is not None for s in masked.stages),
             "keyframes": keyframes,
@@ -214,7 +218,12 @@ class StaleTrace(_Stress):
                 base.set_object_pose(name, start)
                 continue
             moved = base.movable_objects()[name]
-            self.report.update(applied=True, to=moved.tolist(), shift=float(np.linalg.norm(moved[:2] - start[:2])), attempts=attempt + 1)
+            self.report.update(
+                applied=True,
+                to=moved.tolist(),
+                shift=float(np.linalg.norm(moved[:2] - start[:2])),
+                attempts=attempt + 1,
+            )
             obs = self._observe(obs)
             break
         # no spot found in 200 tries: reported as not applied, the episode runs unstressed
@@ -250,7 +259,9 @@ class StressSpec:
             if key not in known:
                 close = difflib.get_close_matches(key, list(known), n=1)
                 hint = f" Did you mean {close[0]!r}?" if close else ""
-                raise ValueError(f"stress {self.kind!r} has no parameter {key!r}.{hint} Its parameters: {', '.join(known)}")
+                raise ValueError(
+                    f"stress {self.kind!r} has no parameter {key!r}.{hint} Its parameters: {', '.join(known)}"
+                )
             default = known[key]
             if isinstance(default, bool):
                 ok = isinstance(value, bool)

@@ -129,7 +129,8 @@ def readable(actor: str, task: str = "") -> str:
     if (task or "").startswith("IVLR-Libero"):
         base = re.sub(r"_\d+$", "", actor)
         region = re.match(
-            r"^(?:(?:main|living_room|kitchen|study|coffee)_table_|floor_)?(.+?)_region$", re.sub(r"_\d+(?=_)", "", base)
+            r"^(?:(?:main|living_room|kitchen|study|coffee)_table_|floor_)?(.+?)_region$",
+            re.sub(r"_\d+(?=_)", "", base),
         )
         if region:  # a BDDL site region: "living_room_table_plate_right_region" → "right of the plate"
             side = re.match(r"^(.+)_(left|right|front|back)$", region.group(1))
@@ -204,9 +205,7 @@ class PrivilegedStateCaptioner:
                 f"{sorted(demo.privileged)[:8]}); PrivilegedStateCaptioner needs demos recorded by "
                 "ivlr_gym.data.collect (objects/<name>/pos, tcp_pos); use a VLM captioner otherwise"
             )
-        return {
-            a: _Track(a, np.asarray(demo.privileged[f"objects/{a}/pos"], np.float64)) for a in self.actors(demo)
-        }
+        return {a: _Track(a, np.asarray(demo.privileged[f"objects/{a}/pos"], np.float64)) for a in self.actors(demo)}
 
     def held(self, demo: "Demo") -> list[str | None]:
         """The actor held at every privileged step (None: nothing)."""
@@ -293,7 +292,9 @@ class PrivilegedStateCaptioner:
             return (GOAL_RELATIONS[head], owner) if owner else ("at", target)
         return None
 
-    def relation(self, demo: "Demo", actor: str, t: int, tracks: dict[str, _Track] | None = None) -> tuple[str, str | None]:
+    def relation(
+        self, demo: "Demo", actor: str, t: int, tracks: dict[str, _Track] | None = None
+    ) -> tuple[str, str | None]:
         """(relation words, other actor) that ``actor`` is in at step ``t``; ("", None) if none."""
         cfg = self.config
         tracks = tracks or self._tracks(demo)
@@ -355,10 +356,10 @@ class PrivilegedStateCaptioner:
         name = lambda a: self._name(a, demo)  # noqa: E731
         window = held[start : end + 1]
         grasped = [a for i, a in enumerate(window[1:], 1) if a is not None and window[i - 1] != a]
-        released = [window[i - 1] for i, a in enumerate(window[1:], 1) if window[i - 1] is not None and a != window[i - 1]]
-        moves = {
-            a: float(np.linalg.norm(tr.pos[end] - tr.pos[start])) for a, tr in tracks.items() if a not in MARKERS
-        }
+        released = [
+            window[i - 1] for i, a in enumerate(window[1:], 1) if window[i - 1] is not None and a != window[i - 1]
+        ]
+        moves = {a: float(np.linalg.norm(tr.pos[end] - tr.pos[start])) for a, tr in tracks.items() if a not in MARKERS}
         moved = max(moves, key=moves.get) if moves else None
         if moved is not None and moves[moved] < cfg.move_threshold:
             moved = None

@@ -189,7 +189,9 @@ def _make_env(env_id: str, image_size: int, wrist: bool) -> Any:
     return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule="first")  # a demo ends at its success
 
 
-def _existing(out_path: Path, env_id: str, seed: int, image_size: int | None = None, wrist: bool | None = None) -> set[str]:
+def _existing(
+    out_path: Path, env_id: str, seed: int, image_size: int | None = None, wrist: bool | None = None
+) -> set[str]:
     if not out_path.exists():
         return set()
     ids = demo_ids(out_path)
@@ -198,8 +200,7 @@ def _existing(out_path: Path, env_id: str, seed: int, image_size: int | None = N
     first = read_demos(out_path, keys=["ee_states"], ids=ids[:1])[0]
     if first.env_id != env_id:
         raise DemoFormatError(
-            f"{out_path} holds demos of {first.env_id!r}, not {env_id!r}; collect each env into "
-            "its own file (--out)"
+            f"{out_path} holds demos of {first.env_id!r}, not {env_id!r}; collect each env into its own file (--out)"
         )
     base = first.metadata.get("base_seed")
     if base is not None and int(base) != int(seed):
@@ -333,7 +334,9 @@ def replay_check(demo: Demo, env_id: str | None = None, env: Any = None) -> Repl
         fresh_reset(env, int(seed))
         env.unwrapped.request_images(False)
         objects = sorted(
-            k[len("objects/"):-len("/pos")] for k in demo.privileged if k.startswith("objects/") and k.endswith("/pos")
+            k[len("objects/") : -len("/pos")]
+            for k in demo.privileged
+            if k.startswith("objects/") and k.endswith("/pos")
         )
         dev_obj = dev_tcp = 0.0
         success, steps = False, 0

@@ -193,7 +193,9 @@ class _Frames:
         return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
 
 
-def render_states(env_kwargs: dict[str, Any], task_id: int, states: np.ndarray, workers: int = 2) -> dict[str, np.ndarray]:
+def render_states(
+    env_kwargs: dict[str, Any], task_id: int, states: np.ndarray, workers: int = 2
+) -> dict[str, np.ndarray]:
     """Frames of every state in ``states`` (one call; :class:`StateRenderer` to reuse workers)."""
     with StateRenderer(env_kwargs, workers) as r:
         return r.submit(task_id, states).result()
@@ -386,7 +388,9 @@ def replay_libero(demo: Demo, env: Any = None) -> bool:
     env = env if env is not None else gym.make(demo.env_id, image_size=64)
     try:
         base = env.unwrapped
-        env.reset(options={"task_id": int(demo.metadata["task_id"]), "episode": int(demo.metadata.get("init_state", 0))})
+        env.reset(
+            options={"task_id": int(demo.metadata["task_id"]), "episode": int(demo.metadata.get("init_state", 0))}
+        )
         base.restore_state(demo.states[0])
         success = False
         for action in demo.actions:

@@ -251,8 +251,12 @@ def _file_shape(data: "h5py.Group", present: dict[str, str]) -> dict[str, Any]:
     cams: dict[str, tuple[int, ...]] = {}
     obs = first.get("obs")
     if isinstance(obs, h5py.Group):
-        obs.visititems(lambda name, node: cams.__setitem__(name, tuple(node.shape[1:]))
-                       if isinstance(node, h5py.Dataset) and node.dtype == np.uint8 and node.ndim == 4 else None)  # fmt: skip
+
+        def camera(name: str, node: Any) -> None:
+            if isinstance(node, h5py.Dataset) and node.dtype == np.uint8 and node.ndim == 4:
+                cams[name] = tuple(node.shape[1:])
+
+        obs.visititems(camera)
     env = _attr(first.attrs.get("ivlr_env_id", data.attrs.get("env_name", "")))
     return {"env": env, "cameras": cams}
 
@@ -262,11 +266,14 @@ def _check_shape(have: dict[str, Any] | None, new: dict[str, Any], path: Path, d
     would reject the mixed file later); return the file's shape."""
     if have is None:
         return new
+
     def cams(c: dict[str, tuple]) -> str:
         return ", ".join(f"{k} {'x'.join(map(str, v))}" for k, v in sorted(c.items())) or "no cameras"
 
     if have["env"] and new["env"] and have["env"] != new["env"]:
-        raise DemoFormatError(f"{path} holds demos of {have['env']!r}; demo {demo_id!r} is of {new['env']!r}: write it to another file")
+        raise DemoFormatError(
+            f"{path} holds demos of {have['env']!r}; demo {demo_id!r} is of {new['env']!r}: write it to another file"
+        )
     if have["cameras"] != new["cameras"]:
         raise DemoFormatError(
             f"{path} holds demos with cameras [{cams(have['cameras'])}]; demo {demo_id!r} has [{cams(new['cameras'])}] "
@@ -506,9 +513,7 @@ def _select(group: "h5py.Group", keys: Sequence[str] | None, where: str) -> dict
     for key in keys:
         node = group.get(key)
         if node is None:
-            raise DemoFormatError(
-                f"{where} has no observation {key!r}; keys there: {sorted(_leaf_names(group))}"
-            )
+            raise DemoFormatError(f"{where} has no observation {key!r}; keys there: {sorted(_leaf_names(group))}")
         out.update(_flatten(node, key) if isinstance(node, h5py.Group) else {key: node[()]})
     return out
 
@@ -519,9 +524,7 @@ def _leaf_names(group: "h5py.Group") -> list[str]:
     return names
 
 
-def _read_libero(
-    f: "h5py.File", path: Path, keys: Sequence[str] | None, ids: Sequence[str] | None
-) -> list[Demo]:
+def _read_libero(f: "h5py.File", path: Path, keys: Sequence[str] | None, ids: Sequence[str] | None) -> list[Demo]:
     import h5py
 
     data = f["data"]
@@ -578,16 +581,13 @@ def _read_libero(
             raise DemoFormatError(f"{where}: {exc}") from exc
         if "num_samples" in attrs and int(attrs["num_samples"]) != demo.num_steps:
             raise DemoFormatError(
-                f"{where}: attr num_samples={attrs['num_samples']} but actions has "
-                f"{demo.num_steps} rows"
+                f"{where}: attr num_samples={attrs['num_samples']} but actions has {demo.num_steps} rows"
             )
         demos.append(demo)
     return demos
 
 
-def _maniskill_episodes(
-    path: Path, f: "h5py.File"
-) -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
+def _maniskill_episodes(path: Path, f: "h5py.File") -> tuple[dict[str, Any], list[tuple[str, dict[str, Any]]]]:
     """The sibling JSON and its (group name, episode info) pairs, checked against the file."""
     json_path = path.with_suffix(".json")
     if not json_path.exists():
@@ -608,16 +608,12 @@ def _maniskill_episodes(
             raise DemoFormatError(f"{json_path}: episodes[{i}] has no 'episode_id'")
         name = f"traj_{ep['episode_id']}"
         if name not in f:
-            raise DemoFormatError(
-                f"{path} has no group {name!r} listed in {json_path.name} episodes[{i}]"
-            )
+            raise DemoFormatError(f"{path} has no group {name!r} listed in {json_path.name} episodes[{i}]")
         out.append((name, ep))
     return meta, out
 
 
-def _read_maniskill(
-    f: "h5py.File", path: Path, keys: Sequence[str] | None, ids: Sequence[str] | None
-) -> list[Demo]:
+def _read_maniskill(f: "h5py.File", path: Path, keys: Sequence[str] | None, ids: Sequence[str] | None) -> list[Demo]:
     import h5py
 
     meta, episodes = _maniskill_episodes(path, f)

@@ -181,7 +181,10 @@ class _CheckedParquet:
         except FileNotFoundError:
             raise
         except (OSError, ValueError) as exc:  # ArrowInvalid is a ValueError, ArrowIOError an OSError
-            raise LeRobotFormatError(f"{path} is not a readable parquet file ({exc}); the dataset is truncated or damaged: re-download or re-convert it") from exc
+            raise LeRobotFormatError(
+                f"{path} is not a readable parquet file ({exc}); the dataset is truncated or damaged: "
+                "re-download or re-convert it"
+            ) from exc
 
 
 @dataclass
@@ -220,7 +223,11 @@ class LeRobotInfo:
         return self.info["features"]
 
     def describe_features(self) -> str:
-        return ", ".join(f"{k} {f.get('dtype')} {list(f.get('shape', []))}" for k, f in self.features.items() if k not in DEFAULT_FEATURES)
+        return ", ".join(
+            f"{k} {f.get('dtype')} {list(f.get('shape', []))}"
+            for k, f in self.features.items()
+            if k not in DEFAULT_FEATURES
+        )
 
     def demo_id(self, i: int) -> str:
         return self.ivlr[i]["demo_id"] if self.ivlr is not None else f"episode_{self.episodes[i].index:06d}"
@@ -273,7 +280,11 @@ def _episodes_v2(root: Path, info: dict) -> tuple[list[_Episode], dict[int, str]
         i = int(rec["episode_index"])
         fmt = {"episode_chunk": i // chunks, "episode_index": i}
         videos = {k: (root / video_tpl.format(video_key=k, **fmt), 0.0) for k in _video_keys(info)} if video_tpl else {}
-        episodes.append(_Episode(i, int(rec["length"]), [str(t) for t in rec.get("tasks", [])], root / data_tpl.format(**fmt), videos))
+        episodes.append(
+            _Episode(
+                i, int(rec["length"]), [str(t) for t in rec.get("tasks", [])], root / data_tpl.format(**fmt), videos
+            )
+        )
     return episodes, tasks
 
 
@@ -290,7 +301,9 @@ def _episodes_v3(root: Path, info: dict) -> tuple[list[_Episode], dict[int, str]
     index_cols = [c for c in pandas_meta.get("index_columns", []) if isinstance(c, str)]
     text = "task" if "task" in table else next((c for c in index_cols if c in table), None)
     if "task_index" not in table or text is None:
-        raise LeRobotFormatError(f"{tasks_path} needs a task_index column and the task strings (column or pandas index), has {sorted(table)}")
+        raise LeRobotFormatError(
+            f"{tasks_path} needs a task_index column and the task strings (column or pandas index), has {sorted(table)}"
+        )
     tasks = {int(i): str(t) for i, t in zip(table["task_index"], table[text])}
     files = sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet"))
     if not files:
@@ -298,7 +311,15 @@ def _episodes_v3(root: Path, info: dict) -> tuple[list[_Episode], dict[int, str]
     data_tpl = info.get("data_path", V3_DATA_PATH)
     video_tpl = info.get("video_path") or V3_VIDEO_PATH
     cams = _video_keys(info)
-    wanted = ["episode_index", "length", "tasks", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index"]
+    wanted = [
+        "episode_index",
+        "length",
+        "tasks",
+        "data/chunk_index",
+        "data/file_index",
+        "dataset_from_index",
+        "dataset_to_index",
+    ]
     wanted += [f"videos/{k}/{c}" for k in cams for c in ("chunk_index", "file_index", "from_timestamp")]
     episodes = []
     for path in files:
@@ -311,14 +332,23 @@ def _episodes_v3(root: Path, info: dict) -> tuple[list[_Episode], dict[int, str]
             data_file = root / data_tpl.format(chunk_index=r["data/chunk_index"], file_index=r["data/file_index"])
             videos = {
                 k: (
-                    root / video_tpl.format(video_key=k, chunk_index=r[f"videos/{k}/chunk_index"], file_index=r[f"videos/{k}/file_index"]),
+                    root
+                    / video_tpl.format(
+                        video_key=k, chunk_index=r[f"videos/{k}/chunk_index"], file_index=r[f"videos/{k}/file_index"]
+                    ),
                     float(r[f"videos/{k}/from_timestamp"]),
                 )
                 for k in cams
             }
             episodes.append(
-                _Episode(int(r["episode_index"]), int(r["length"]), [str(t) for t in r["tasks"] or []], data_file, videos,
-                         (int(r["dataset_from_index"]), int(r["dataset_to_index"])))
+                _Episode(
+                    int(r["episode_index"]),
+                    int(r["length"]),
+                    [str(t) for t in r["tasks"] or []],
+                    data_file,
+                    videos,
+                    (int(r["dataset_from_index"]), int(r["dataset_to_index"])),
+                )
             )
     episodes.sort(key=lambda e: e.index)
     return episodes, tasks
@@ -400,7 +430,10 @@ def _check_mapping(meta: LeRobotInfo, m: LeRobotMapping) -> None:
             "poses to deltas) before training on this dataset"
         )
     if not any(c in feats for c in m.cameras):
-        raise LeRobotFormatError(f"{where}: none of the mapped cameras {sorted(m.cameras)} is a feature; features: [{meta.describe_features()}]")
+        raise LeRobotFormatError(
+            f"{where}: none of the mapped cameras {sorted(m.cameras)} is a feature; "
+            f"features: [{meta.describe_features()}]"
+        )
     if m.state is not None:
         st = feats.get(m.state)
         if st is None:
@@ -467,7 +500,9 @@ def read_lerobot(
 class _Reader:
     """Reads episodes of one folder, keeping parquet tables and video files open across them."""
 
-    def __init__(self, meta: LeRobotInfo, mapping: LeRobotMapping | None, keys: Sequence[str] | None, order: Sequence[int]) -> None:
+    def __init__(
+        self, meta: LeRobotInfo, mapping: LeRobotMapping | None, keys: Sequence[str] | None, order: Sequence[int]
+    ) -> None:
         self.meta, self.mapping = meta, mapping
         self.keys = None if keys is None else set(keys)
         self._wanted_episodes = [meta.episodes[i].index for i in order]
@@ -499,14 +534,21 @@ class _Reader:
                 raise LeRobotFormatError(f"{ep.data_file} has no column(s) {missing}; columns: {names}")
             self._tables.clear()
             if "episode_index" in names:
-                table = pq.read_table(ep.data_file, columns=list(dict.fromkeys([*columns, "episode_index"])),
-                                      filters=[("episode_index", "in", self._wanted_episodes)])
+                table = pq.read_table(
+                    ep.data_file,
+                    columns=list(dict.fromkeys([*columns, "episode_index"])),
+                    filters=[("episode_index", "in", self._wanted_episodes)],
+                )
             else:  # v2.x files hold one episode each
                 table = pq.read_table(ep.data_file, columns=columns)
             self._tables[key] = table
-        rows = table.filter(pc.equal(table["episode_index"], ep.index)) if "episode_index" in table.column_names else table
+        rows = (
+            table.filter(pc.equal(table["episode_index"], ep.index)) if "episode_index" in table.column_names else table
+        )
         if rows.num_rows != ep.length:
-            raise LeRobotFormatError(f"{ep.data_file}: episode {ep.index} has {rows.num_rows} rows, its metadata says {ep.length}")
+            raise LeRobotFormatError(
+                f"{ep.data_file}: episode {ep.index} has {rows.num_rows} rows, its metadata says {ep.length}"
+            )
         return {c: rows[c] for c in columns}
 
     def _frames(self, ep: _Episode, feature: str, column: Any | None) -> np.ndarray:
@@ -530,8 +572,13 @@ class _Reader:
         for f, k in m.cameras.items():  # several features may name one camera: the first present wins
             if f in feats and self._wanted(k) and k not in cams.values():
                 cams[f] = k
-        columns = [m.action, *([m.state] if m.state is not None else []), *(f for f in m.extra_obs if f in feats),
-                   *(["task_index"] if "task_index" in feats else []), *(f for f in cams if feats[f]["dtype"] != "video")]
+        columns = [
+            m.action,
+            *([m.state] if m.state is not None else []),
+            *(f for f in m.extra_obs if f in feats),
+            *(["task_index"] if "task_index" in feats else []),
+            *(f for f in cams if feats[f]["dtype"] != "video"),
+        ]
         rows = self._rows(ep, list(dict.fromkeys(columns)))
         obs: dict[str, np.ndarray] = {}
         for f, k in cams.items():
@@ -556,8 +603,12 @@ class _Reader:
             metadata={
                 "image_convention": m.image_convention,
                 "fps": self.meta.fps,
-                "source": {"format": "lerobot", "path": str(self.meta.root), "episode_index": ep.index,
-                           "codebase_version": self.meta.version},
+                "source": {
+                    "format": "lerobot",
+                    "path": str(self.meta.root),
+                    "episode_index": ep.index,
+                    "codebase_version": self.meta.version,
+                },
                 "lerobot_mapping": _mapping_dict(m),
             },
         )
@@ -568,9 +619,15 @@ class _Reader:
         obs_map = {f: k for f, k in rec["obs"].items() if self._wanted(k)}
         state = {k: v for k, v in rec.get("state", {}).items() if self._wanted(k)}
         cams = [f for f in obs_map if feats[f]["dtype"] in ("video", "image")]
-        columns = ["action", *rec["privileged"], *rec["arrays"], *(f for f in obs_map if f not in cams),
-                   *(f for f in cams if feats[f]["dtype"] == "image"), *(["observation.state"] if state else []),
-                   *(["task_index"] if "task_index" in feats else [])]
+        columns = [
+            "action",
+            *rec["privileged"],
+            *rec["arrays"],
+            *(f for f in obs_map if f not in cams),
+            *(f for f in cams if feats[f]["dtype"] == "image"),
+            *(["observation.state"] if state else []),
+            *(["task_index"] if "task_index" in feats else []),
+        ]
         rows = self._rows(ep, list(dict.fromkeys(columns)))
 
         def column(f: str) -> np.ndarray:
@@ -600,9 +657,16 @@ class _Reader:
             rewards=arrays.get("rewards"),
             dones=arrays.get("dones"),
             privileged={k: column(f) for f, k in rec["privileged"].items()},
-            metadata={**rec.get("metadata", {}), "fps": self.meta.fps,
-                      "source": {"format": "lerobot", "path": str(self.meta.root), "episode_index": ep.index,
-                                 "codebase_version": self.meta.version}},
+            metadata={
+                **rec.get("metadata", {}),
+                "fps": self.meta.fps,
+                "source": {
+                    "format": "lerobot",
+                    "path": str(self.meta.root),
+                    "episode_index": ep.index,
+                    "codebase_version": self.meta.version,
+                },
+            },
         )
 
 
@@ -635,7 +699,9 @@ def _decode_images(column: Any, root: Path, feature: str) -> np.ndarray:
         if data is None:
             path = item.get("path")
             if not path or not (root / path).is_file():
-                raise LeRobotFormatError(f"{root}: image of {feature!r} has neither bytes nor an existing path ({path!r})")
+                raise LeRobotFormatError(
+                    f"{root}: image of {feature!r} has neither bytes nor an existing path ({path!r})"
+                )
             data = (root / path).read_bytes()
         with Image.open(io.BytesIO(data)) as im:
             out.append(np.asarray(im.convert("RGB")))
@@ -714,12 +780,26 @@ class _Writer:
 
     def _layout_of(self, demo: Demo) -> dict[str, Any]:
         """Feature name → where it comes from in a demo; fixed by the first demo."""
-        cams = {k: CAMERA_FEATURES.get(k, _feature_name("observation.images", k)) for k, v in demo.obs.items() if v.ndim == 4 and v.dtype == np.uint8}
-        state = all(k in demo.obs for k in ("ee_states", "gripper_states")) and demo.obs["ee_states"].shape[-1] + demo.obs["gripper_states"].shape[-1] == 8
-        obs = {k: _feature_name("observation", k) for k in demo.obs if k not in cams and not (state and k in ("ee_states", "gripper_states"))}
+        cams = {
+            k: CAMERA_FEATURES.get(k, _feature_name("observation.images", k))
+            for k, v in demo.obs.items()
+            if v.ndim == 4 and v.dtype == np.uint8
+        }
+        state = (
+            all(k in demo.obs for k in ("ee_states", "gripper_states"))
+            and demo.obs["ee_states"].shape[-1] + demo.obs["gripper_states"].shape[-1] == 8
+        )
+        obs = {
+            k: _feature_name("observation", k)
+            for k in demo.obs
+            if k not in cams and not (state and k in ("ee_states", "gripper_states"))
+        }
         priv = {k: _feature_name("privileged", k) for k in demo.privileged}
-        arrays = {n: {"rewards": "next.reward", "dones": "next.done", "states": "observation.sim_state"}[n]
-                  for n in ("states", "rewards", "dones") if getattr(demo, n) is not None}
+        arrays = {
+            n: {"rewards": "next.reward", "dones": "next.done", "states": "observation.sim_state"}[n]
+            for n in ("states", "rewards", "dones")
+            if getattr(demo, n) is not None
+        }
         return {"cameras": cams, "state": state, "obs": obs, "privileged": priv, "arrays": arrays}
 
     def add(self, demo: Demo) -> None:
@@ -758,7 +838,10 @@ class _Writer:
             row[feature] = arr
 
         if lay["state"]:
-            put("observation.state", np.concatenate([demo.obs["ee_states"], demo.obs["gripper_states"]], -1).astype(np.float32))
+            put(
+                "observation.state",
+                np.concatenate([demo.obs["ee_states"], demo.obs["gripper_states"]], -1).astype(np.float32),
+            )
         for k, f in lay["obs"].items():
             put(f, demo.obs[k])
         for k, f in lay["privileged"].items():
@@ -773,15 +856,24 @@ class _Writer:
             row["next.done"] = done
         task = self.tasks.setdefault(demo.instruction, len(self.tasks))
         idx = len(self.episodes)
-        row.update({
-            "timestamp": (np.arange(length) / self.fps).astype(np.float32),
-            "frame_index": np.arange(length, dtype=np.int64),
-            "episode_index": np.full(length, idx, np.int64),
-            "index": np.arange(self.total, self.total + length, dtype=np.int64),
-            "task_index": np.full(length, task, np.int64),
-        })
-        ep = {"episode_index": idx, "tasks": [demo.instruction], "length": length, "data/chunk_index": 0, "data/file_index": 0,
-              "dataset_from_index": self.total, "dataset_to_index": self.total + length}
+        row.update(
+            {
+                "timestamp": (np.arange(length) / self.fps).astype(np.float32),
+                "frame_index": np.arange(length, dtype=np.int64),
+                "episode_index": np.full(length, idx, np.int64),
+                "index": np.arange(self.total, self.total + length, dtype=np.int64),
+                "task_index": np.full(length, task, np.int64),
+            }
+        )
+        ep = {
+            "episode_index": idx,
+            "tasks": [demo.instruction],
+            "length": length,
+            "data/chunk_index": 0,
+            "data/file_index": 0,
+            "dataset_from_index": self.total,
+            "dataset_to_index": self.total + length,
+        }
         ep.update(_flat_stats(row))
         for k, f in lay["cameras"].items():
             frames = demo.obs[k]
@@ -790,12 +882,22 @@ class _Writer:
             ep.update({f"stats/{f}/{name}": np.asarray(v).tolist() for name, v in _image_stats(frames).items()})
             if self.video:
                 if f not in self.encoders:
-                    self.encoders[f] = VideoWriter(self.root / V3_VIDEO_PATH.format(video_key=f, chunk_index=0, file_index=0), self.fps, self.encoding)
+                    self.encoders[f] = VideoWriter(
+                        self.root / V3_VIDEO_PATH.format(video_key=f, chunk_index=0, file_index=0),
+                        self.fps,
+                        self.encoding,
+                    )
                 start = self.encoders[f].frames
                 for frame in frames:
                     self.encoders[f].write(frame)
-                ep.update({f"videos/{f}/chunk_index": 0, f"videos/{f}/file_index": 0,
-                           f"videos/{f}/from_timestamp": start / self.fps, f"videos/{f}/to_timestamp": (start + length) / self.fps})
+                ep.update(
+                    {
+                        f"videos/{f}/chunk_index": 0,
+                        f"videos/{f}/file_index": 0,
+                        f"videos/{f}/from_timestamp": start / self.fps,
+                        f"videos/{f}/to_timestamp": (start + length) / self.fps,
+                    }
+                )
             else:
                 row[f] = np.array([_png(im) for im in frames], dtype=object)
             lengths[f] = len(frames)
@@ -806,13 +908,21 @@ class _Writer:
         meta.setdefault("image_convention", _convention_of(demo))
         obs = {f: k for k, f in lay["cameras"].items()} | {f: k for k, f in lay["obs"].items()}
         split = demo.obs["ee_states"].shape[-1] if lay["state"] else 0
-        self.ivlr.append({
-            "demo_id": demo.demo_id, "env_id": demo.env_id, "success": demo.success,
-            "obs": obs, "state": {"ee_states": [0, split], "gripper_states": [split, 8]} if lay["state"] else {},
-            "privileged": {f: k for k, f in lay["privileged"].items()},
-            "arrays": {f: n for n, f in lay["arrays"].items()}, "lengths": lengths, "shapes": shapes, "dtypes": dtypes,
-            "metadata": json.loads(json.dumps(meta, default=_json_default)),
-        })
+        self.ivlr.append(
+            {
+                "demo_id": demo.demo_id,
+                "env_id": demo.env_id,
+                "success": demo.success,
+                "obs": obs,
+                "state": {"ee_states": [0, split], "gripper_states": [split, 8]} if lay["state"] else {},
+                "privileged": {f: k for k, f in lay["privileged"].items()},
+                "arrays": {f: n for n, f in lay["arrays"].items()},
+                "lengths": lengths,
+                "shapes": shapes,
+                "dtypes": dtypes,
+                "metadata": json.loads(json.dumps(meta, default=_json_default)),
+            }
+        )
         self.total += length
 
     def finish(self, robot_type: str | None) -> None:
@@ -821,7 +931,6 @@ class _Writer:
         pq = _pq()
         if not self.episodes:
             raise LeRobotFormatError("no demos to write")
-        lay = self.layout
         self.features = self._features()
         data = {k: np.concatenate(v) for k, v in self.columns.items()}
         schema_fields, arrays = [], []
@@ -830,7 +939,10 @@ class _Writer:
                 continue
             arr = data[name]
             if ft["dtype"] == "image":
-                col = pa.array([{"bytes": b, "path": None} for b in arr], type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
+                col = pa.array(
+                    [{"bytes": b, "path": None} for b in arr],
+                    type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]),
+                )
             elif tuple(ft["shape"]) == (1,):
                 col = pa.array(arr.reshape(-1).astype(ft["dtype"]))
             else:
@@ -859,24 +971,45 @@ class _Writer:
         first = {k: v[0] for k, v in self.columns.items()}
         for k, f in lay["cameras"].items():
             h, w = self.image_shape[f]
-            feats[f] = {"dtype": "video" if self.video else "image", "shape": [int(h), int(w), 3], "names": ["height", "width", "channels"]}
+            feats[f] = {
+                "dtype": "video" if self.video else "image",
+                "shape": [int(h), int(w), 3],
+                "names": ["height", "width", "channels"],
+            }
             if self.video:
-                feats[f]["info"] = {"video.height": int(h), "video.width": int(w), "video.channels": 3, "video.fps": float(self.fps),
-                                    **self.encoding.info(), "video.is_depth_map": False, "has_audio": False}
+                feats[f]["info"] = {
+                    "video.height": int(h),
+                    "video.width": int(w),
+                    "video.channels": 3,
+                    "video.fps": float(self.fps),
+                    **self.encoding.info(),
+                    "video.is_depth_map": False,
+                    "has_audio": False,
+                }
         for name, arr in first.items():
             if name in DEFAULT_FEATURES or name in feats:
                 continue
-            dtype = "bool" if arr.dtype == np.bool_ else ("int64" if np.issubdtype(arr.dtype, np.integer) else ("float64" if arr.dtype == np.float64 else "float32"))
+            dtype = (
+                "bool"
+                if arr.dtype == np.bool_
+                else (
+                    "int64"
+                    if np.issubdtype(arr.dtype, np.integer)
+                    else ("float64" if arr.dtype == np.float64 else "float32")
+                )
+            )
             width = 1 if arr.ndim == 1 else int(arr.shape[1])
             names = STATE_NAMES if name == "observation.state" else ACTION_NAMES if name == "action" else None
             feats[name] = {"dtype": dtype, "shape": [width], "names": names}
-        feats.update({
-            "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-            "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-            "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-            "index": {"dtype": "int64", "shape": [1], "names": None},
-            "task_index": {"dtype": "int64", "shape": [1], "names": None},
-        })
+        feats.update(
+            {
+                "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+                "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+                "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+                "index": {"dtype": "int64", "shape": [1], "names": None},
+                "task_index": {"dtype": "int64", "shape": [1], "names": None},
+            }
+        )
         return feats
 
     def _write_meta(self, robot_type: str | None, data: dict[str, np.ndarray]) -> None:
@@ -886,27 +1019,60 @@ class _Writer:
         meta = self.root / "meta"
         meta.mkdir(parents=True, exist_ok=True)
         info = {
-            "codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": len(self.episodes),
-            "total_frames": self.total, "total_tasks": len(self.tasks), "chunks_size": 1000,
-            "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": int(self.fps),
-            "splits": {"train": f"0:{len(self.episodes)}"}, "data_path": V3_DATA_PATH,
-            "video_path": V3_VIDEO_PATH if self.video else None, "features": self.features,
+            "codebase_version": "v3.0",
+            "robot_type": robot_type,
+            "total_episodes": len(self.episodes),
+            "total_frames": self.total,
+            "total_tasks": len(self.tasks),
+            "chunks_size": 1000,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200,
+            "fps": int(self.fps),
+            "splits": {"train": f"0:{len(self.episodes)}"},
+            "data_path": V3_DATA_PATH,
+            "video_path": V3_VIDEO_PATH if self.video else None,
+            "features": self.features,
         }
         (meta / "info.json").write_text(json.dumps(info, indent=4))
         tasks = sorted(self.tasks.items(), key=lambda kv: kv[1])
         pandas_meta = {
-            "index_columns": ["task"], "column_indexes": [],
-            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-                        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}],
-            "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3",
+            "index_columns": ["task"],
+            "column_indexes": [],
+            "columns": [
+                {
+                    "name": "task_index",
+                    "field_name": "task_index",
+                    "pandas_type": "int64",
+                    "numpy_type": "int64",
+                    "metadata": None,
+                },
+                {
+                    "name": "task",
+                    "field_name": "task",
+                    "pandas_type": "unicode",
+                    "numpy_type": "object",
+                    "metadata": None,
+                },
+            ],
+            "creator": {"library": "pyarrow", "version": pa.__version__},
+            "pandas_version": "2.2.3",
         }
-        table = pa.table({"task_index": pa.array([i for _, i in tasks], pa.int64()), "task": pa.array([t for t, _ in tasks], pa.string())})
+        table = pa.table(
+            {
+                "task_index": pa.array([i for _, i in tasks], pa.int64()),
+                "task": pa.array([t for t, _ in tasks], pa.string()),
+            }
+        )
         pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}), meta / "tasks.parquet")
         episodes = pa.Table.from_pylist(self.episodes)
         path = self.root / V3_EPISODES_PATH.format(chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(episodes, path)
-        stats = {name: _stats(data[name]) for name, ft in self.features.items() if ft["dtype"] not in ("video", "image") and name in data}
+        stats = {
+            name: _stats(data[name])
+            for name, ft in self.features.items()
+            if ft["dtype"] not in ("video", "image") and name in data
+        }
         for k, f in self.layout["cameras"].items():
             stats[f] = _image_stats(np.concatenate(self.image_samples[f]))
         (meta / "stats.json").write_text(json.dumps(_jsonable(stats), indent=4))

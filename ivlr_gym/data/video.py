@@ -108,7 +108,9 @@ class VideoWriter:
         self._tmp.unlink(missing_ok=True)
 
 
-def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: int, encoding: VideoEncoding = VideoEncoding()) -> int:
+def write_video(
+    path: str | Path, frames: Iterable[np.ndarray], fps: int, encoding: VideoEncoding = VideoEncoding()
+) -> int:
     """Encode uint8 (H, W, 3) frames into ``path`` (see :class:`VideoWriter`); returns their number."""
     writer = VideoWriter(path, fps, encoding)
     try:

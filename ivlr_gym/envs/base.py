@@ -9,8 +9,8 @@ render-on-demand.
 Success rule (``success_rule=``, one of :data:`SUCCESS_RULES`): ``first`` ends the episode at
 the first successful step (LIBERO's official loop; ManiSkill's envs terminate on success too);
 ``end`` runs the whole budget and scores the final step (SimplerEnv's official evaluator);
-``once`` runs the whole budget and scores any step (ManiSkill's evaluation protocol, its default here: ``success_once`` with
-terminations ignored). ``info["success"]`` is the episode's success under the rule so far,
+``once`` runs the whole budget and scores any step (ManiSkill's evaluation protocol, its default
+here: ``success_once`` with terminations ignored). ``info["success"]`` is the episode's success under the rule so far,
 ``info["success_once"]`` whether any step succeeded, ``info["success_now"]`` this step's.
 
 Render on demand: rendering is most of a step's cost on a CPU (≈ 75 ms per LIBERO camera
@@ -101,13 +101,22 @@ class SuiteEnv(gym.Env):
         if isinstance(image_size, (int, np.integer)) and not isinstance(image_size, bool):
             image_size = (image_size, image_size)
         if not (isinstance(image_size, (tuple, list)) and len(image_size) == 2
-                and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 8 for v in image_size)):  # fmt: skip
-            raise ValueError(f"image_size={image_size!r}; give an int >= 8 (square) or (height, width), e.g. image_size=128")
+                and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 8
+                        for v in image_size)):  # fmt: skip
+            raise ValueError(
+                f"image_size={image_size!r}; give an int >= 8 (square) or (height, width), e.g. image_size=128"
+            )
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.task_names = list(task_names)
         if task_id is not None and (isinstance(task_id, bool) or not isinstance(task_id, (int, np.integer))):
-            raise ValueError(f"task_id={task_id!r}; give an int task id (0..{len(self.task_names) - 1}) or None for the whole suite")
-        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
+            raise ValueError(
+                f"task_id={task_id!r}; give an int task id (0..{len(self.task_names) - 1}) or None for the whole suite"
+            )
+        if (
+            isinstance(max_episode_steps, bool)
+            or not isinstance(max_episode_steps, (int, np.integer))
+            or max_episode_steps < 1
+        ):
             raise ValueError(f"max_episode_steps={max_episode_steps!r} (step_budget); give an int >= 1")
         if task_id is not None and not 0 <= task_id < len(self.task_names):
             raise ValueError(

@@ -48,7 +48,6 @@ from ivlr_gym.contract import quat_to_axis_angle
 from ivlr_gym.envs.base import EpisodeSpec, ObjectLayout, SuiteEnv
 from ivlr_gym.envs.renderers import ensure_mujoco_gl
 
-
 logger = logging.getLogger(__name__)
 
 

@@ -25,7 +25,6 @@ camera frames are captured only when the observation is requested
 from __future__ import annotations
 
 import os
-
 from typing import Any
 
 import numpy as np
@@ -292,8 +291,8 @@ class ManiSkillEnv(SuiteEnv):
         return frames
 
     def _wrist_housing(self) -> list[tuple[Any, float]]:
-        """(body, visibility) of the visible render bodies of :attr:`WRIST_MOUNT_HIDDEN` in the current scene (rebuilt by
-        every deterministic reset, so looked up per render: a few µs)."""
+        """(body, visibility) of the visible render bodies of :attr:`WRIST_MOUNT_HIDDEN` in the current
+        scene (rebuilt by every deterministic reset, so looked up per render: a few µs)."""
         import sapien
 
         bodies = []
@@ -315,8 +314,7 @@ class ManiSkillEnv(SuiteEnv):
     def privileged_state(self) -> dict[str, Any]:
         u = self._ms
         actors = {
-            name: {"pos": to_numpy(a.pose.p), "quat_wxyz": to_numpy(a.pose.q)}
-            for name, a in u.scene.actors.items()
+            name: {"pos": to_numpy(a.pose.p), "quat_wxyz": to_numpy(a.pose.q)} for name, a in u.scene.actors.items()
         }
         evaluation = {k: to_numpy(v) for k, v in u.evaluate().items()}
         pose = u.agent.tcp.pose

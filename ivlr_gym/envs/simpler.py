@@ -18,10 +18,11 @@ leaves behind (it breaks later runs with a confusing ``FileNotFoundError``).
 Stage: the flat-table tasks (Carrot, Spoon, Stack) stand on ``stages/bridge_table_1_v1.glb``,
 the sink task (Eggplant) on ``bridge_table_1_v2.glb``. For where the v1 mesh is absent,
 ``stage="stand-in"`` (an explicit opt-in, never a fallback; it is used even where the mesh
-exists) replaces it by a flat collision slab built in code, top at :data:`TABLE_TOP_Z`; the image keeps the official real-image overlay
-(the stage is overlaid in every frame, so it never shows). Such an env's ``suite`` — and so
-every episode record and result-table row — reads ``... [stand-in stage — not the official
-twin]``. The sink task has no stand-in: it needs its stage and the eggplant's visual mesh.
+exists) replaces it by a flat collision slab built in code, top at :data:`TABLE_TOP_Z`; the image
+keeps the official real-image overlay (the stage is overlaid in every frame, so it never shows).
+Such an env's ``suite`` — and so every episode record and result-table row — reads
+``... [stand-in stage — not the official twin]``. The sink task has no stand-in: it needs its
+stage and the eggplant's visual mesh.
 
 Action mapping (``arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos``, un-normalised
 arm, deltas in the robot-base frame): harness Δxyz × 0.05 m and Δ axis-angle × 0.25 rad cover
@@ -62,16 +63,18 @@ SIMPLER_TASKS = {
 ASSET_IDS = ("bridge_v2_real2sim", "widowx250s")
 ASSET_TARGETS = {"bridge_v2_real2sim": "tasks/bridge_v2_real2sim_dataset", "widowx250s": "robots/widowx"}
 """Where each ManiSkill asset lies under ``<asset folder>/data`` (``DATA_SOURCES[uid].target_path``)."""
-STAGES = {"Spoon": "bridge_table_1_v1.glb", "Carrot": "bridge_table_1_v1.glb", "Stack": "bridge_table_1_v1.glb",
-          "Eggplant": "bridge_table_1_v2.glb"}
+STAGES = {
+    "Spoon": "bridge_table_1_v1.glb",
+    "Carrot": "bridge_table_1_v1.glb",
+    "Stack": "bridge_table_1_v1.glb",
+    "Eggplant": "bridge_table_1_v2.glb",
+}
 """The stage mesh (under ``bridge_v2_real2sim_dataset/stages/``) each task stands on."""
 STAGE_CHOICES = ("official", "stand-in")
 STAND_IN_NOTE = "stand-in stage — not the official twin"
 POS_SCALE = 0.05
 ROT_SCALE = 0.25
-DOWNLOAD_COMMAND = " && ".join(
-    f"python -m mani_skill.utils.download_asset {uid} -y" for uid in ASSET_IDS
-)
+DOWNLOAD_COMMAND = " && ".join(f"python -m mani_skill.utils.download_asset {uid} -y" for uid in ASSET_IDS)
 
 TABLE_TOP_Z = 0.865
 """World height of the stand-in slab's top. Calibrated from the tasks' own spawn heights: the
@@ -302,8 +305,9 @@ class SimplerWidowXEnv(ManiSkillEnv):
         )
 
     def _make_backend(self, task: str, extra: dict[str, Any]):
-        from ivlr_gym.envs import maniskill
         from mani_skill.envs.utils.observations import parse_obs_mode_to_struct
+
+        from ivlr_gym.envs import maniskill
 
         maniskill.check_not_forked_from_sapien()
         kwargs = self._backend_make_kwargs()

@@ -1,6 +1,8 @@
 """Evaluation on the suites' official protocols (see ``runner.evaluate``, ``config.EvalConfig``)."""
 
 from ivlr_gym.evaluation.config import EvalConfig, StressTest, parse_shard
+from ivlr_gym.evaluation.fidelity import TraceFidelity, score_trace
+from ivlr_gym.evaluation.oracle import TraceScores, score_traces
 from ivlr_gym.evaluation.results import (
     EpisodeRecord,
     EvalResult,
@@ -9,8 +11,6 @@ from ivlr_gym.evaluation.results import (
     read_records,
     wilson_interval,
 )
-from ivlr_gym.evaluation.fidelity import TraceFidelity, score_trace
-from ivlr_gym.evaluation.oracle import TraceScores, score_traces
 from ivlr_gym.evaluation.runner import EvaluationError, evaluate
 
 __all__ = [

@@ -95,7 +95,9 @@ class EvalConfig:
         if self.trace_source not in TRACE_SOURCES:
             close = difflib.get_close_matches(str(self.trace_source), TRACE_SOURCES, n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"trace_source must be one of {', '.join(map(repr, TRACE_SOURCES))}, got {self.trace_source!r}.{hint}")
+            raise ValueError(
+                f"trace_source must be one of {', '.join(map(repr, TRACE_SOURCES))}, got {self.trace_source!r}.{hint}"
+            )
         episodes, tasks = self.episodes, self.tasks
         return {
             "episodes": None if episodes is None else _count("episodes", episodes, "trials per task, e.g. episodes=50"),

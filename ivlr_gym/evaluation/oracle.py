@@ -126,7 +126,8 @@ class OracleTracer:
     ) -> None:
         self.env_id, self.kind = env_id, kind
         # a demo ends at its success (as collect does): the traces training saw ended there too
-        self.make_kwargs = {**{k: v for k, v in make_kwargs.items() if k not in SPEC_ONLY_KWARGS}, "success_rule": "first"}
+        own = {k: v for k, v in make_kwargs.items() if k not in SPEC_ONLY_KWARGS}
+        self.make_kwargs = {**own, "success_rule": "first"}
         self.settings = settings or PseudoTraceSettings()
         self._env: _PinnedReset | None = None
         self._expert: Any = None
@@ -194,7 +195,10 @@ class OracleTracer:
 
 def oracle_identity(env: gym.Env, trace_source: str, settings: PseudoTraceSettings | None = None) -> dict[str, Any]:
     """What an oracle trace depends on beyond the env (part of the evaluation identity)."""
-    return {"expert": DEFAULT_EXPERTS[check_oracle_support(env, trace_source)], **(settings or PseudoTraceSettings()).describe()}
+    return {
+        "expert": DEFAULT_EXPERTS[check_oracle_support(env, trace_source)],
+        **(settings or PseudoTraceSettings()).describe(),
+    }
 
 
 class _NoSelfTrace:
@@ -226,7 +230,9 @@ class OracleTraceWrapper(gym.Wrapper):
         super().__init__(env)
         hook = find_trace_hook(env)
         if hook is None or not hasattr(hook, "trace_obs"):
-            raise TypeError("OracleTraceWrapper goes outside a trace wrapper (wrappers.TraceWrapper) with set_trace and trace_obs")
+            raise TypeError(
+                "OracleTraceWrapper goes outside a trace wrapper (wrappers.TraceWrapper) with set_trace and trace_obs"
+            )
         self.hook, self.act, self.encode, self.has_self_trace = hook, bool(act), encode, self_trace
         self.tracer = tracer or OracleTracer.for_env(env)
 
@@ -265,7 +271,9 @@ def attach_oracle(env: gym.Env, policy: Any, trace_source: str) -> gym.Env:
     if not has_self:
         opts = {k: getattr(policy, k) for k in ("max_stages", "keyframe_size") if hasattr(policy, k)}
         env = load_entry_point(TRACE_WRAPPER)(env, _NoSelfTrace(), **opts)
-    return OracleTraceWrapper(env, act=trace_source == "oracle", tracer=tracer, encode=policy_encoder(policy), self_trace=has_self)
+    return OracleTraceWrapper(
+        env, act=trace_source == "oracle", tracer=tracer, encode=policy_encoder(policy), self_trace=has_self
+    )
 
 
 def release_oracle(env: gym.Env) -> None:
@@ -288,10 +296,14 @@ def storyboard_rows(info: dict[str, Any], trace_source: str) -> list[tuple[str, 
     acted = info.get("trace")
     rows: list[tuple[str, Trace]] = []
     if acted is not None:
-        rows.append((f"acted on: {'oracle (expert) trace' if trace_source == 'oracle' else 'self-generated trace'}", acted))
+        rows.append(
+            (f"acted on: {'oracle (expert) trace' if trace_source == 'oracle' else 'self-generated trace'}", acted)
+        )
     other = info.get("self_trace") if trace_source == "oracle" else info.get("oracle_trace")
     if other is not None:
-        rows.append(("self-generated trace (not acted on)" if trace_source == "oracle" else "oracle (expert) trace", other))
+        rows.append(
+            ("self-generated trace (not acted on)" if trace_source == "oracle" else "oracle (expert) trace", other)
+        )
     return rows
 
 
@@ -322,7 +334,8 @@ class TraceScores:
         expert = sum(s.expert_success for s in self.scores) / len(self.scores) if self.scores else None
         lines = [fidelity_table([(self.policy_name, [s.fidelity for s in self.scores], expert)]), ""]
         lines += [
-            "| Task | Episode | Seed | Self stages | Oracle stages | Caption acc. (%) | Keyframe PSNR (dB) | Latent MSE | Expert success |",
+            "| Task | Episode | Seed | Self stages | Oracle stages | Caption acc. (%) | Keyframe PSNR (dB) "
+            "| Latent MSE | Expert success |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for s in self.scores:

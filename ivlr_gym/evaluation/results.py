@@ -136,7 +136,8 @@ def comparison_table(results: Iterable["EvalResult"]) -> str:
         lo, hi = wilson_interval(k, n)
         lines.append(
             f"| {res.label} | {k}/{n} | {_pct(k / n if n else None)} | {100 * lo:.1f}–{100 * hi:.1f} "
-            f"| {res.success_rule or '–'} | {_pct(_rate(res.records, 'grasp'))} | {_num(_mean(r.length for r in res.records), '.1f')} "
+            f"| {res.success_rule or '–'} | {_pct(_rate(res.records, 'grasp'))} "
+            f"| {_num(_mean(r.length for r in res.records), '.1f')} "
             f"| {_num(_mean(r.trace_seconds for r in res.records), '.2f')} "
             f"| {_num(_mean(r.policy_ms_per_step for r in res.records), '.2f')} |"
         )
@@ -248,7 +249,13 @@ class EvalResult:
             )
         fidelity = self.fidelity_table()
         if fidelity is not None:
-            lines += ["", "Trace fidelity (the self-generated trace scored against the expert's oracle trace of the same episode):", "", fidelity]
+            lines += [
+                "",
+                "Trace fidelity (the self-generated trace scored against the expert's oracle trace of the "
+                "same episode):",
+                "",
+                fidelity,
+            ]
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -298,7 +305,9 @@ def _check_same_evaluation(folders: list[Path]) -> dict[str, Any]:
         if not folder.is_dir():
             raise FileNotFoundError(f"cannot merge {folder}: no such folder (a mistyped shard?)")
         if not (folder / EPISODES_FILE).is_file():
-            raise FileNotFoundError(f"cannot merge {folder}: it has no {EPISODES_FILE} (no episode of that shard finished?)")
+            raise FileNotFoundError(
+                f"cannot merge {folder}: it has no {EPISODES_FILE} (no episode of that shard finished?)"
+            )
     configs = [(f, _identity(f, "shard")) for f in folders]
     first, ref = configs[0]
     for folder, cfg in configs[1:]:

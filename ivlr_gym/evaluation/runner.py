@@ -26,10 +26,17 @@ import numpy as np
 from ivlr_gym.entry_points import TRACE_WRAPPER, load_entry_point
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv, episode_seed
 from ivlr_gym.errors import IVLRError
-from ivlr_gym.jsonl import append_jsonl
 from ivlr_gym.evaluation.config import EvalConfig, StressTest
-from ivlr_gym.evaluation.oracle import attach_oracle, check_oracle_support, oracle_identity, record_fields, release_oracle, storyboard_rows
+from ivlr_gym.evaluation.oracle import (
+    attach_oracle,
+    check_oracle_support,
+    oracle_identity,
+    record_fields,
+    release_oracle,
+    storyboard_rows,
+)
 from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, identity_differences, read_records
+from ivlr_gym.jsonl import append_jsonl
 from ivlr_gym.trace import episode_storyboard, find_trace_hook
 
 DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
@@ -268,10 +275,12 @@ def policy_settings(policy: Any) -> dict[str, Any]:
         return {}
     out = {}
     for p in params:
-        if p.default is inspect.Parameter.empty or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or not hasattr(policy, p.name):
+        variadic = p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        if p.default is inspect.Parameter.empty or variadic or not hasattr(policy, p.name):
             continue
         value = getattr(policy, p.name)
-        if isinstance(value, (str, int, float, bool, type(None), list, tuple, dict)) and describe_value(value) != describe_value(p.default):
+        plain = isinstance(value, (str, int, float, bool, type(None), list, tuple, dict))
+        if plain and describe_value(value) != describe_value(p.default):
             out[p.name] = describe_value(value)
     return out
 
@@ -288,7 +297,9 @@ def _check_config(out_dir: Path, config: dict[str, Any]) -> bool:
         try:
             old = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} is not JSON ({exc}); it is the folder's evaluation identity: use a new out_dir") from exc
+            raise ValueError(
+                f"{path} is not JSON ({exc}); it is the folder's evaluation identity: use a new out_dir"
+            ) from exc
         clash = identity_differences(old, config)
         if clash:
             raise ValueError(
@@ -373,7 +384,9 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
 
         env = make(env, **cfg.env_kwargs)
     elif cfg.env_kwargs:
-        raise ValueError(f"env_kwargs {sorted(cfg.env_kwargs)} only apply when env is an id; pass them to gym.make instead")
+        raise ValueError(
+            f"env_kwargs {sorted(cfg.env_kwargs)} only apply when env is an id; pass them to gym.make instead"
+        )
     base = env.unwrapped
     if not isinstance(base, SuiteEnv):
         raise TypeError(f"evaluate() needs an ivlr-gym env, got {type(base).__name__}")
@@ -426,7 +439,10 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
             _run_in_process(env, policy, todo, cfg, env_id, finish)
         elif todo:
             if env.spec is None:
-                raise ValueError("worker processes (workers > 1 or episode_timeout) need an env made with gym.make: they rebuild env.spec")
+                raise ValueError(
+                    "worker processes (workers > 1 or episode_timeout) need an env made with gym.make: "
+                    "they rebuild env.spec"
+                )
             hook = find_trace_hook(env)
             rebind = hook is not None and hook.trace_generator is policy
             WorkerPool(env_id, env.spec, policy, rebind, todo, cfg, base, finish).run()
@@ -436,7 +452,12 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
 
 
 def _run_in_process(
-    env: gym.Env, policy: Any, todo: list[EpisodeSpec], cfg: EvalConfig, env_id: str, finish: Callable[[EpisodeRecord], None]
+    env: gym.Env,
+    policy: Any,
+    todo: list[EpisodeSpec],
+    cfg: EvalConfig,
+    env_id: str,
+    finish: Callable[[EpisodeRecord], None],
 ) -> None:
     base = env.unwrapped
     env = prepare_env(env, policy, cfg.stress, cfg.trace_source)
@@ -544,7 +565,9 @@ class WorkerPool:
         # file descriptors, which a spawned worker fails to map ("unable to resize file"); the
         # config travels here too, for a generator among its env_kwargs
         payload = pickle.dumps((self.env_spec, self.policy, self.config))
-        proc = self.ctx.Process(target=_worker_main, args=(self.env_id, payload, self.rebind, tasks, self.results), daemon=True)
+        proc = self.ctx.Process(
+            target=_worker_main, args=(self.env_id, payload, self.rebind, tasks, self.results), daemon=True
+        )
         proc.start()
         self.slots[wid] = _Slot(proc, tasks)
         self.assign(wid)
@@ -593,7 +616,9 @@ class WorkerPool:
         elif self.config.on_error == "raise":
             raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{payload[2]}")
         else:
-            self.finish(_failed_record(self.env_id, self.base.suite, self.base.task_names, EpisodeSpec(**spec_dict), payload[1]))
+            self.finish(
+                _failed_record(self.env_id, self.base.suite, self.base.task_names, EpisodeSpec(**spec_dict), payload[1])
+            )
         slot.spec = None
         self.assign(wid)
 

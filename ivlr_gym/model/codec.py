@@ -245,7 +245,9 @@ class ConvAutoencoder(ImageCodec):
         dec: list[nn.Module] = [nn.Conv2d(config.latent_channels, top, 3, padding=1), _ResBlock(top, g)]
         for level in reversed(range(config.num_down)):
             c_in, c_out = config.channels(level + 1), config.channels(level)
-            dec += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(c_in, c_out, 3, padding=1), _ResBlock(c_out, g)]
+            dec += [
+                nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(c_in, c_out, 3, padding=1), _ResBlock(c_out, g)
+            ]
         dec += [nn.GroupNorm(g, config.base_channels), nn.SiLU(), nn.Conv2d(config.base_channels, 3, 3, padding=1)]
         self.decoder = nn.Sequential(*dec)
 
@@ -405,7 +407,9 @@ class WanVAECodec(ImageCodec):
                 f"diffusers-format AutoencoderKLWan directory (config.json + diffusion_pytorch_model.safetensors), "
                 f"e.g. the vae/ folder of a Wan2.1 Diffusers checkpoint"
             )
-        path = root if (root / "config.json").is_file() or not (root / "vae" / "config.json").is_file() else root / "vae"
+        path = (
+            root if (root / "config.json").is_file() or not (root / "vae" / "config.json").is_file() else root / "vae"
+        )
         if not (path / "config.json").is_file():
             raise FileNotFoundError(
                 f"WanVAECodec.from_pretrained: {str(path / 'config.json')!r} is missing (directory "

@@ -158,7 +158,8 @@ class IVLRConfig:
         self.observation_keys = tuple(self.observation_keys)
         if not self.observation_keys or "image" not in self.observation_keys:
             raise ValueError(
-                f"IVLRConfig.observation_keys={self.observation_keys!r} must include 'image' (e.g. ('image', 'wrist_image'))"
+                f"IVLRConfig.observation_keys={self.observation_keys!r} must include 'image' "
+                "(e.g. ('image', 'wrist_image'))"
             )
         if self.state_rotation not in ("rot6d", "raw"):
             raise ValueError(f"IVLRConfig.state_rotation={self.state_rotation!r}; choose 'rot6d' or 'raw'")

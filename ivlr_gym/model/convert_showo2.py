@@ -104,7 +104,9 @@ def read_showo2_state(folder: str | os.PathLike) -> dict[str, torch.Tensor]:
             files = [folder / s for s in shards]
             break
     if not files:
-        raise CheckpointError(f"{folder} holds no Show-o2 weights: expected one of {list(_WEIGHT_FILES + _INDEX_FILES)}")
+        raise CheckpointError(
+            f"{folder} holds no Show-o2 weights: expected one of {list(_WEIGHT_FILES + _INDEX_FILES)}"
+        )
     state: dict[str, torch.Tensor] = {}
     for path in files:
         try:
@@ -129,7 +131,9 @@ def showo2_tokenizer(llm_dir: str | os.PathLike):
     try:
         tok = AutoTokenizer.from_pretrained(str(llm_dir), local_files_only=True)
     except (OSError, ValueError) as exc:
-        raise CheckpointError(f"no tokenizer in {llm_dir}: pass the Qwen2.5 directory Show-o2 was built from ({exc})") from exc
+        raise CheckpointError(
+            f"no tokenizer in {llm_dir}: pass the Qwen2.5 directory Show-o2 was built from ({exc})"
+        ) from exc
     if "[PAD]" not in tok.get_vocab():
         tok.add_special_tokens({"pad_token": "[PAD]"})
     tok.pad_token = "[PAD]"
@@ -153,7 +157,9 @@ def _tensor(state: dict[str, torch.Tensor], key: str) -> torch.Tensor:
     return state[key]
 
 
-def architecture(state: dict[str, torch.Tensor], showo2_config: dict[str, Any], semantic_heads: int = 16) -> dict[str, Any]:
+def architecture(
+    state: dict[str, torch.Tensor], showo2_config: dict[str, Any], semantic_heads: int = 16
+) -> dict[str, Any]:
     """IVLRConfig fields of the checkpoint's parts, read from its tensors' shapes (SigLIP's head
     count is not in the shapes: so400m's 16 unless told otherwise)."""
     head_dim = _tensor(state, "diffusion_head_a.0.self_attn.q_norm.weight").shape[0]
@@ -221,7 +227,9 @@ def load_showo2(
     arch = architecture(state, showo2_config, semantic_heads)
     channels = int(showo2_config.get("image_latent_dim", codec.latent_channels))
     if codec.latent_channels != channels:
-        raise CheckpointError(f"the codec has {codec.latent_channels} latent channels, Show-o2's image_latent_dim is {channels}")
+        raise CheckpointError(
+            f"the codec has {codec.latent_channels} latent channels, Show-o2's image_latent_dim is {channels}"
+        )
     tokenizer, showo2_vocab = showo2_tokenizer(llm)
     config = preset(
         "showo2-1.5b",
@@ -276,7 +284,9 @@ def copy_showo2_weights(model, state: dict[str, torch.Tensor], showo2_vocab: int
     if any(problems):
         raise CheckpointError(f"{where} does not match Show-o2's layout: " + "; ".join(p for p in problems if p))
     vocab = model.tokenizer.get_vocab()
-    twins = {vocab[a]: vocab[b] for a, b in ROW_INIT.items() if a in vocab and vocab.get(b, showo2_vocab) < showo2_vocab}
+    twins = {
+        vocab[a]: vocab[b] for a, b in ROW_INIT.items() if a in vocab and vocab.get(b, showo2_vocab) < showo2_vocab
+    }
     with torch.no_grad():
         for dst, (_, value) in mapped.items():
             param = target[dst]

@@ -30,13 +30,12 @@ from torch import nn
 from ivlr_gym.model.config import IVLRConfig, SemanticConfig, SequenceHeadConfig
 from ivlr_gym.model.flow import FlowHead, FlowHeadConfig, flow_loss, shift_time, timestep_embedding
 from ivlr_gym.model.generation import GenerationMixin
-from ivlr_gym.model.persistence import CheckpointError, count_parameters_meta, load_pretrained, load_backbone, save_pretrained
-from ivlr_gym.model.showo2 import (
-    DualPathImageEmbedder,
-    SequenceFlowHead,
-    TimeEmbedder,
-    block_owners,
-    head_output_permutation,
+from ivlr_gym.model.persistence import (
+    CheckpointError,
+    count_parameters_meta,
+    load_backbone,
+    load_pretrained,
+    save_pretrained,
 )
 from ivlr_gym.model.sequence import (
     IGNORE,
@@ -53,6 +52,13 @@ from ivlr_gym.model.sequence import (
     StageInput,
     attention_allowed,
     collate,
+)
+from ivlr_gym.model.showo2 import (
+    DualPathImageEmbedder,
+    SequenceFlowHead,
+    TimeEmbedder,
+    block_owners,
+    head_output_permutation,
 )
 from ivlr_gym.model.tokenizer import MASK_TOKEN, TRACE_TOKENS
 
@@ -162,7 +168,8 @@ class IVLRModel(GenerationMixin, nn.Module):
             self.flow_head = SequenceFlowHead(d, self.token_dim, head)
             self.register_buffer("head_perm", head_output_permutation(self.grid, p, channels), persistent=False)
         else:
-            self.flow_head = FlowHead(FlowHeadConfig(self.token_dim, d, config.flow_hidden, config.flow_depth, config.flow_heads))
+            head = FlowHeadConfig(self.token_dim, d, config.flow_hidden, config.flow_depth, config.flow_heads)
+            self.flow_head = FlowHead(head)
         self.action_head = nn.Sequential(
             nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, config.chunk_size * config.action_dim)
         )
@@ -298,7 +305,9 @@ class IVLRModel(GenerationMixin, nn.Module):
             tokens = tokens + self.image_encoder(self.unpatchify(images))
         return tokens + self.patch_pos
 
-    def sequence_head_outputs(self, hidden: torch.Tensor, batch: PackedBatch, past: int = 0, cache=None) -> torch.Tensor:
+    def sequence_head_outputs(
+        self, hidden: torch.Tensor, batch: PackedBatch, past: int = 0, cache=None
+    ) -> torch.Tensor:
         """The sequence flow head's raw (B, L, token_dim) outputs at every position of ``batch``
         (``past``: positions already in ``cache``, the head's own KV cache while generating)."""
         owner = block_owners(batch.kind, batch.patch)
@@ -412,7 +421,9 @@ class IVLRModel(GenerationMixin, nn.Module):
         losses["total"] = (weights or LossWeights()).total(losses)
         return losses
 
-    def stage_inputs(self, ctx: Context, noise: bool = False, generator: torch.Generator | None = None) -> list[StageInput]:
+    def stage_inputs(
+        self, ctx: Context, noise: bool = False, generator: torch.Generator | None = None
+    ) -> list[StageInput]:
         """Token ids and encoded keyframes of a context's trace; with ``noise`` each keyframe
         also gets a noisy copy for L_flow (τ ~ logit-normal, time-shifted, from ``generator``)."""
         cfg = self.config
@@ -447,7 +458,9 @@ class IVLRModel(GenerationMixin, nn.Module):
         return load_backbone(cls, path, config, codec)
 
     @classmethod
-    def from_showo2(cls, folder: str | os.PathLike, llm: str | os.PathLike | None = None, codec=None, vae=None, **overrides) -> "IVLRModel":
+    def from_showo2(
+        cls, folder: str | os.PathLike, llm: str | os.PathLike | None = None, codec=None, vae=None, **overrides
+    ) -> "IVLRModel":
         """Start from the released Show-o2 1.5B checkpoint in ``folder``, with the Qwen2.5
         directory ``llm`` (LM config + tokenizer; default: the checkpoint's ``llm_model_path``
         if local) and the Wan2.1 VAE (``codec`` or a diffusers folder ``vae``); every key is

@@ -147,7 +147,9 @@ def check_state(model: torch.nn.Module, state: dict[str, torch.Tensor], where: P
         for k in expected
         if k in state and state[k].shape != expected[k].shape
     ]
-    nonfinite = [k for k in expected if k in state and state[k].is_floating_point() and not torch.isfinite(state[k]).all()]
+    nonfinite = [
+        k for k in expected if k in state and state[k].is_floating_point() and not torch.isfinite(state[k]).all()
+    ]
     problems = [
         f"missing {missing[:5]}" if missing else "",
         f"unexpected {unexpected[:5]}" if unexpected else "",
@@ -195,8 +197,14 @@ def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> 
         kwargs.setdefault("vocab_size", len(tok))
         backbone = Qwen2Model(Qwen2Config(**kwargs))
         model = IVLRModel(config, tok, codec=codec, backbone=backbone)
+
     def count(*modules) -> int:
-        return sum(p.numel() for m in modules if m is not None for p in (m.parameters() if isinstance(m, torch.nn.Module) else [m]))
+        return sum(
+            p.numel()
+            for m in modules
+            if m is not None
+            for p in (m.parameters() if isinstance(m, torch.nn.Module) else [m])
+        )
 
     parts = {
         "backbone": count(model.backbone),

@@ -179,7 +179,9 @@ class RowBuilder:
         )
         self._last_shared = start + len(ids) - 1
 
-    def _image_block(self, tokens, tau: float, segment: int, positions: np.ndarray, noisy: bool = False) -> tuple[int, int]:
+    def _image_block(
+        self, tokens, tau: float, segment: int, positions: np.ndarray, noisy: bool = False
+    ) -> tuple[int, int]:
         """Timestep token + one block; returns (start of the block tokens, image index)."""
         n = self.layout.n_img
         self.images.append(tokens)

@@ -6,7 +6,7 @@ Submodules are imported where used; importing this package costs nothing.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from ivlr_gym.training.config import TrainConfig

@@ -116,7 +116,9 @@ def mask_trace(
         )
         for s, w, k in zip(trace.stages, words, keep)
     ]
-    return Trace(stages, instruction=trace.instruction, metadata={**trace.metadata, "masked": [text_rate, keyframe_rate]})
+    return Trace(
+        stages, instruction=trace.instruction, metadata={**trace.metadata, "masked": [text_rate, keyframe_rate]}
+    )
 
 
 def perturb_latents(tokens: np.ndarray, max_std: float, rng: np.random.Generator) -> np.ndarray:
@@ -125,7 +127,9 @@ def perturb_latents(tokens: np.ndarray, max_std: float, rng: np.random.Generator
     return np.asarray(tokens, dtype=np.float32) + sigma * rng.standard_normal(np.shape(tokens)).astype(np.float32)
 
 
-def shift_latent_tokens(tokens: np.ndarray, grid: int, patch: int, max_shift: int, rng: np.random.Generator) -> np.ndarray:
+def shift_latent_tokens(
+    tokens: np.ndarray, grid: int, patch: int, max_shift: int, rng: np.random.Generator
+) -> np.ndarray:
     """Shift patchified latent tokens (grid², C·patch²) by a random (dy, dx) ∈ [−s, s]² latent
     cells, replicating the edges, and patchify again."""
     if max_shift == 0:

@@ -239,11 +239,17 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"unknown config field(s) {[where + u for u in unknown]}; known: {sorted(where + n for n in names)}")
+        raise ValueError(
+            f"unknown config field(s) {[where + u for u in unknown]}; known: {sorted(where + n for n in names)}"
+        )
     kwargs = {}
     for key, value in data.items():
         hint = hints[key]
-        kwargs[key] = _build(hint, value, f"{where}{key}.") if dataclasses.is_dataclass(hint) else _convert(hint, value, where + key)
+        kwargs[key] = (
+            _build(hint, value, f"{where}{key}.")
+            if dataclasses.is_dataclass(hint)
+            else _convert(hint, value, where + key)
+        )
     try:
         return cls(**kwargs)
     except TypeError as exc:  # a __post_init__ comparing what the hints cannot say (e.g. Any)
@@ -256,7 +262,8 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
     "data.num_workers": (0, None), "data.codec_fit_steps": (0, None), "data.codec_fit_frames": (1, None),
     "data.codec_fit_batch": (1, None), "data.codec_seed": (0, None),
     "optim.lr": (0, None), "optim.backbone_lr": (0, None), "optim.action_lr": (0, None), "optim.min_lr": (0, None),
-    "optim.warmup_steps": (0, None), "optim.eps": (0, None), "optim.weight_decay": (0, None), "optim.grad_clip": (0, None),
+    "optim.warmup_steps": (0, None), "optim.eps": (0, None), "optim.weight_decay": (0, None),
+    "optim.grad_clip": (0, None),
     "eval.every": (1, None), "eval.seed": (0, None),
 }  # fmt: skip
 """Inclusive bounds (None: open) of the numeric fields, checked by :func:`_convert` (the

@@ -30,10 +30,9 @@ import numpy as np
 import torch
 
 from ivlr_gym.data.demo import Demo, DemoFormatError, data_identity, demo_obs_keys, read_demos
-from ivlr_gym.errors import TraceFormatError
+from ivlr_gym.model.flow import shift_time
 from ivlr_gym.model.ivlr import pad_chunk
 from ivlr_gym.model.sequence import PackedBatch, RowBuilder, StageInput, collate
-from ivlr_gym.model.flow import shift_time
 from ivlr_gym.training import augment
 from ivlr_gym.training.config import IMAGE_CONVENTIONS, AugmentConfig, DataConfig
 from ivlr_gym.training.self_keyframes import SelfKeyframeBank
@@ -73,7 +72,10 @@ def image_convention_of(demo: Demo) -> str:
     macro = demo.metadata.get("hdf5_attrs", {}).get("data", {}).get("macros_image_convention")
     if macro is not None:
         if macro not in ROBOSUITE_CONVENTIONS:
-            raise DataError(f"demo {demo.demo_id!r}: unknown macros_image_convention {macro!r}; known: {sorted(ROBOSUITE_CONVENTIONS)}")
+            raise DataError(
+                f"demo {demo.demo_id!r}: unknown macros_image_convention {macro!r}; "
+                f"known: {sorted(ROBOSUITE_CONVENTIONS)}"
+            )
         return ROBOSUITE_CONVENTIONS[macro]
     if demo.metadata.get("collector") or demo.metadata.get("source", {}).get("format") == "maniskill":
         return "upright"
@@ -154,7 +156,12 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
         states = np.concatenate([demo.obs[k] for k in STATE_SOURCES], axis=-1).astype(np.float32)
         size = demo.metadata.get("image_size")
         ep = Episode(
-            demo.demo_id, demo.instruction, demo.actions, states, image_convention_of(demo), demo.env_id,
+            demo.demo_id,
+            demo.instruction,
+            demo.actions,
+            states,
+            image_convention_of(demo),
+            demo.env_id,
             int(size) if size is not None else None,
         )
         for rec in traces.get(demo.demo_id, {}).get("stages", []):
@@ -260,7 +267,9 @@ class LatentCache:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         total = sum(e.num_frames for e in episodes)
-        out = np.lib.format.open_memmap(tmp / "latents.npy", mode="w+", dtype=np.float16, shape=(total, model.n_img, model.token_dim))
+        out = np.lib.format.open_memmap(
+            tmp / "latents.npy", mode="w+", dtype=np.float16, shape=(total, model.n_img, model.token_dim)
+        )
         index: dict[str, list[int]] = {}
         offset = 0
         conventions = {e.demo_id: e.convention for e in episodes}
@@ -292,7 +301,9 @@ def _chunks(items: Sequence, n: int):
 
 
 # ---- the codec ------------------------------------------------------------------------------
-def fit_codec(model: "IVLRModel", cfg: DataConfig, episodes: Sequence[Episode], seed: int, progress: bool = True) -> dict:
+def fit_codec(
+    model: "IVLRModel", cfg: DataConfig, episodes: Sequence[Episode], seed: int, progress: bool = True
+) -> dict:
     """Fit the small convolutional codec on frames of the demos (cached beside the latents).
 
     Frames are spread evenly over demos and the model's cameras, converted to the training
@@ -342,7 +353,9 @@ def fit_codec(model: "IVLRModel", cfg: DataConfig, episodes: Sequence[Episode], 
         frames = np.stack([resize_image(f, (size, size)) for f in frames])
     codec.requires_grad_(True)  # frozen inside the model, trained here
     try:
-        losses = codec.fit(frames, steps=cfg.codec_fit_steps, batch_size=cfg.codec_fit_batch, lr=cfg.codec_fit_lr, seed=seed)
+        losses = codec.fit(
+            frames, steps=cfg.codec_fit_steps, batch_size=cfg.codec_fit_batch, lr=cfg.codec_fit_lr, seed=seed
+        )
     finally:
         codec.requires_grad_(False)
     cached.parent.mkdir(parents=True, exist_ok=True)
@@ -429,7 +442,13 @@ class RowDataset(torch.utils.data.Dataset):
             captions = augment.mask_tokens(captions, aug.text_mask_rate, rng, self.special.mask)
             present = augment.mask_keyframes(present, aug.keyframe_mask_rate, rng)
         sampled = None  # drawn only once the bank holds samples: the rows before are unchanged
-        if not reasoning and lay.uses_keyframes and self.self_fraction > 0 and self.bank and rng.random() < self.self_fraction:
+        if (
+            not reasoning
+            and lay.uses_keyframes
+            and self.self_fraction > 0
+            and self.bank
+            and rng.random() < self.self_fraction
+        ):
             sampled = self.bank.draw(episode, rng)
         stages = []
         for j, (caption, k, keep) in enumerate(zip(captions, ep.keyframes, present)):
@@ -471,7 +490,9 @@ class RowDataset(torch.utils.data.Dataset):
             frames = [self.latents[k].frame(ep.demo_id, t) for k in self.obs_keys]
             if plan.shifts is not None:
                 frames = [
-                    augment.shift_latent_tokens(f, self.grid, self.patch, self.aug.obs_shift, np.random.default_rng(seed))
+                    augment.shift_latent_tokens(
+                        f, self.grid, self.patch, self.aug.obs_shift, np.random.default_rng(seed)
+                    )
                     for f, seed in zip(frames, plan.shifts[j])
                 ]
             row.query(frames, ep.states[t])

@@ -73,7 +73,10 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     if mc.init and not mc.init.startswith("backbone:"):
         model = IVLRModel.from_pretrained(mc.init)
         if model.config.to_dict() != config.to_dict():
-            raise CheckpointError(f"model.init {mc.init} has another config than model.preset/overrides: {_diff(model.config.to_dict(), config.to_dict())}")
+            raise CheckpointError(
+                f"model.init {mc.init} has another config than model.preset/overrides: "
+                f"{_diff(model.config.to_dict(), config.to_dict())}"
+            )
         return model, {"init": mc.init}
     if mc.init:
         model = IVLRModel.from_backbone(mc.init.split(":", 1)[1], config)
@@ -118,7 +121,11 @@ def build_dataset(cfg: TrainConfig, model, episodes, progress: bool = True) -> R
 def make_loader(dataset: RowDataset, cfg: TrainConfig) -> tuple[torch.utils.data.DataLoader, EpochSampler]:
     sampler = EpochSampler(len(dataset), cfg.seed)
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=cfg.batch_size, sampler=sampler, collate_fn=dataset.collate, num_workers=cfg.data.num_workers
+        dataset,
+        batch_size=cfg.batch_size,
+        sampler=sampler,
+        collate_fn=dataset.collate,
+        num_workers=cfg.data.num_workers,
     )
     return loader, sampler
 
@@ -268,7 +275,11 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
                     history.append({"step": step, **metrics})
                     if main:
                         _append_jsonl(out / "metrics.jsonl", {"step": step, "epoch": epoch, **metrics})
-                    bar.set_postfix(loss=f"{metrics['total']:.4f}", act=f"{metrics['action']:.4f}", sps=f"{metrics['samples_per_s']:.0f}")
+                    bar.set_postfix(
+                        loss=f"{metrics['total']:.4f}",
+                        act=f"{metrics['action']:.4f}",
+                        sps=f"{metrics['samples_per_s']:.0f}",
+                    )
                 if cfg.eval.env and (step % cfg.eval.every == 0 or step == total_steps):
                     if evaluator is not None:
                         state["best"] = evaluator.run(accelerator.unwrap_model(model), step, state["best"], accelerator)
