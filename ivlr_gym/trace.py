@@ -229,7 +229,7 @@ class Trace:
         board = Image.new("RGB", (n * tile, header_h + tile + caption_h), "white")
         draw = ImageDraw.Draw(board)
         if self.instruction:
-            draw.text((4, 4), self.instruction[:160], fill="black")
+            draw_words(draw, (4, 4), self.instruction[:160], "black")
         for i, stage in enumerate(self.stages):
             x = i * tile
             if stage.keyframe is not None:
@@ -238,7 +238,7 @@ class Trace:
                 draw.rectangle([x, header_h, x + tile - 1, header_h + tile - 1], fill=(200, 200, 200))
             lines = _wrap(f"{i + 1}. {stage.caption}", width=max(tile // 7, 8))[:4]
             for j, line in enumerate(lines):
-                draw.text((x + 4, header_h + tile + 2 + 14 * j), line, fill="black")
+                draw_words(draw, (x + 4, header_h + tile + 2 + 14 * j), line, "black")
         image = np.asarray(board, dtype=np.uint8)
         if path is not None:
             board.save(path)
@@ -261,27 +261,30 @@ def episode_storyboard(
     from PIL import Image, ImageDraw
 
     label_h, header_h = 16, 24
-    boards = [(label, Image.fromarray(Trace(trace.stages).storyboard(tile=tile))) for label, trace in rows]  # one header
+    # one header for the whole board: each row's storyboard is drawn without its instruction
+    boards = [(label, Image.fromarray(Trace(trace.stages).storyboard(tile=tile))) for label, trace in rows]
     body_h = max(tile + 20, sum(label_h + b.height for _, b in boards))
     width = tile + max([b.width for _, b in boards] or [tile]) + tile
     board = Image.new("RGB", (width, header_h + body_h), "white")
     draw = ImageDraw.Draw(board)
-    draw.text((4, 4), instruction[:200], fill="black")
+    draw_words(draw, (4, 4), instruction[:200], "black")
 
     def frame(image: np.ndarray | None, x: int, text: str, colour: str) -> None:
         if image is not None:
             board.paste(Image.fromarray(resize_image(np.asarray(image, np.uint8), (tile, tile))), (x, header_h))
         else:
             draw.rectangle([x, header_h, x + tile - 1, header_h + tile - 1], fill=(200, 200, 200))
-        draw.text((x + 4, header_h + tile + 2), text, fill=colour)
+        draw_words(draw, (x + 4, header_h + tile + 2), text, colour)
 
     frame(obs0, 0, "o_0", "black")
     y = header_h
     for label, image in boards:
-        draw.text((tile + 4, y + 2), label, fill="blue")
+        draw_words(draw, (tile + 4, y + 2), label, "blue")
         board.paste(image, (tile, y + label_h))
         y += label_h + image.height
-    result = {True: ("last frame: success", "green"), False: ("last frame: fail", "red")}.get(outcome, ("last frame", "black"))
+    result = {True: ("last frame: success", "green"), False: ("last frame: fail", "red")}.get(
+        outcome, ("last frame", "black")
+    )
     frame(last_frame, width - tile, *result)
     image = np.asarray(board, dtype=np.uint8)
     if path is not None:
@@ -326,6 +329,20 @@ def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     from PIL import Image
 
     return np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR), dtype=np.uint8)
+
+
+MIN_SPACE_PX = 5
+"""The gap between two words on a storyboard: PIL's default font draws a space 2 px wide, which
+reads as no space at all ("alphabetsoup")."""
+
+
+def draw_words(draw: Any, xy: tuple[int, int], text: str, fill: str) -> None:
+    """Draw ``text`` word by word, at least :data:`MIN_SPACE_PX` apart, so its spaces survive."""
+    x, y = xy
+    gap = max(draw.textlength(" "), MIN_SPACE_PX)
+    for word in text.split():
+        draw.text((x, y), word, fill=fill)
+        x += draw.textlength(word) + gap
 
 
 def _wrap(text: str, width: int) -> list[str]:

@@ -21,7 +21,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -224,12 +224,30 @@ def load_traces(
     lines = read_trace_lines(jsonl)
     if ids is not None:
         wanted = set(ids)
+        available = [line["demo_id"] for line in lines]
         lines = [line for line in lines if line["demo_id"] in wanted]
         missing = wanted - {line["demo_id"] for line in lines}
         if missing:
-            raise TraceFormatError(f"{jsonl} has no trace for demo(s) {sorted(missing)}")
-    demos = {d.demo_id: d for d in read_demos(h5_path, ids=[line["demo_id"] for line in lines], lerobot_mapping=lerobot_mapping)}
+            raise TraceFormatError(
+                f"{jsonl} has no trace for demo(s) {sorted(missing)}; {describe_ids(available, missing)}"
+            )
+    ids = [line["demo_id"] for line in lines]
+    demos = {d.demo_id: d for d in read_demos(h5_path, ids=ids, lerobot_mapping=lerobot_mapping)}
     return [(demos[line["demo_id"]], trace_from_line(line, demos[line["demo_id"]], where=str(jsonl))) for line in lines]
+
+
+def describe_ids(available: Sequence[str], missing: Iterable[str] = (), show: int = 12) -> str:
+    """``"did you mean 'task0_init0'? its 70 demo ids: task0_init0, task0_init1, … task6_init9"``
+    — what a miss reports, so the ids there are can be read off the error."""
+    import difflib
+
+    close = sorted({m for name in missing for m in difflib.get_close_matches(name, available, n=1, cutoff=0.5)})
+    hint = f"did you mean {', '.join(map(repr, close))}? " if close else ""
+    if not available:
+        return hint + "it holds no traces"
+    shown = list(available[:show])
+    tail = f", … {available[-1]}" if len(available) > show else ""
+    return f"{hint}its {len(available)} demo ids: {', '.join(shown)}{tail}"
 
 
 def trace_from_line(line: dict[str, Any], demo: Demo, where: str = "trace line") -> Trace:
