@@ -102,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     for env_id in envs:
         env_rows = [r for r in rows if not r.name.startswith("expert") or r.policy == ex.expert_for(env_id)]
         cells += ex.run_grid(env_rows, [env_id], settings, episodes, out, args.seed, args.workers, args.shard,
-                             env_kwargs, progress=not args.no_progress)  # fmt: skip
+                             env_kwargs, progress=not args.no_progress,
+                             setting_episodes=None if args.quick or args.oracle_episodes is None
+                             else {ex.ORACLE_SETTING.name: args.oracle_episodes})  # fmt: skip
     text = ex.report(cells)
     print(text)
     out.mkdir(parents=True, exist_ok=True)
