@@ -37,17 +37,26 @@ SHIPPED = sorted(p for p in (ROOT / "checkpoints").glob("*/*") if (p / "config.j
 
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", action="append",
-                   help="IVLR checkpoint or run folder, or a replicate folder of seed<N>/ runs (repeatable; default: the shipped ones)")  # fmt: skip
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--checkpoint", action="append",
+        help="IVLR checkpoint or run folder, or a replicate folder of seed<N>/ runs "
+        "(repeatable; default: the shipped ones)",
+    )  # fmt: skip
     p.add_argument("--policy", action="append", default=[], help="extra reference policy, module:Class (repeatable)")
-    p.add_argument("--env", action="append", help="env id (repeatable; default: the one the first checkpoint was trained for)")
+    p.add_argument(
+        "--env", action="append", help="env id (repeatable; default: the one the first checkpoint was trained for)"
+    )
     p.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="gym.make kwargs for every env")
     p.add_argument("--settings", default=",".join(s.name for s in ex.DEFAULT_SETTINGS),
                    help=f"comma-separated subset of {[s.name for s in ex.DEFAULT_SETTINGS]}")  # fmt: skip
     p.add_argument("--episodes", type=int, default=50, help="episodes per cell")
-    p.add_argument("--oracle-episodes", type=int, default=None,
-                   help="episodes of the oracle_trace cells (default --episodes; the expert plays each one first)")  # fmt: skip
+    p.add_argument(
+        "--oracle-episodes", type=int, default=None,
+        help="episodes of the oracle_trace cells (default --episodes; the expert plays each one first)",
+    )  # fmt: skip
     p.add_argument("--quick", action="store_true", help="2 episodes per cell: a smoke run of the whole grid")
     p.add_argument("--no-expert", action="store_true", help="leave out the scripted-expert row")
     p.add_argument("--no-random", action="store_true", help="leave out the random row")

@@ -445,6 +445,10 @@ def suites_table(cells: Sequence[Cell], setting: str = "base") -> str:
     return "\n".join(lines + _note(entries))
 
 
+TRACE_CONTENT = {"full": "text + keyframes", "text_only": "text", "vision_only": "keyframes", "no_trace": "none"}
+"""What each variant's trace holds (Table 3's second column)."""
+
+
 def ablation_table(cells: Sequence[Cell], setting: str = "base") -> str:
     """Table 3: the IVLR trace variants side by side (rows in the paper's order; replicate
     groups as one row each); where oracle-trace cells exist, each env's column gets its
@@ -455,12 +459,17 @@ def ablation_table(cells: Sequence[Cell], setting: str = "base") -> str:
     envs = _ordered([c.env_id for c in ivlr])
     columns = [(e, setting, _short(e)) for e in envs]
     if any(c.setting == ORACLE_SETTING.name for c in ivlr):
-        columns = [col for e in envs for col in ((e, setting, _short(e)), (e, ORACLE_SETTING.name, f"{_short(e)} (oracle trace)"))]
+        oracle = ORACLE_SETTING.name
+        columns = [col for e in envs for col in ((e, setting, _short(e)), (e, oracle, f"{_short(e)} (oracle trace)"))]
     table = _Table(ivlr)
-    lines = ["| Variant | Trace | " + " | ".join(c[2] for c in columns) + " |", "|---|---" + "|---" * len(columns) + "|"]
+    lines = [
+        "| Variant | Trace | " + " | ".join(c[2] for c in columns) + " |",
+        "|---|---" + "|---" * len(columns) + "|",
+    ]
     for entry in entries:
-        trace = {"full": "text + keyframes", "text_only": "text", "vision_only": "keyframes", "no_trace": "none"}.get(entry.variant or "", "?")
-        lines.append(f"| {entry.label} | {trace} | " + " | ".join(table.text(entry, e, s) for e, s, _ in columns) + " |")
+        trace = TRACE_CONTENT.get(entry.variant or "", "?")
+        cells_text = " | ".join(table.text(entry, e, s) for e, s, _ in columns)
+        lines.append(f"| {entry.label} | {trace} | {cells_text} |")
     lines += _note(entries)
     missing = [v for v in TRACE_VARIANTS if v not in {c.variant for c in ivlr}]
     if missing:
@@ -496,7 +505,8 @@ def report(cells: Sequence[Cell]) -> str:
     parts = ["### Main results (base protocol; success % [95 % Wilson CI] n=episodes)", "", suites_table(cells), ""]
     parts += ["### Ablation: trace modality", "", ablation_table(cells), ""]
     for env_id in _ordered([c.env_id for c in cells]):
-        parts += [f"### Stress tests: {_short(env_id)} (Δ = change from base, percentage points)", "", stress_table(cells, env_id), ""]
+        title = f"### Stress tests: {_short(env_id)} (Δ = change from base, percentage points)"
+        parts += [title, "", stress_table(cells, env_id), ""]
     return "\n".join(parts)
 
 

@@ -30,7 +30,8 @@ def test_quick_run_prints_the_papers_tables(tmp_path, capsys):
     spec.loader.exec_module(script)
     full = ROOT / "checkpoints/pushcube/full"
     out = tmp_path / "cmp"
-    args = ["--checkpoint", str(full), "--quick", "--settings", "base,trace_mask_visual_30,oracle_trace", "--out", str(out), "--no-progress"]
+    settings = "base,trace_mask_visual_30,oracle_trace"
+    args = ["--checkpoint", str(full), "--quick", "--settings", settings, "--out", str(out), "--no-progress"]
     assert script.main(args) == 0
     text = capsys.readouterr().out
     main = table_cells(text, "### Main results")

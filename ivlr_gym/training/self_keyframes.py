@@ -168,7 +168,8 @@ def first_frames(model: "IVLRModel", cfg: "DataConfig", episodes: Sequence["Epis
     by_id = {}
     ids = [e.demo_id for e in episodes]
     for start in range(0, len(ids), 16):
-        for demo in read_demos(cfg.demos, keys=[source], ids=ids[start : start + 16], lerobot_mapping=cfg.lerobot_mapping):
+        chunk = ids[start : start + 16]
+        for demo in read_demos(cfg.demos, keys=[source], ids=chunk, lerobot_mapping=cfg.lerobot_mapping):
             by_id[demo.demo_id] = demo.obs[source][:1]
     out = []
     for ep in episodes:
