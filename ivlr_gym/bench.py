@@ -15,6 +15,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ivlr_gym.bench_timing import paired  # noqa: F401  (re-exported: the timing helper lives there)
 from ivlr_gym.trace import Stage, Trace
 
 
@@ -29,24 +30,6 @@ class StaticTrace:
 
     def generate_trace(self, obs: dict[str, np.ndarray]) -> Trace:
         return self.trace
-
-
-def paired(a: Callable[[], float], b: Callable[[], float], pairs: int = 12) -> tuple[float, float, float]:
-    """Median of ``a``, median of ``b`` and the median of the per-pair ratios b/a.
-
-    Pairs alternate their order (ab, ba, ab, ...) so drift in machine load cancels, and the
-    ratio is taken within each pair, where both sides saw nearly the same machine.
-    """
-    ta, tb, ratios = [], [], []
-    for i in range(pairs):
-        if i % 2 == 0:
-            x, y = a(), b()
-        else:
-            y, x = b(), a()
-        ta.append(x)
-        tb.append(y)
-        ratios.append(y / x)
-    return statistics.median(ta), statistics.median(tb), statistics.median(ratios)
 
 
 def bench_overhead(env_id: str, steps: int, pairs: int = 12, **make_kwargs: Any) -> dict[str, float]:

@@ -278,7 +278,7 @@ def _cmd_traces_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_traces_score(args: argparse.Namespace) -> int:
-    from ivlr_gym.evaluation.oracle import score_traces
+    from ivlr_gym.evaluation.scoring import score_traces
 
     if args.json:
         check_output(args.json, "--json")  # before the work, not after it

@@ -134,3 +134,107 @@ def test_entry_point_errors_name_the_form():
         entry_points.load_entry_point("wrappers.trace.TraceWrapper")
     with pytest.raises(ImportError, match="has no attribute 'Nope'"):
         entry_points.load_entry_point("wrappers.trace:Nope")
+
+
+# ---- no import circles inside the core ------------------------------------------------------
+KNOWN_CIRCLES: set[frozenset[str]] = {
+    frozenset({"ivlr_gym.training.data", "ivlr_gym.training.self_keyframes", "ivlr_gym.training.config"}),
+}
+"""Circles still there, each with its way out. training.data → self_keyframes (the bank) and
+self_keyframes → training.data (``camera_source``, ``convert_frames``, a lazy import): the latter
+goes once self_keyframes imports ``ivlr_gym.images.convert`` and ``camera_source`` moves below
+training.data (self_keyframes.py was under another change when the other circles were cut)."""
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module → the core modules it imports anywhere in its source (function-level imports
+    included, ``if TYPE_CHECKING:`` blocks not); a package's own ``__init__`` is not counted as a
+    dependency of its children."""
+    paths = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+
+    def resolve(name: str) -> str | None:
+        while name and name not in paths:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for mod, path in paths.items():
+        tree = ast.parse(path.read_text(), str(path))
+        guarded = [n for n in ast.walk(tree) if isinstance(n, ast.If) and "TYPE_CHECKING" in ast.unparse(n.test)]
+        skip = {id(n) for node in guarded for child in node.body for n in ast.walk(child)}
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        deps: set[str] = set()
+        for node in ast.walk(tree):
+            if id(node) in skip:
+                continue
+            if isinstance(node, ast.Import):
+                deps |= {r for a in node.names if (r := resolve(a.name))}
+            elif isinstance(node, ast.ImportFrom):
+                base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
+                full = ".".join(base + [node.module]) if node.module else ".".join(base)
+                deps |= {r for a in node.names if (r := resolve(f"{full}.{a.name}") or resolve(full))}
+        graph[mod] = {d for d in deps if d != mod and not mod.startswith(d + ".")}
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[frozenset[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[frozenset[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(frozenset(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_circles():
+    found = set(circles(import_graph()))
+    new = [sorted(c) for c in found - KNOWN_CIRCLES]
+    assert not new, f"import circles in ivlr_gym: {new}"
+    gone = [sorted(c) for c in KNOWN_CIRCLES - found]
+    assert not gone, f"{gone} no longer a circle: drop it from KNOWN_CIRCLES"
+
+
+def test_circle_finder_sees_a_circle():
+    assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [frozenset("abc")]
+
+
+def test_image_conventions_have_one_home():
+    from ivlr_gym import images
+    from ivlr_gym.data import lerobot, pseudotrace
+    from ivlr_gym.envs import libero
+    from ivlr_gym.training import config, data
+
+    assert libero.IMAGE_CONVENTIONS is images.IMAGE_CONVENTIONS is config.IMAGE_CONVENTIONS is data.IMAGE_CONVENTIONS
+    assert data.image_convention_of is images.image_convention_of
+    assert set(pseudotrace.VIEW_TRANSFORMS) == set(images.VIEW_TRANSFORMS)
+    graph = import_graph()
+    for user in (libero, data, pseudotrace, lerobot):
+        assert "ivlr_gym.images" in graph[user.__name__], user.__name__

@@ -18,8 +18,7 @@ import torch.nn.functional as F
 from ivlr_gym.model.codec import WanVAECodec
 from ivlr_gym.model.config import SHOWO2_VOCAB, preset
 from ivlr_gym.model.convert_showo2 import SHOWO2_ADDED_TOKENS, CheckpointError
-from ivlr_gym.model.ivlr import IVLRModel, TraceSample
-from ivlr_gym.model.persistence import count_parameters_meta
+from ivlr_gym.model.ivlr import IVLRModel, TraceSample, count_parameters_meta
 from ivlr_gym.model.sequence import Context, collate
 from ivlr_gym.model.showo2 import block_owners
 from ivlr_gym.model.tokenizer import ADDED_TOKENS

@@ -39,7 +39,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ivlr_gym.contract import ACTION_DIM
-from ivlr_gym.data.demo import Demo, DemoFormatError, _json_default
+from ivlr_gym.data.demo_record import Demo, DemoFormatError, _json_default
 from ivlr_gym.data.video import VideoEncoding, VideoReader, VideoWriter
 
 INFO_PATH = "meta/info.json"
@@ -80,7 +80,7 @@ class LeRobotMapping:
     """More LeRobot features → Demo obs keys (e.g. joint positions)."""
 
     def __post_init__(self) -> None:
-        from ivlr_gym.training.config import IMAGE_CONVENTIONS
+        from ivlr_gym.images import IMAGE_CONVENTIONS
 
         if self.image_convention not in IMAGE_CONVENTIONS:
             raise ValueError(f"image_convention={self.image_convention!r}; choose one of {IMAGE_CONVENTIONS}")
@@ -1080,7 +1080,7 @@ class _Writer:
 
 
 def _convention_of(demo: Demo) -> str:
-    from ivlr_gym.training.data import image_convention_of
+    from ivlr_gym.images import image_convention_of
 
     return image_convention_of(demo)
 

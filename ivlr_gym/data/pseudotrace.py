@@ -31,6 +31,8 @@ from ivlr_gym.data.embedders import Embedder
 from ivlr_gym.data.filters import FilterConfig, apply_filters
 from ivlr_gym.data.uvd import UVDConfig, segment_frames, segments
 from ivlr_gym.errors import TraceFormatError
+from ivlr_gym.images import VIEW_TRANSFORMS as IMAGE_VIEW_TRANSFORMS
+from ivlr_gym.images import view_transform
 from ivlr_gym.trace import Trace
 
 TRACES_FILE = "traces.jsonl"
@@ -40,21 +42,13 @@ DEFAULT_MIN_INTERVAL = 12
 ManiSkill expert demos are ~90–130 frames at 20 Hz with a ~18–25-frame lift stage, and at 18
 UVD merges the grasp into the lift in some demos (boundary 61 dropped for one 79 frames on)."""
 
-VIEW_TRANSFORMS = ("none", "hflip", "vflip", "rot180")
-"""Camera-view normalisations applied before segmentation and captioning."""
+VIEW_TRANSFORMS = tuple(IMAGE_VIEW_TRANSFORMS)
+"""Camera-view normalisations applied before segmentation and captioning (:mod:`ivlr_gym.images`)."""
 
 
 def normalize_view(frames: np.ndarray, transform: str) -> np.ndarray:
     """Apply a :data:`VIEW_TRANSFORMS` entry to uint8 (L, H, W, 3) frames."""
-    if transform == "none":
-        return frames
-    if transform == "hflip":
-        return np.ascontiguousarray(frames[:, :, ::-1])
-    if transform == "vflip":
-        return np.ascontiguousarray(frames[:, ::-1])
-    if transform == "rot180":
-        return np.ascontiguousarray(frames[:, ::-1, ::-1])
-    raise ValueError(f"unknown view transform {transform!r}; use one of {VIEW_TRANSFORMS}")
+    return view_transform(frames, transform)
 
 
 def default_traces_path(h5_path: str | Path) -> Path:

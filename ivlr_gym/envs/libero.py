@@ -47,6 +47,7 @@ import numpy as np
 from ivlr_gym.contract import quat_to_axis_angle
 from ivlr_gym.envs.base import EpisodeSpec, ObjectLayout, SuiteEnv
 from ivlr_gym.envs.renderers import ensure_mujoco_gl
+from ivlr_gym.images import IMAGE_CONVENTIONS, convert
 
 logger = logging.getLogger(__name__)
 
@@ -79,7 +80,6 @@ NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 CAMERAS = {"image": "agentview_image", "wrist_image": "robot0_eye_in_hand_image"}
 CLOCK_OBSERVABLE = "robot0_eef_pos"
 """An always-enabled observable whose sampling clock the cameras copy when switched on."""
-IMAGE_CONVENTIONS = ("upright", "openvla", "raw")
 FIXTURE_MODES = ("official", "seeded")
 OFFICIAL_SEED = 0
 """``run_libero_eval`` calls ``env.seed(0)`` (= ``np.random.seed(0)``) once per task."""
@@ -332,11 +332,8 @@ class LiberoEnv(SuiteEnv):
         return frames
 
     def _orient(self, image: np.ndarray) -> np.ndarray:
-        if self.image_convention == "upright":
-            image = image[::-1]
-        elif self.image_convention == "openvla":
-            image = image[::-1, ::-1]
-        return np.ascontiguousarray(image, dtype=np.uint8)
+        """MuJoCo's raw rows → ``image_convention`` (:mod:`ivlr_gym.images`)."""
+        return convert(np.asarray(image, dtype=np.uint8), "raw", self.image_convention)
 
     def _success(self) -> bool:
         return bool(self._goal_reached)

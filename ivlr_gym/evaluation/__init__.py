@@ -2,7 +2,6 @@
 
 from ivlr_gym.evaluation.config import EvalConfig, StressTest, parse_shard
 from ivlr_gym.evaluation.fidelity import TraceFidelity, score_trace
-from ivlr_gym.evaluation.oracle import TraceScores, score_traces
 from ivlr_gym.evaluation.results import (
     EpisodeRecord,
     EvalResult,
@@ -12,6 +11,7 @@ from ivlr_gym.evaluation.results import (
     wilson_interval,
 )
 from ivlr_gym.evaluation.runner import EvaluationError, evaluate
+from ivlr_gym.evaluation.scoring import TraceScores, score_traces
 
 __all__ = [
     "EpisodeRecord",

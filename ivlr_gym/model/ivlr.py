@@ -32,7 +32,6 @@ from ivlr_gym.model.flow import FlowHead, FlowHeadConfig, flow_loss, shift_time,
 from ivlr_gym.model.generation import GenerationMixin
 from ivlr_gym.model.persistence import (
     CheckpointError,
-    count_parameters_meta,
     load_backbone,
     load_pretrained,
     save_pretrained,
@@ -515,3 +514,42 @@ def pad_chunk(actions: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:
     out[:n] = actions[:n]
     pad = np.arange(chunk) >= n
     return out, pad
+
+
+def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> dict[str, int]:
+    """Parameter counts of a configuration without allocating it (meta device)."""
+    from transformers import Qwen2Config, Qwen2Model
+
+    from ivlr_gym.model.codec import build_codec
+    from ivlr_gym.model.tokenizer import build_word_tokenizer
+
+    tok = build_word_tokenizer(["a"])
+    small_codec = config.codec.get("type") == "ConvAutoencoder"  # tiny, and it reads its buffers
+    codec = build_codec(dict(config.codec)) if small_codec else None
+    with torch.device("meta"):
+        kwargs = dict(config.backbone)
+        if vocab_size is not None:
+            kwargs["vocab_size"] = vocab_size
+        kwargs.setdefault("vocab_size", len(tok))
+        backbone = Qwen2Model(Qwen2Config(**kwargs))
+        model = IVLRModel(config, tok, codec=codec, backbone=backbone)
+
+    def count(*modules) -> int:
+        return sum(
+            p.numel()
+            for m in modules
+            if m is not None
+            for p in (m.parameters() if isinstance(m, torch.nn.Module) else [m])
+        )
+
+    parts = {
+        "backbone": count(model.backbone),
+        "lm_head": 0 if model.tied_lm_head else count(model.lm_head),  # a tied head is the input embedding
+        "image_input": count(model.patch_in, model.image_encoder, model.patch_pos, model.image_embedder),
+        "time_input": count(model.time_in, model.time_embedder),
+        "flow_head": count(model.flow_head),
+        "action": count(model.state_in, model.act_query, model.action_head),
+        "codec": count(model.codec),
+    }
+    parts["total"] = sum(p.numel() for p in model.parameters())
+    return parts

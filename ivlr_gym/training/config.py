@@ -23,14 +23,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from ivlr_gym.images import IMAGE_CONVENTIONS  # one definition for envs, training and data
 from ivlr_gym.model.ivlr import LossWeights
 from ivlr_gym.training.augment import AugmentConfig
 from ivlr_gym.training.self_keyframes import SelfKeyframeConfig
-
-IMAGE_CONVENTIONS = ("upright", "raw", "openvla")
-"""How a file's frames are oriented: ``upright`` (a photo; ManiSkill, ivlr-gym's LIBERO
-default), ``raw`` (MuJoCo's bottom-up rows: the original LIBERO HDF5 files), ``openvla``
-(rotated 180°: OpenVLA's RLDS conversions)."""
 
 
 @dataclass

@@ -29,12 +29,14 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 import torch
 
-from ivlr_gym.data.demo import Demo, DemoFormatError, data_identity, demo_obs_keys, read_demos
+from ivlr_gym.data.demo import DemoFormatError, data_identity, demo_obs_keys, read_demos
+from ivlr_gym.images import IMAGE_CONVENTIONS, ROBOSUITE_CONVENTIONS, image_convention_of  # noqa: F401
+from ivlr_gym.images import convert as convert_images
 from ivlr_gym.model.flow import shift_time
 from ivlr_gym.model.ivlr import pad_chunk
 from ivlr_gym.model.sequence import PackedBatch, RowBuilder, StageInput, collate
 from ivlr_gym.training import augment
-from ivlr_gym.training.config import IMAGE_CONVENTIONS, AugmentConfig, DataConfig
+from ivlr_gym.training.config import AugmentConfig, DataConfig
 from ivlr_gym.training.self_keyframes import SelfKeyframeBank
 
 if TYPE_CHECKING:
@@ -53,45 +55,10 @@ class DataError(DemoFormatError):
     """Demos and traces that cannot be trained on; the message names the ids or keys."""
 
 
-# ---- conventions ---------------------------------------------------------------------------
-ROBOSUITE_CONVENTIONS = {"opengl": "raw", "opencv": "upright"}
-"""robosuite's ``macros.IMAGE_CONVENTION``, which LIBERO's dataset script stores as the file
-attribute ``macros_image_convention``: OpenGL rows are bottom-up, OpenCV rows top-down."""
-
-
-def image_convention_of(demo: Demo) -> str:
-    """How a demo's frames are oriented: recorded by the collector (ivlr-gym) or by LIBERO's
-    dataset script (``macros_image_convention``), else inferred — ivlr-gym collections are
-    upright (ManiSkill renders upright; so does the LIBERO adapter by default), a LIBERO file
-    without the attribute holds MuJoCo's raw bottom-up rows (robosuite's default)."""
-    recorded = demo.metadata.get("image_convention")
-    if recorded is not None:
-        if recorded not in IMAGE_CONVENTIONS:
-            raise DataError(f"demo {demo.demo_id!r} records image_convention={recorded!r}; known: {IMAGE_CONVENTIONS}")
-        return recorded
-    macro = demo.metadata.get("hdf5_attrs", {}).get("data", {}).get("macros_image_convention")
-    if macro is not None:
-        if macro not in ROBOSUITE_CONVENTIONS:
-            raise DataError(
-                f"demo {demo.demo_id!r}: unknown macros_image_convention {macro!r}; "
-                f"known: {sorted(ROBOSUITE_CONVENTIONS)}"
-            )
-        return ROBOSUITE_CONVENTIONS[macro]
-    if demo.metadata.get("collector") or demo.metadata.get("source", {}).get("format") == "maniskill":
-        return "upright"
-    return "raw"
-
-
+# ---- conventions (ivlr_gym.images; re-exported here) --------------------------------------
 def convert_frames(frames: np.ndarray, source: str, target: str) -> np.ndarray:
     """Re-orient uint8 (L, H, W, 3) frames from one :data:`IMAGE_CONVENTIONS` entry to another."""
-    flips = {"raw": (False, False), "upright": (True, False), "openvla": (True, True)}  # (rows, cols) vs raw
-    if source not in flips or target not in flips:
-        raise ValueError(f"image conventions are {IMAGE_CONVENTIONS}, got {source!r} → {target!r}")
-    rows = flips[source][0] != flips[target][0]
-    cols = flips[source][1] != flips[target][1]
-    out = frames[:, ::-1] if rows else frames
-    out = out[:, :, ::-1] if cols else out
-    return np.ascontiguousarray(out)
+    return convert_images(frames, source, target)
 
 
 # ---- episodes ------------------------------------------------------------------------------
