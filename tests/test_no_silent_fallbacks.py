@@ -218,3 +218,16 @@ def test_video_fps_is_the_suites_control_frequency(tmp_path):
     )
     (video,) = tmp_path.glob("*.mp4")
     assert imageio.get_reader(video).get_meta_data()["fps"] == pytest.approx(5.0)
+
+
+class _OracleSaysWhy(gym.Wrapper):
+    """Stands in for the oracle wrapper's reset info."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, {**info, "oracle_expert_extra": {"expert_failure": "PushCube-v1 seed 3: attempt 1: IK failed"}}
+
+
+def test_oracle_experts_failure_reason_reaches_the_record():
+    result = ivlr_gym.evaluate(CountingPolicy(), _OracleSaysWhy(FakeSuiteEnv(tasks=1)), episodes=1, progress=False)
+    assert result.records[0].extra["oracle_expert"]["expert_failure"].endswith("IK failed")

@@ -29,7 +29,7 @@ trace. Either way it scores the self trace against the oracle one
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -99,6 +99,8 @@ class OracleRollout:
     expert_success: bool
     expert_steps: int
     seconds: float
+    expert_extra: dict[str, Any] = field(default_factory=dict)
+    """What the expert says about its episode (``episode_extra()``, e.g. ``expert_failure``)."""
 
 
 class _PinnedReset(gym.Wrapper):
@@ -183,7 +185,8 @@ class OracleTracer:
             {"source": "oracle", "expert": DEFAULT_EXPERTS[self.kind], "expert_success": ok,
              "expert_steps": demo.num_steps, "boundaries": line["boundaries"]}
         )  # fmt: skip
-        return OracleRollout(trace, ok, demo.num_steps, time.perf_counter() - start)
+        extra = getattr(self._expert, "episode_extra", dict)()  # e.g. why the planner failed
+        return OracleRollout(trace, ok, demo.num_steps, time.perf_counter() - start, dict(extra))
 
     def close(self) -> None:
         if self._expert is not None:
@@ -245,6 +248,7 @@ class OracleTraceWrapper(gym.Wrapper):
             oracle_trace=oracle.trace,
             self_trace=mine,
             oracle_expert_success=oracle.expert_success,
+            oracle_expert_extra=oracle.expert_extra,
             oracle_seconds=oracle.seconds,
             trace_fidelity=None if mine is None else score_trace(mine, oracle.trace, self.encode).to_dict(),
         )

@@ -155,6 +155,8 @@ def run_episode(env: gym.Env, policy: Any, spec: EpisodeSpec, config: EvalConfig
     )
     if info.get("stress"):
         record.extra["stress"] = info["stress"]
+    if reset_info.get("oracle_expert_extra"):  # the oracle's expert says why it failed
+        record.extra["oracle_expert"] = reset_info["oracle_expert_extra"]
     extra = getattr(policy, "episode_extra", None)  # e.g. why a scripted expert's planner failed
     if extra is not None:
         record.extra.update(extra())
