@@ -236,23 +236,30 @@ class ManiSkillExpert(ChunkedPolicy):
         for attempt in range(max(1, self.attempts)):
             replay.reset(seed=seed)
             self._check_same_state(harness, replay.unwrapped)
+            said = io.StringIO()  # the planner prints why a move failed ("screw plan failed", ...)
+            result: Any = None
             try:
-                with _screw_falls_back_to_rrt(), contextlib.redirect_stdout(io.StringIO()):
-                    solve(replay, seed=seed, debug=False, vis=False)
+                with _screw_falls_back_to_rrt(), contextlib.redirect_stdout(said):
+                    result = solve(replay, seed=seed, debug=False, vis=False)
             except Exception as exc:  # noqa: BLE001  (a planner failure must not end the episode: recorded)
                 errors.append(f"attempt {attempt + 1}: {type(exc).__name__}: {exc}")
             plan = replay.plan
             plan.success = to_bool(replay.unwrapped.evaluate()["success"])
+            if not plan.success and (len(errors) <= attempt):  # no exception: say what the planner did
+                printed = " / ".join(line.strip() for line in said.getvalue().splitlines() if line.strip())[-300:]
+                outcome = "no path (returned -1)" if isinstance(result, int) and result == -1 else "a plan"
+                errors.append(
+                    f"attempt {attempt + 1}: the motion planner gave {outcome} of {len(plan)} waypoints that does "
+                    "not reach the task's success in the planning env"
+                    + (f"; it printed: {printed}" if printed else "")
+                )
             if best is None or (plan.success and not best.success) or len(best) == 0:
                 best = plan
             if plan.success:
                 break
         self._planner_errors = errors
         if not best.success:
-            reason = "; ".join(errors) if errors else (
-                "the motion planner raised nothing, but its plan does not reach the task's success in the planning env"
-            )
-            self.failure = f"{self._env.backend_id} seed {seed}: {reason}"
+            self.failure = f"{self._env.backend_id} seed {seed}: " + "; ".join(errors)
             warnings.warn(f"ManiSkillExpert planning failed: {self.failure}", RuntimeWarning, stacklevel=2)
         return best
 
@@ -264,7 +271,7 @@ class ManiSkillExpert(ChunkedPolicy):
         extra: dict[str, Any] = {}
         if self.failure:
             extra["expert_failure"] = self.failure
-        elif self._planner_errors:
+        elif self._planner_errors:  # an attempt failed before another one succeeded
             extra["expert_planner_errors"] = list(self._planner_errors)
         return extra
 

@@ -68,7 +68,8 @@ def test_maniskill_expert_names_a_plan_that_misses_without_an_exception():
     expert = _expert_with(lambda env, seed=None, **kwargs: None)
     with pytest.warns(RuntimeWarning):
         expert._make_plan()
-    assert "raised nothing" in expert.episode_extra()["expert_failure"]
+    failure = expert.episode_extra()["expert_failure"]
+    assert "gave a plan of 0 waypoints that does not reach" in failure and "attempt 2" in failure
 
 
 class _ExtraPolicy(CountingPolicy):
