@@ -137,13 +137,8 @@ def test_entry_point_errors_name_the_form():
 
 
 # ---- no import circles inside the core ------------------------------------------------------
-KNOWN_CIRCLES: set[frozenset[str]] = {
-    frozenset({"ivlr_gym.training.data", "ivlr_gym.training.self_keyframes", "ivlr_gym.training.config"}),
-}
-"""Circles still there, each with its way out. training.data → self_keyframes (the bank) and
-self_keyframes → training.data (``camera_source``, ``convert_frames``, a lazy import): the latter
-goes once self_keyframes imports ``ivlr_gym.images.convert`` and ``camera_source`` moves below
-training.data (self_keyframes.py was under another change when the other circles were cut)."""
+KNOWN_CIRCLES: set[frozenset[str]] = set()
+"""Circles still there, each with its way out (none now)."""
 
 
 def _module_name(path: Path) -> str:

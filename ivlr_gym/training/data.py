@@ -477,6 +477,22 @@ class RowDataset(torch.utils.data.Dataset):
         return collate([r for r, _ in items], self.token_dim, [s for _, s in items])
 
 
+def first_frames(model: "IVLRModel", cfg: DataConfig, episodes: Sequence[Episode]) -> np.ndarray:
+    """o_0 of every episode's third-person camera in the training convention and the model's
+    size: what the self-keyframe bank generates traces from, as the policy does at reset."""
+    from ivlr_gym.trace import resize_image
+
+    source = camera_source(cfg.demos, "image", cfg.lerobot_mapping)
+    size = (model.config.image_size, model.config.image_size)
+    ids = [e.demo_id for e in episodes]
+    by_id = {}
+    for chunk in _chunks(ids, 16):
+        for demo in read_demos(cfg.demos, keys=[source], ids=chunk, lerobot_mapping=cfg.lerobot_mapping):
+            by_id[demo.demo_id] = demo.obs[source][:1]
+    frames = [convert_frames(by_id[e.demo_id], e.convention, cfg.image_convention)[0] for e in episodes]
+    return np.stack([resize_image(f, size) for f in frames])
+
+
 def stratified_steps(n: int, m: int, rng: np.random.Generator) -> list[int]:
     """m timesteps of [0, n): one uniform draw in each of m equal strata (repeats when n < m)."""
     edges = np.linspace(0, n, m + 1)

@@ -35,12 +35,13 @@ from ivlr_gym.training.data import (
     EpochSampler,
     LatentCache,
     RowDataset,
+    first_frames,
     fit_codec,
     load_episodes,
     normalisation_stats,
 )
 from ivlr_gym.training.optim import make_optimizer, set_lr
-from ivlr_gym.training.self_keyframes import SelfKeyframeBank, first_frames
+from ivlr_gym.training.self_keyframes import SelfKeyframeBank
 
 RESUME_MUST_MATCH = ("model", "data.demos", "data.traces", "data.image_convention", "data.demo_ids", "seed")
 """Config entries a resumed run must share with its checkpoint (others may change, e.g.

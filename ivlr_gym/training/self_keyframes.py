@@ -24,7 +24,6 @@ import torch
 
 if TYPE_CHECKING:
     from ivlr_gym.model.ivlr import IVLRModel
-    from ivlr_gym.training.config import DataConfig
     from ivlr_gym.training.data import Episode
 
 BANK_FILE = "self_keyframes.npz"
@@ -155,27 +154,6 @@ class SelfKeyframeBank:
                         for s in range(n_samples)
                     ]
         return bank
-
-
-def first_frames(model: "IVLRModel", cfg: "DataConfig", episodes: Sequence["Episode"]) -> np.ndarray:
-    """o_0 of every episode's third-person camera, in the training convention and model size."""
-    from ivlr_gym.data.demo import read_demos
-    from ivlr_gym.trace import resize_image
-    from ivlr_gym.training.data import camera_source, convert_frames
-
-    source = camera_source(cfg.demos, "image", cfg.lerobot_mapping)
-    size = (model.config.image_size, model.config.image_size)
-    by_id = {}
-    ids = [e.demo_id for e in episodes]
-    for start in range(0, len(ids), 16):
-        chunk = ids[start : start + 16]
-        for demo in read_demos(cfg.demos, keys=[source], ids=chunk, lerobot_mapping=cfg.lerobot_mapping):
-            by_id[demo.demo_id] = demo.obs[source][:1]
-    out = []
-    for ep in episodes:
-        frame = convert_frames(by_id[ep.demo_id], ep.convention, cfg.image_convention)[0]
-        out.append(resize_image(frame, size))
-    return np.stack(out)
 
 
 def _seed(*parts: int) -> int:
