@@ -2,17 +2,19 @@
 # Differences from the paper's Appendix B defaults, and why:
 #   * learning rates 5e-4 (all groups) with a 200-step warm-up: Appendix B's 1e-5 / 2.5e-5 / 1e-4
 #     fine-tune a pretrained 1.5 B model; a randomly initialised 3 M model needs larger steps;
-#   * a few thousand steps instead of 40-100 k (what two cores allow);
-#   * eval every 500 steps with 10 episodes instead of every 100 (an episode costs seconds here);
-#     they only log (select: last): the last checkpoint is what the run folder stands for and what
-#     ships — a best-of-10-episodes pick regressed from 40 % at selection to 22 % on 50 fresh
-#     episodes. eval.env is optional (--set eval.env=null skips these evaluations); select: best
-#     needs eval.episodes >= 30.
+#   * 600 steps instead of 40-100 k (what two cores allow for three training seeds per variant);
+#   * self_keyframes (beyond the paper, issue 18): from step 250, half the action rows condition on
+#     the keyframes the model itself samples from each demo's o_0 (refreshed every 150 steps), so
+#     the decoder meets at training the sampled keyframes it acts on — docs/results.md for what
+#     it measured; checkpoints/pushcube_selfkf is this recipe's seed 0;
+#   * no evaluation during training, and the last checkpoint is what ships (select: last): a
+#     best-of-10-episodes pick regressed from 40 % at selection to 22 % on 50 fresh episodes;
+#     select: best needs eval.env and eval.episodes >= 30 on seeds other than the report's.
 out_dir: runs/pushcube/full
 seed: 0
 batch_size: 32
-max_steps: 2000
-save_every: 500
+max_steps: 600
+save_every: 100
 log_every: 10
 data:
   demos: demos/pushcube/pushcube_64.hdf5
@@ -33,10 +35,11 @@ optim:
   min_lr: 1.0e-5
   warmup_steps: 200
 eval:
-  env: IVLR-ManiSkill-PushCube-v0
-  env_kwargs: {image_size: 64}   # the demos' frame size
-  episodes: 10
-  every: 500
-  seed: 1000                     # episodes apart from the demos (seed 1) and the report (seed 0)
-  select: last                   # checkpoints/last, not the best of these small evaluations
+  env: null                      # no evaluation during training: the run folder stands for its last
+  select: last                   # checkpoint; evaluate it apart on seed-0 episodes (compare_baselines)
 threads: 1                       # two runs (full, no_trace) share the two cores
+self_keyframes:
+  fraction: 0.5
+  start: 250
+  every: 150
+  samples: 2

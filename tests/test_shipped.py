@@ -12,15 +12,21 @@ from policies import IVLRPolicy
 pytestmark = pytest.mark.maniskill
 
 ROOT = Path(__file__).resolve().parents[1]
-TASK, ENV = "pushcube", "IVLR-ManiSkill-PushCube-v0"  # what scripts/run.sh evaluates
-VARIANTS = ("full", "no_trace", "text_only", "vision_only")  # Table 3's four rows
-SHIPPED = {v: ROOT / "checkpoints" / TASK / v for v in VARIANTS}
-MAIN_JOB = ("full", "no_trace")
+ENV = "IVLR-ManiSkill-PushCube-v0"
+VARIANTS = ("full", "no_trace", "text_only", "vision_only")  # Table 3's four rows (the earlier recipe)
+SHIPPED = {v: ROOT / "checkpoints" / "pushcube" / v for v in VARIANTS}
+MAIN_JOB = {v: ROOT / "checkpoints" / "pushcube_selfkf" / v for v in ("full", "no_trace")}  # what scripts/run.sh runs
+FOLDERS = {f"{p.parent.name}/{v}": (v, p) for folders in (SHIPPED, MAIN_JOB) for v, p in folders.items()}
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
-def test_shipped_checkpoint_loads_and_acts(variant, tmp_path):
-    folder = SHIPPED[variant]
+def test_main_job_evaluates_the_pair_that_ships():
+    script = (ROOT / "scripts" / "run.sh").read_text()
+    assert "SHIPPED=checkpoints/pushcube_selfkf" in script and "--trace oracle" in script
+
+
+@pytest.mark.parametrize("name", sorted(FOLDERS))
+def test_shipped_checkpoint_loads_and_acts(name, tmp_path):
+    variant, folder = FOLDERS[name]
     size = sum(f.stat().st_size for f in folder.iterdir())
     assert size <= 25 * 2**20, f"{folder} is {size / 2**20:.1f} MB"
     policy = IVLRPolicy.from_pretrained(folder, variant=variant)
@@ -41,8 +47,8 @@ def test_cli_evaluates_both_shipped_checkpoints_side_by_side(tmp_path, capsys):
     from ivlr_gym.cli import main
 
     args = ["eval", "--policy", "ivlr", "--episodes", "1", "--no-progress", "--out", str(tmp_path)]
-    for variant in MAIN_JOB:
-        args += ["--checkpoint", str(SHIPPED[variant])]
+    for folder in MAIN_JOB.values():
+        args += ["--checkpoint", str(folder)]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "| IVLR-full | " in out and "| IVLR-no_trace | " in out and "95 % CI" in out
