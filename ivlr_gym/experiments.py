@@ -177,8 +177,9 @@ def run_grid(
             for row in rows:
                 policy = row.build()
                 _warn_if_selected_on(policy, seed, log)
-                variant = getattr(getattr(getattr(policy, "model", None), "config", None), "variant", None)
-                reads_trace = hasattr(policy, "generate_trace") and variant != "no_trace"  # no_trace ignores any trace
+                config = getattr(getattr(policy, "model", None), "config", None)
+                variant = getattr(config, "variant", None)
+                reads_trace = hasattr(policy, "generate_trace") and getattr(config, "uses_trace", True)
                 for setting in settings:
                     if setting.needs_trace and not reads_trace:
                         continue

@@ -603,15 +603,19 @@ class _Reader:
             metadata={
                 "image_convention": m.image_convention,
                 "fps": self.meta.fps,
-                "source": {
-                    "format": "lerobot",
-                    "path": str(self.meta.root),
-                    "episode_index": ep.index,
-                    "codebase_version": self.meta.version,
-                },
+                "source": self._source(ep),
                 "lerobot_mapping": _mapping_dict(m),
             },
         )
+
+    def _source(self, ep: _Episode) -> dict[str, Any]:
+        """Where a demo read from this dataset came from (its ``metadata["source"]``)."""
+        return {
+            "format": "lerobot",
+            "path": str(self.meta.root),
+            "episode_index": ep.index,
+            "codebase_version": self.meta.version,
+        }
 
     def _ivlr_demo(self, ep: _Episode, rec: dict) -> Demo:
         feats = self.meta.features
@@ -660,12 +664,7 @@ class _Reader:
             metadata={
                 **rec.get("metadata", {}),
                 "fps": self.meta.fps,
-                "source": {
-                    "format": "lerobot",
-                    "path": str(self.meta.root),
-                    "episode_index": ep.index,
-                    "codebase_version": self.meta.version,
-                },
+                "source": self._source(ep),
             },
         )
 

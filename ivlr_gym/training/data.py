@@ -369,7 +369,8 @@ class RowDataset(torch.utils.data.Dataset):
         self.aug = aug
         self.seed = int(seed)
         self.epoch = 0
-        self.self_fraction = float(self_fraction)
+        self.self_fraction = float(self_fraction) if model.layout.uses_keyframes else 0.0
+        """Share of action rows on the bank's samples (0 for a variant that reads no keyframes)."""
         self.bank = SelfKeyframeBank()
         """The model's own keyframe samples (empty until the loop first refreshes it)."""
         mc = model.config
@@ -409,19 +410,14 @@ class RowDataset(torch.utils.data.Dataset):
             captions = augment.mask_tokens(captions, aug.text_mask_rate, rng, self.special.mask)
             present = augment.mask_keyframes(present, aug.keyframe_mask_rate, rng)
         sampled = None  # drawn only once the bank holds samples: the rows before are unchanged
-        if (
-            not reasoning
-            and lay.uses_keyframes
-            and self.self_fraction > 0
-            and self.bank
-            and rng.random() < self.self_fraction
-        ):
+        if not reasoning and self.self_fraction > 0 and self.bank and rng.random() < self.self_fraction:
             sampled = self.bank.draw(episode, rng)
         stages = []
         for j, (caption, k, keep) in enumerate(zip(captions, ep.keyframes, present)):
             tokens, noise = None, None
-            if lay.uses_keyframes and keep and sampled is not None and sampled[j] is not None:
-                tokens = sampled[j]  # the model's own sample: already off the clean frames
+            own = sampled[j] if sampled is not None else None
+            if lay.uses_keyframes and keep and own is not None:
+                tokens = own  # the model's own sample: already off the clean frames
             elif lay.uses_keyframes and keep:
                 tokens = image.frame(ep.demo_id, k)
                 if reasoning:

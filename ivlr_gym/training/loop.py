@@ -115,8 +115,9 @@ def env_hint(cfg: TrainConfig, episodes) -> dict[str, Any] | None:
 def build_dataset(cfg: TrainConfig, model, episodes, progress: bool = True) -> RowDataset:
     keys = dict.fromkeys(["image", *model.config.observation_keys])
     latents = {k: LatentCache.build(model, cfg.data, episodes, k, progress) for k in keys}
-    fraction = cfg.self_keyframes.fraction if model.config.uses_keyframes else 0.0
-    return RowDataset(model, episodes, latents, cfg.data, cfg.augment, cfg.seed, self_fraction=fraction)
+    return RowDataset(
+        model, episodes, latents, cfg.data, cfg.augment, cfg.seed, self_fraction=cfg.self_keyframes.fraction
+    )
 
 
 def make_loader(dataset: RowDataset, cfg: TrainConfig) -> tuple[torch.utils.data.DataLoader, EpochSampler]:

@@ -66,7 +66,6 @@ class SelfKeyframeBank:
     def __init__(self) -> None:
         self.tokens: dict[int, list[list[np.ndarray | None]]] = {}
         self.step: int | None = None
-        self.stats: dict[str, float] = {}
 
     def __bool__(self) -> bool:
         return bool(self.tokens)
@@ -108,22 +107,21 @@ class SelfKeyframeBank:
                     same_count.append(float(len(trace.stages) == len(ep.keyframes)))
                     keyframes = [st.keyframe for st in trace.stages[: len(ep.keyframes)]]
                     present = [k for k in keyframes if k is not None]
-                    encoded = list(model.encode_images(np.stack(present)).float().cpu().numpy()) if present else []
+                    encoded = iter(model.encode_images(np.stack(present)).float().cpu().numpy() if present else [])
                     stage_tokens: list[np.ndarray | None] = [None] * len(ep.keyframes)
                     for j, k in enumerate(keyframes):
                         if k is not None:
-                            stage_tokens[j] = encoded.pop(0).astype(np.float16)
+                            stage_tokens[j] = next(encoded).astype(np.float16)
                             if clean[i][j] is not None:
                                 errors.append(float(np.mean((stage_tokens[j].astype(np.float32) - clean[i][j]) ** 2)))
                     tokens[i].append(stage_tokens)
         finally:
             model.train(was_training)
         self.tokens, self.step = tokens, int(step)
-        self.stats = {
+        return {
             "stage_count_match": float(np.mean(same_count)) if same_count else float("nan"),
             "latent_mse": float(np.mean(errors)) if errors else float("nan"),
         }
-        return dict(self.stats)
 
     # ---- persistence (inside a checkpoint's training_state/) -------------------------------
     def save(self, folder: Path) -> None:
