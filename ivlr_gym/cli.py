@@ -194,7 +194,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         report = collect_libero(
             args.env, args.out, inits=args.n, tasks=tasks, image_size=args.image_size,
             wrist=not args.no_wrist, workers=args.workers, render=not args.no_render,
-            progress=not args.no_progress,
+            progress=not args.no_progress, init_states=args.libero_init, seed=args.seed,
         )  # fmt: skip
         print(report.summary())
         print(report.table())
@@ -352,6 +352,13 @@ def _add_data_commands(sub: Any) -> None:
     co.add_argument("--tasks", default=None, help="LIBERO: comma-separated task ids (default all)")
     co.add_argument("--workers", type=int, default=2, help="LIBERO: render processes")
     co.add_argument("--no-render", action="store_true", help="LIBERO: store sim states only, no frames")
+    co.add_argument(
+        "--libero-init",
+        choices=["official", "sampled"],
+        default="official",
+        help="LIBERO: start from the official init states 0..n-1, or from n new starts LIBERO's placement "
+        "samplers draw from --seed (training demos that keep the official states held out)",
+    )
     co.set_defaults(fn=_cmd_collect)
 
     def build_args(p: argparse.ArgumentParser) -> None:

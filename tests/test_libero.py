@@ -42,6 +42,47 @@ def test_same_episode_resets_identically(libero_long_env):
     np.testing.assert_array_equal(o1["image"], o2["image"])
 
 
+def test_sampled_starts_follow_the_seed_and_differ_from_the_official_ones(libero_long_env):
+    base = libero_long_env.unwrapped
+    libero_long_env.reset(seed=0, options={"task_id": 0, "episode": 0})
+    official = np.concatenate(list(base.movable_objects().values()))
+    saved = base.init_states, base.fixtures
+    base.init_states, base.fixtures = "sampled", "seeded"
+    try:
+
+        def objects(seed: int) -> np.ndarray:
+            libero_long_env.reset(seed=seed, options={"task_id": 0, "episode": 0})
+            return np.concatenate(list(base.movable_objects().values()))
+
+        a, b, again = objects(11), objects(12), objects(11)
+    finally:
+        base.init_states, base.fixtures = saved
+    np.testing.assert_array_equal(a, again)
+    assert np.abs(a - b).max() > 0.01 and np.abs(a - official).max() > 0.01
+    assert np.abs(a.reshape(-1, 3)[:, 2] - official.reshape(-1, 3)[:, 2]).max() < 0.02  # on the table
+
+
+def test_init_state_modes_are_checked():
+    from ivlr_gym.envs.libero import LiberoEnv
+
+    with pytest.raises(ValueError, match="init_states='nope'"):
+        LiberoEnv(init_states="nope")
+    with pytest.raises(ValueError, match="fixtures='seeded'"):
+        LiberoEnv(init_states="sampled", fixtures="official")
+
+
+def test_sampled_demo_ids_and_reset_options():
+    from ivlr_gym.data.collect_libero import _reset_options, libero_demo_id
+    from ivlr_gym.data.demo import Demo
+
+    assert libero_demo_id(0, 3) == "task0_init3" and libero_demo_id(0, 3, sampled_seed=1) == "task0_seed1_3"
+    demo = Demo(demo_id="d", actions=np.zeros((1, 7), np.float32), obs={})
+    demo.metadata = {"task_id": 2, "init_state": 3}
+    assert _reset_options(demo) == {"options": {"task_id": 2, "episode": 3}}
+    demo.metadata.update(init_states="sampled", episode_seed=77)
+    assert _reset_options(demo) == {"options": {"task_id": 2, "episode": 3}, "seed": 77}
+
+
 def test_obs_contract_and_render_on_demand(libero_long_env):
     base = libero_long_env.unwrapped
     obs, info = libero_long_env.reset(seed=0, options={"task_id": 0, "episode": 0})

@@ -37,12 +37,27 @@ import numpy as np
 from ivlr_gym.data.collect import CollectReport, _stack
 from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
 from ivlr_gym.entry_points import make_expert
+from ivlr_gym.envs.base import episode_seed
 
 COLLECTOR = "LiberoExpert"
 
 
-def libero_demo_id(task_id: int, init: int) -> str:
-    return f"task{int(task_id)}_init{int(init)}"
+def libero_demo_id(task_id: int, init: int, sampled_seed: int | None = None) -> str:
+    """``task0_init3`` for official init state 3; ``task0_seed1_3`` for the 4th sampled start of
+    base seed 1 (``init_states="sampled"``)."""
+    if sampled_seed is None:
+        return f"task{int(task_id)}_init{int(init)}"
+    return f"task{int(task_id)}_seed{int(sampled_seed)}_{int(init)}"
+
+
+def _reset_options(demo: Demo) -> dict[str, Any]:
+    """``env.reset`` arguments that bring a demo's task back to its start (fixtures included)."""
+    kwargs: dict[str, Any] = {
+        "options": {"task_id": int(demo.metadata["task_id"]), "episode": int(demo.metadata.get("init_state", 0))}
+    }
+    if demo.metadata.get("init_states") == "sampled":
+        kwargs["seed"] = int(demo.metadata["episode_seed"])
+    return kwargs
 
 
 # ---- acting ---------------------------------------------------------------------------------
@@ -66,15 +81,20 @@ def privileged_step(env: Any) -> dict[str, Any]:
 
 
 def record_episode(
-    env: Any, expert: Any, task_id: int, init: int, live_images: bool = False
+    env: Any, expert: Any, task_id: int, init: int, live_images: bool = False, sampled_seed: int | None = None
 ) -> tuple[Demo, bool]:
     """Play the expert from init state ``init`` of ``task_id`` without cameras; the demo holds
     states, proprio, actions and privileged state, but no frames yet (:func:`render_states`).
+    With ``sampled_seed`` (an env made with ``init_states="sampled"``) the start is the ``init``-th
+    one LIBERO's placement samplers draw for that base seed instead of an official state.
 
     ``live_images=True`` renders both cameras at every step instead and stores the frames — the
     straightforward way, kept as the baseline of ``ivlr-gym bench collect``."""
     base = env.unwrapped
-    obs, _ = env.reset(options={"task_id": int(task_id), "episode": int(init)})
+    if (sampled_seed is not None) != (getattr(base, "init_states", "official") == "sampled"):
+        raise ValueError("sampled_seed needs an env made with init_states='sampled', and such an env needs it")
+    seed = None if sampled_seed is None else episode_seed(sampled_seed, task_id, init)
+    obs, _ = env.reset(seed=seed, options={"task_id": int(task_id), "episode": int(init)})
     expert.reset()
     sim = base.backend
     states, proprio, priv, actions = [sim.get_sim_state()], [obs["state"]], [privileged_step(env)], []
@@ -100,7 +120,7 @@ def record_episode(
     dones = np.zeros(t, np.uint8)
     rewards[-1], dones[-1] = float(success), int(success)
     demo = Demo(
-        demo_id=libero_demo_id(task_id, init),
+        demo_id=libero_demo_id(task_id, init, sampled_seed),
         actions=np.stack(actions),
         obs={"ee_states": state[:, :6], "gripper_states": state[:, 6:8]},
         instruction=base.instruction,
@@ -113,6 +133,7 @@ def record_episode(
         metadata={
             "task_id": int(task_id),
             "init_state": int(init),
+            **({} if seed is None else {"init_states": "sampled", "episode_seed": int(seed)}),
             "task_name": base.task_name,
             "collector": COLLECTOR,
             "goal_predicates": [list(g) for g in base.backend.env.parsed_problem["goal_state"]],
@@ -140,10 +161,10 @@ def _worker_init(env_kwargs: dict[str, Any], threads: int) -> None:
     _WORKER_ENV = LiberoEnv(**env_kwargs)
 
 
-def _render_chunk(task_id: int, states: np.ndarray) -> dict[str, np.ndarray]:
+def _render_chunk(task_id: int, states: np.ndarray, seed: int | None = None) -> dict[str, np.ndarray]:
     env = _WORKER_ENV
-    if env._sim_task != task_id:
-        env.reset(options={"task_id": int(task_id), "episode": 0})
+    if env._sim_task != task_id or seed is not None:  # a sampled start: its seed places the fixtures
+        env.reset(seed=seed, options={"task_id": int(task_id), "episode": 0})
     frames = [env.render_state(s) for s in states]
     return {k: np.stack([f[k] for f in frames]) for k in frames[0]}
 
@@ -167,9 +188,10 @@ class StateRenderer:
             initargs=(env_kwargs, max(1, (os.cpu_count() or 1) // workers)),
         )
 
-    def submit(self, task_id: int, states: np.ndarray) -> "_Frames":
+    def submit(self, task_id: int, states: np.ndarray, seed: int | None = None) -> "_Frames":
+        """``seed``: the episode seed of a sampled start (``init_states="sampled"``)."""
         parts = [
-            self.pool.submit(_render_chunk, int(task_id), states[i : i + self.chunk])
+            self.pool.submit(_render_chunk, int(task_id), states[i : i + self.chunk], seed)
             for i in range(0, len(states), self.chunk)
         ]
         return _Frames(parts)
@@ -230,7 +252,8 @@ class DeferredWriter:
     def put(self, demo: Demo, task_id: int) -> str | None:
         """Queue ``demo``; return the id of the demo this wrote, if any."""
         written = self.flush()
-        self._pending = (demo, self.renderer.submit(task_id, demo.states) if self.renderer else None)
+        seed = _reset_options(demo).get("seed")
+        self._pending = (demo, self.renderer.submit(task_id, demo.states, seed) if self.renderer else None)
         return written
 
     def flush(self) -> str | None:
@@ -276,8 +299,11 @@ def collect_libero(
     render: bool = True,
     progress: bool = True,
     expert: Any = None,
+    init_states: str = "official",
+    seed: int = 0,
 ) -> LiberoCollectReport:
-    """Roll the expert out from official init states and store the successful episodes.
+    """Roll the expert out from official init states (or sampled ones) and store the successful
+    episodes.
 
     Args:
         env_id: a harness LIBERO id (``IVLR-LiberoLong-v0``).
@@ -288,6 +314,10 @@ def collect_libero(
         render: False stores states only (render later, or train from states).
         expert: an instance, a class or a ``"module:Class"`` string in place of the scripted
             LIBERO expert (:data:`ivlr_gym.entry_points.DEFAULT_EXPERTS`); it is bound to the env.
+        init_states: ``"official"`` (the 50 states evaluations start from) or ``"sampled"``:
+            ``inits`` new starts per task that LIBERO's placement samplers draw from ``seed``
+            (demos for training that keep the official states held out).
+        seed: base seed of the sampled starts (ignored for official ones).
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
@@ -307,11 +337,12 @@ def collect_libero(
         first = read_demos(out_path, keys=["ee_states"], ids=sorted(present)[:1])[0]
         if first.env_id and first.env_id != env_id:
             raise DemoFormatError(f"{out_path} holds demos of {first.env_id!r}, not {env_id!r}; use another --out")
-    env = gym.make(env_id, image_size=image_size)
+    env = gym.make(env_id, image_size=image_size, init_states=init_states)
     base = env.unwrapped
+    sampled_seed = int(seed) if init_states == "sampled" else None
     task_list = list(tasks) if tasks is not None else base.task_ids()
     init_list = list(range(inits)) if isinstance(inits, int) else [int(i) for i in inits]
-    todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i) not in present]
+    todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i, sampled_seed) not in present]
     report = LiberoCollectReport(env_id=env_id, out_path=str(out_path))
     report.skipped = sorted(present)
     expert = make_expert("libero", expert)
@@ -320,6 +351,7 @@ def collect_libero(
         "suite": base.suite_key,
         "image_size": image_size,
         "image_convention": base.image_convention,
+        "init_states": init_states,
     }
     renderer = StateRenderer(env_kwargs, workers) if render else None
     writer = DeferredWriter(out_path, renderer, wrist)
@@ -332,7 +364,7 @@ def collect_libero(
     bar = tqdm(total=len(todo), disable=not progress, desc=f"collect {env_id}")
     try:
         for task_id, init in todo:
-            demo, ok = record_episode(env, expert, task_id, init)
+            demo, ok = record_episode(env, expert, task_id, init, sampled_seed=sampled_seed)
             report.attempts += 1
             report.steps += demo.num_steps
             stat = report.per_task.setdefault(int(task_id), [0, 0])
@@ -348,7 +380,7 @@ def collect_libero(
                 )
                 kept(writer.put(demo, task_id))
             else:
-                report.failed.append(libero_demo_id(task_id, init))
+                report.failed.append(libero_demo_id(task_id, init, sampled_seed))
             bar.update(1)
             bar.set_postfix(kept=len(report.written) + writer.waiting, failed=len(report.failed))
         kept(writer.flush())
@@ -385,12 +417,11 @@ def replay_libero(demo: Demo, env: Any = None) -> bool:
             "(demos written by collect_libero have them)"
         )
     own = env is None
-    env = env if env is not None else gym.make(demo.env_id, image_size=64)
+    if env is None:
+        env = gym.make(demo.env_id, image_size=64, init_states=demo.metadata.get("init_states", "official"))
     try:
         base = env.unwrapped
-        env.reset(
-            options={"task_id": int(demo.metadata["task_id"]), "episode": int(demo.metadata.get("init_state", 0))}
-        )
+        env.reset(**_reset_options(demo))
         base.restore_state(demo.states[0])
         success = False
         for action in demo.actions:

@@ -23,6 +23,14 @@ bit-identical to the official loop's (``tests/test_libero_parity.py``), at ≈ 2
 3–4.5 s a hard reset costs. ``"seeded"`` draws the placement from the episode's seed instead.
 The global ``np.random`` state is saved and restored around every reset.
 
+Init states (``init_states=``, one of :data:`INIT_STATE_MODES`): ``"official"`` (default) starts
+episode ``i`` from the task's official init state ``i`` — the 50 states every LIBERO evaluation
+uses. ``"sampled"`` keeps the objects where LIBERO's own placement samplers put them, drawn from
+the episode's seed (fixtures too: ``fixtures="seeded"``): as many new starts as there are seeds,
+from the distribution the official states were drawn from. Demonstrations for training come from
+these, so that the official states stay held out for the report (``ivlr-gym collect --libero-init
+sampled``).
+
 Frames: robosuite samples observables on a substep clock inside its step, so a step's
 observation is not quite the state at the step's end. On steps that render, the cameras are
 sampled inside LIBERO's step on that clock with the rest of the observation, as in the official
@@ -81,6 +89,7 @@ CAMERAS = {"image": "agentview_image", "wrist_image": "robot0_eye_in_hand_image"
 CLOCK_OBSERVABLE = "robot0_eef_pos"
 """An always-enabled observable whose sampling clock the cameras copy when switched on."""
 FIXTURE_MODES = ("official", "seeded")
+INIT_STATE_MODES = ("official", "sampled")
 OFFICIAL_SEED = 0
 """``run_libero_eval`` calls ``env.seed(0)`` (= ``np.random.seed(0)``) once per task."""
 
@@ -124,15 +133,28 @@ class LiberoEnv(SuiteEnv):
         settle_steps: int = SETTLE_STEPS,
         render_mode: str | None = "rgb_array",
         success_rule: str | None = None,
-        fixtures: str = "official",
+        fixtures: str | None = None,
+        init_states: str = "official",
     ) -> None:
         if suite not in LIBERO_SUITES:
             raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(LIBERO_SUITES)}")
         if image_convention not in IMAGE_CONVENTIONS:
             raise ValueError(f"image_convention={image_convention!r}; choose one of {IMAGE_CONVENTIONS}")
+        if init_states not in INIT_STATE_MODES:
+            raise ValueError(
+                f"init_states={init_states!r}; choose one of {INIT_STATE_MODES} (see ivlr_gym.envs.libero)"
+            )
+        if fixtures is None:  # sampled starts draw everything from the episode's seed
+            fixtures = "official" if init_states == "official" else "seeded"
         if fixtures not in FIXTURE_MODES:
             raise ValueError(f"fixtures={fixtures!r}; choose one of {FIXTURE_MODES} (see ivlr_gym.envs.libero)")
+        if init_states == "sampled" and fixtures == "official":
+            raise ValueError(
+                "init_states='sampled' draws the placement from the episode's seed: use fixtures='seeded' "
+                "(the default for sampled starts); the official fixture sequence belongs to the official states"
+            )
         self.fixtures = fixtures
+        self.init_states = init_states
         self.suite_key = suite
         self.spec_suite = LIBERO_SUITES[suite]
         self.suite = self.spec_suite.title
@@ -240,7 +262,7 @@ class LiberoEnv(SuiteEnv):
         try:
             self._load_task(episode.task_id)
             n = len(self._init_states)
-            if episode.episode >= n:
+            if self.init_states == "official" and episode.episode >= n:
                 raise ValueError(
                     f"episode {episode.episode} has no official init state: {self.task_name} has {n}"
                 )
@@ -260,8 +282,12 @@ class LiberoEnv(SuiteEnv):
         for robot in sim.env.robots:
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         # the first frames come from the observation that ends the reset, as in the official loop
+        if self.init_states == "official":
+            init = self._init_states[episode.episode]
+        else:  # the objects stay where the seeded reset's placement samplers put them
+            init = sim.get_sim_state()
         with self._cameras_sampled(self.settle_steps == 0):
-            self._raw_obs = sim.set_init_state(self._init_states[episode.episode])
+            self._raw_obs = sim.set_init_state(init)
         self._goal_reached = bool(sim.check_success())
         for i in range(self.settle_steps):
             self._sim_step(NOOP_ACTION, images=i == self.settle_steps - 1)
