@@ -1,24 +1,23 @@
-# The shipped StackCube recipe: the tiny preset trained from scratch on this CPU.
-# Differences from the paper's Appendix B defaults, and why:
-#   * learning rates 5e-4 (all groups) with a 200-step warm-up: Appendix B's 1e-5 / 2.5e-5 / 1e-4
-#     fine-tune a pretrained 1.5 B model; a randomly initialised 3 M model needs larger steps;
-#   * a few thousand steps instead of 40-100 k (what two cores allow);
-#   * eval every 500 steps with 10 episodes instead of every 100 (an episode costs seconds here);
-#     they only log (select: last): the last checkpoint is what the run folder stands for and what
-#     ships — a best-of-10-episodes pick regressed from 40 % at selection to 22 % on 50 fresh
-#     episodes. eval.env is optional (--set eval.env=null skips these evaluations); select: best
-#     needs eval.episodes >= 30.
+# The StackCube recipe (grasp a cube, lift it, place it on the other; 200-step budget): the
+# PushCube recipe (configs/pushcube_tiny.yaml: learning rates, self_keyframes, last checkpoint;
+# its header says why each departs from the paper's Appendix B) on 100+ demos of the scripted
+# expert (`ivlr-gym collect --env IVLR-ManiSkill-StackCube-v0 -n 100 --seed 1`), with
+#   * 800 steps (what two cores allow for both variants within a session; the paper: 40-100 k),
+#     self_keyframes from step 300, refreshed every 150;
+#   * no evaluation during training (eval.env null): evaluate the last checkpoint apart on seed-0
+#     episodes, never used by the demos (seed 1).
+# checkpoints/stackcube/{full,no_trace} are this recipe's seed 0; docs/results.md says what they do.
 out_dir: runs/stackcube/full
 seed: 0
 batch_size: 32
-max_steps: 3000
-save_every: 500
+max_steps: 800
+save_every: 100
 log_every: 10
 data:
   demos: demos/stackcube/stackcube_64.hdf5
   queries_per_row: 8
   reasoning_fraction: 0.5
-  codec_fit_steps: 1000
+  codec_fit_steps: 600
   codec_fit_frames: 20000
   codec_fit_batch: 32
 model:
@@ -33,9 +32,11 @@ optim:
   min_lr: 1.0e-5
   warmup_steps: 200
 eval:
-  env: IVLR-ManiSkill-StackCube-v0
-  env_kwargs: {image_size: 64}   # the demos' frame size
-  episodes: 10
-  every: 500
-  seed: 1000                     # episodes apart from the demos (seed 1) and the report (seed 0)
-  select: last                   # checkpoints/last, not the best of these small evaluations
+  env: null                      # no evaluation during training: the run folder stands for its last
+  select: last                   # checkpoint; evaluate it apart on seed-0 episodes (compare_baselines)
+threads: 1                       # two runs (full, no_trace) share the two cores
+self_keyframes:
+  fraction: 0.5
+  start: 300
+  every: 150
+  samples: 2
