@@ -220,8 +220,8 @@ def bench_collect(
     import gymnasium as gym
 
     import ivlr_gym  # noqa: F401
-    from ivlr_gym.data.collect_libero import DeferredWriter, StateRenderer, record_episode
-    from ivlr_gym.data.demo import write_demos
+    from ivlr_gym.data.collect.collect_libero import DeferredWriter, StateRenderer, record_episode
+    from ivlr_gym.data.io.demo import write_demos
     from policies.libero_expert import LiberoExpert
 
     env = gym.make("IVLR-LiberoLong-v0", image_size=image_size)

@@ -2,7 +2,7 @@
 
 1. Decoding one mp4 camera stream of real 128 px ManiSkill frames (expert demos rendered
    for the benchmark, encoded with LeRobot's defaults): frames/s through
-   :class:`~ivlr_gym.data.video.VideoReader`, episode by episode as training reads them.
+   :class:`~ivlr_gym.data.io.video.VideoReader`, episode by episode as training reads them.
 2. Reading whole demos (both cameras, state, actions) from the LeRobot folder vs from the
    HDF5 file they came from (gzip images): the ratio of seconds.
 3. Training from the converted folder vs from the HDF5 file: the one-off set-up (episodes,
@@ -20,7 +20,7 @@ BENCH_ENV = "IVLR-ManiSkill-PushCube-v0"
 
 
 def _frames_128(tmp: Path, n_demos: int) -> Path:
-    from ivlr_gym.data.collect import collect_maniskill
+    from ivlr_gym.data.collect.collect import collect_maniskill
 
     path = tmp / "demos_128.hdf5"
     collect_maniskill(BENCH_ENV, n_demos, path, seed=7, image_size=128, progress=False)
@@ -29,9 +29,9 @@ def _frames_128(tmp: Path, n_demos: int) -> Path:
 
 def bench_decode(n_demos: int = 6, pairs: int = 6) -> list[tuple[str, dict[str, float]]]:
     from ivlr_gym.bench_timing import paired
-    from ivlr_gym.data.demo import read_demos
-    from ivlr_gym.data.lerobot import read_info, read_lerobot, write_lerobot
-    from ivlr_gym.data.video import VideoReader
+    from ivlr_gym.data.io.demo import read_demos
+    from ivlr_gym.data.io.lerobot import read_info, read_lerobot, write_lerobot
+    from ivlr_gym.data.io.video import VideoReader
 
     tmp = Path(tempfile.mkdtemp(prefix="ivlr-bench-lerobot-"))
     try:
@@ -79,9 +79,9 @@ def bench_training(demos: str, pairs: int = 6, steps: int = 4) -> list[tuple[str
     """Set-up and step time of training on ``demos`` (HDF5 + traces.jsonl) vs its LeRobot copy."""
     from ivlr_gym.bench_timing import paired
     from ivlr_gym.bench_train import _config
-    from ivlr_gym.data.demo import read_demos
-    from ivlr_gym.data.lerobot import write_lerobot
-    from ivlr_gym.data.pseudotrace import default_traces_path
+    from ivlr_gym.data.annotate.pseudotrace import default_traces_path
+    from ivlr_gym.data.io.demo import read_demos
+    from ivlr_gym.data.io.lerobot import write_lerobot
     from ivlr_gym.training.data import load_episodes
     from ivlr_gym.training.loop import build_dataset, build_model, make_loader
 

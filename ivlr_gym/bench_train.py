@@ -43,7 +43,7 @@ def _config(demos: str, out: str, **extra: Any):
 def _reference_samples(dataset, plans, demos_path: str, limit: int) -> list:
     """TraceSamples with raw frames for the first ``limit`` queries of ``plans`` (the clean
     trace of each row, its reasoning flag, the query's frames, state and chunk)."""
-    from ivlr_gym.data.demo import read_demos
+    from ivlr_gym.data.io.demo import read_demos
     from ivlr_gym.model.ivlr import TraceSample
     from ivlr_gym.training.data import camera_source, convert_frames
 
@@ -144,7 +144,7 @@ def bench_train(demos: str, pairs: int = 6, memory_demos: int = 500) -> list[tup
 def peak_memory(cfg, demos: str, n: int, steps: int = 10) -> dict[str, float]:
     """Max RSS of a subprocess that builds the caches and trains ``steps`` steps on ``n``
     demos (the file's demos repeated under new ids when it holds fewer)."""
-    from ivlr_gym.data.demo import demo_ids
+    from ivlr_gym.data.io.demo import demo_ids
 
     have = demo_ids(demos)
     path = Path(demos)

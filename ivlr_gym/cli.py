@@ -188,7 +188,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
     check_output(args.out, "--out")
     if args.env.startswith("IVLR-Libero"):
-        from ivlr_gym.data.collect_libero import collect_libero
+        from ivlr_gym.data.collect.collect_libero import collect_libero
 
         tasks = parse_tasks(args.tasks)
         report = collect_libero(
@@ -199,7 +199,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         print(report.summary())
         print(report.table())
         return 0
-    from ivlr_gym.data.collect import collect_maniskill
+    from ivlr_gym.data.collect.collect import collect_maniskill
 
     report = collect_maniskill(
         args.env, args.n, args.out, seed=args.seed, image_size=args.image_size,
@@ -210,7 +210,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_traces_build(args: argparse.Namespace) -> int:
-    from ivlr_gym.data.pseudotrace import build_traces
+    from ivlr_gym.data.annotate.pseudotrace import build_traces
 
     if args.out:
         check_output(args.out, "--out")
@@ -231,9 +231,9 @@ def _lerobot_mapping(spec: str | None) -> Any:
 
 
 def _cmd_convert_lerobot(args: argparse.Namespace) -> int:
-    from ivlr_gym.data.demo import demo_ids, read_demos
-    from ivlr_gym.data.lerobot import read_info, write_lerobot
-    from ivlr_gym.data.video import VideoEncoding
+    from ivlr_gym.data.io.demo import demo_ids, read_demos
+    from ivlr_gym.data.io.lerobot import read_info, write_lerobot
+    from ivlr_gym.data.io.video import VideoEncoding
 
     ids = demo_ids(args.demos)
     chunks = (ids[i : i + 16] for i in range(0, len(ids), 16))  # a few demos in memory at a time
@@ -265,7 +265,7 @@ def _cmd_convert_showo2(args: argparse.Namespace) -> int:
 
 
 def _cmd_traces_show(args: argparse.Namespace) -> int:
-    from ivlr_gym.data.pseudotrace import default_traces_path, load_traces
+    from ivlr_gym.data.annotate.pseudotrace import default_traces_path, load_traces
 
     check_output(args.out, "--out")
     jsonl = args.traces or default_traces_path(args.file)

@@ -73,7 +73,7 @@ def image_convention_of(demo: Any) -> str:
     Raises:
         DemoFormatError: the demo records a convention the harness does not know.
     """
-    from ivlr_gym.data.demo_record import DemoFormatError
+    from ivlr_gym.data.io.demo_record import DemoFormatError
 
     recorded = demo.metadata.get("image_convention")
     if recorded is not None:

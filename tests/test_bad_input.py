@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import ivlr_gym
-from ivlr_gym.data.demo import Demo, DemoFormatError, write_demos
+from ivlr_gym.data.io.demo import Demo, DemoFormatError, write_demos
 from ivlr_gym.envs.base import SuiteEnv
 from ivlr_gym.errors import IVLRError, TraceFormatError
 from ivlr_gym.evaluation import EvalConfig, merge_results, read_records
@@ -181,14 +181,14 @@ def _demo_append(**kwargs: Any):
 
 
 def _collect_other_size(tmp: Path):
-    from ivlr_gym.data.collect import collect_maniskill
+    from ivlr_gym.data.collect.collect import collect_maniskill
 
     write_demos(tmp / "d.hdf5", [demo(0, size=8, image_size=64, wrist=True, base_seed=0)])
     return lambda: collect_maniskill("IVLR-ManiSkill-PushCube-v0", 3, tmp / "d.hdf5", image_size=128, progress=False)
 
 
 def _traces_without_stages(tmp: Path):
-    from ivlr_gym.data.pseudotrace import read_trace_lines
+    from ivlr_gym.data.annotate.pseudotrace import read_trace_lines
 
     (tmp / "traces.jsonl").write_text(json.dumps({"demo_id": "demo_0"}) + "\n")
     return lambda: read_trace_lines(tmp / "traces.jsonl")
@@ -198,7 +198,7 @@ def _truncated_parquet(tmp: Path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from ivlr_gym.data.lerobot import _pq
+    from ivlr_gym.data.io.lerobot import _pq
 
     path = tmp / "file-000.parquet"
     pq.write_table(pa.table({"episode_index": list(range(100))}), path)

@@ -6,9 +6,15 @@ import sys
 import numpy as np
 import pytest
 
-from ivlr_gym.data.captioners import CAPTIONERS, PrivilegedStateCaptioner, backend_task, make_captioner, readable
-from ivlr_gym.data.demo import Demo
-from ivlr_gym.data.filters import apply_filters
+from ivlr_gym.data.annotate.captioners import (
+    CAPTIONERS,
+    PrivilegedStateCaptioner,
+    backend_task,
+    make_captioner,
+    readable,
+)
+from ivlr_gym.data.annotate.filters import apply_filters
+from ivlr_gym.data.io.demo import Demo
 from ivlr_gym.trace import validate_record
 
 INSTRUCTION = "pick up the red cube and stack it on top of the green cube"
@@ -121,9 +127,10 @@ def test_closed_gripper_pushing_an_object_holds_nothing():
 def test_captioner_modules_depend_one_way():
     """captioners names the VLM factory by its entry point; vlm_captioner imports captioners."""
     code = (
-        "import sys, ivlr_gym.data.captioners as c; "
-        "assert 'ivlr_gym.data.vlm_captioner' not in sys.modules; "
-        "import ivlr_gym.data.vlm_captioner as v; assert v.PrivilegedStateCaptioner is c.PrivilegedStateCaptioner"
+        "import sys, ivlr_gym.data.annotate.captioners as c; "
+        "assert 'ivlr_gym.data.annotate.vlm_captioner' not in sys.modules; "
+        "import ivlr_gym.data.annotate.vlm_captioner as v; "
+        "assert v.PrivilegedStateCaptioner is c.PrivilegedStateCaptioner"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
     with pytest.raises(ValueError, match="needs a local model folder"):
@@ -131,5 +138,5 @@ def test_captioner_modules_depend_one_way():
 
 
 def test_a_captioner_named_by_entry_point(monkeypatch):
-    monkeypatch.setitem(CAPTIONERS, "mine", "ivlr_gym.data.captioners:PrivilegedStateCaptioner")
+    monkeypatch.setitem(CAPTIONERS, "mine", "ivlr_gym.data.annotate.captioners:PrivilegedStateCaptioner")
     assert isinstance(make_captioner("mine"), PrivilegedStateCaptioner)

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from ivlr_gym.cli import main as cli_main
-from ivlr_gym.data.captioners import PrivilegedStateCaptioner
-from ivlr_gym.data.collect import collect_maniskill, replay_check, replay_demo
-from ivlr_gym.data.demo import read_demos
-from ivlr_gym.data.pseudotrace import DEFAULT_MIN_INTERVAL, build_traces, default_traces_path, load_traces
-from ivlr_gym.data.uvd import UVDConfig, segment_demo, segments
+from ivlr_gym.data.annotate.captioners import PrivilegedStateCaptioner
+from ivlr_gym.data.annotate.pseudotrace import DEFAULT_MIN_INTERVAL, build_traces, default_traces_path, load_traces
+from ivlr_gym.data.annotate.uvd import UVDConfig, segment_demo, segments
+from ivlr_gym.data.collect.collect import collect_maniskill, replay_check, replay_demo
+from ivlr_gym.data.io.demo import read_demos
 from ivlr_gym.envs.base import episode_seed
 from ivlr_gym.trace import validate_record
 

@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
 
 INSTRUCTION = "put both the alphabet soup and the tomato sauce in the basket"
 

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from ivlr_gym.data.filters import (
+from ivlr_gym.data.annotate.filters import (
     CAMERA_ONLY,
     DUPLICATE,
     EMPTY_CAPTION,

@@ -223,7 +223,8 @@ def test_circle_finder_sees_a_circle():
 
 def test_image_conventions_have_one_home():
     from ivlr_gym import images
-    from ivlr_gym.data import lerobot, pseudotrace
+    from ivlr_gym.data.annotate import pseudotrace
+    from ivlr_gym.data.io import lerobot
     from ivlr_gym.envs import libero
     from ivlr_gym.training import config, data
 

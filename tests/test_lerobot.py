@@ -14,9 +14,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ivlr_gym.data.collect import collect_maniskill
-from ivlr_gym.data.demo import demo_ids, demo_obs_keys, read_demos
-from ivlr_gym.data.lerobot import (
+from ivlr_gym.data.annotate.pseudotrace import build_traces, default_traces_path, read_trace_lines
+from ivlr_gym.data.collect.collect import collect_maniskill
+from ivlr_gym.data.io.demo import demo_ids, demo_obs_keys, read_demos
+from ivlr_gym.data.io.lerobot import (
     LeRobotFormatError,
     LeRobotMapping,
     convert_gripper,
@@ -24,8 +25,7 @@ from ivlr_gym.data.lerobot import (
     read_lerobot,
     write_lerobot,
 )
-from ivlr_gym.data.pseudotrace import build_traces, default_traces_path, read_trace_lines
-from ivlr_gym.data.video import VideoEncoding, VideoError, write_video
+from ivlr_gym.data.io.video import VideoEncoding, VideoError, write_video
 
 pytestmark = pytest.mark.maniskill
 

@@ -9,14 +9,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import ivlr_gym
-from ivlr_gym.data.collect_libero import (
+from ivlr_gym.data.collect.collect_libero import (
     collect_libero,
     libero_demo_id,
     record_episode,
     render_states,
     replay_libero,
 )
-from ivlr_gym.data.demo import read_demos, write_demos
+from ivlr_gym.data.io.demo import read_demos, write_demos
 from policies.libero_expert import (
     Box,
     Grasp,
@@ -188,7 +188,7 @@ def test_recorded_demo_writes_reads_and_replays_to_success(tmp_path):
 def test_collect_renders_stored_states_like_live_frames_and_resumes(tmp_path):
     """End to end through the CLI path: act camera-free, render in a worker, write; a re-run
     adds nothing; the frames match what the env renders live; captions name LIBERO's objects."""
-    from ivlr_gym.data.pseudotrace import build_traces
+    from ivlr_gym.data.annotate.pseudotrace import build_traces
 
     out = tmp_path / "object.hdf5"
     report = collect_libero("IVLR-LiberoObject-v0", out, inits=1, tasks=[0], image_size=32, workers=1, progress=False)

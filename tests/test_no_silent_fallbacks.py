@@ -100,7 +100,7 @@ def _maniskill_file(path, env_id: str):
 
 
 def test_demo_without_a_known_instruction_warns_naming_the_file(tmp_path):
-    from ivlr_gym.data.demo import read_demos
+    from ivlr_gym.data.io.demo import read_demos
 
     path = tmp_path / "mystery.h5"
     _maniskill_file(path, "NoSuchTask-v1")

@@ -78,9 +78,9 @@ def test_bad_trace_source_and_a_suite_without_expert_are_refused():
 # ---- a real PushCube episode ----------------------------------------------------------------
 @pytest.mark.maniskill
 def test_oracle_trace_is_the_experts_rollout_of_the_same_episode(tmp_path):
-    from ivlr_gym.data.captioners import make_captioner
-    from ivlr_gym.data.collect import rollout
-    from ivlr_gym.data.pseudotrace import trace_from_line, trace_line
+    from ivlr_gym.data.annotate.captioners import make_captioner
+    from ivlr_gym.data.annotate.pseudotrace import trace_from_line, trace_line
+    from ivlr_gym.data.collect.collect import rollout
     from policies import IVLRPolicy
     from policies.maniskill_expert import ManiSkillExpert
 

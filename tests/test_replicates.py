@@ -11,7 +11,7 @@ import torch
 
 from ivlr_gym import experiments as ex
 from ivlr_gym.cli import main as cli
-from ivlr_gym.data.demo import Demo, write_demos
+from ivlr_gym.data.io.demo import Demo, write_demos
 from ivlr_gym.evaluation.results import EpisodeRecord, EvalResult, wilson_interval
 from ivlr_gym.model.ivlr import IVLRModel
 from ivlr_gym.model.persistence import CheckpointError

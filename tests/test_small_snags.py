@@ -24,7 +24,7 @@ def _lines(tmp_path: Path, ids: list[str]) -> Path:
 
 
 def test_load_traces_miss_lists_the_ids_and_a_close_match(tmp_path):
-    from ivlr_gym.data.pseudotrace import load_traces
+    from ivlr_gym.data.annotate.pseudotrace import load_traces
 
     jsonl = _lines(tmp_path, [f"task0_init{i}" for i in range(3)])
     close = r"did you mean 'task0_init1'\? its 3 demo ids: task0_init0, task0_init1"

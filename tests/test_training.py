@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from ivlr_gym.data.collect import collect_maniskill
-from ivlr_gym.data.pseudotrace import build_traces, load_traces
+from ivlr_gym.data.annotate.pseudotrace import build_traces, load_traces
+from ivlr_gym.data.collect.collect import collect_maniskill
 from ivlr_gym.model.ivlr import IVLRModel, LossWeights, TraceSample
 from ivlr_gym.model.persistence import CheckpointError
 from ivlr_gym.training import checkpoint as ckpt

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ivlr_gym.data.embedders import Embedder, PooledColorEmbedder, TorchvisionEmbedder, benchmark_embedder
-from ivlr_gym.data.uvd import (
+from ivlr_gym.data.annotate.embedders import Embedder, PooledColorEmbedder, TorchvisionEmbedder, benchmark_embedder
+from ivlr_gym.data.annotate.uvd import (
     UVDConfig,
     decompose,
     decompose_embeddings,

@@ -16,16 +16,16 @@ import numpy as np
 import pytest
 
 from ivlr_gym.cli import main
-from ivlr_gym.data.captioners import make_captioner
-from ivlr_gym.data.demo import Demo, write_demos
-from ivlr_gym.data.filters import INVALID_JSON, apply_filters
-from ivlr_gym.data.pseudotrace import TraceBuildReport, build_traces, read_trace_lines
-from ivlr_gym.data.vlm_captioner import (
+from ivlr_gym.data.annotate.captioners import make_captioner
+from ivlr_gym.data.annotate.filters import INVALID_JSON, apply_filters
+from ivlr_gym.data.annotate.pseudotrace import TraceBuildReport, build_traces, read_trace_lines
+from ivlr_gym.data.annotate.vlm_captioner import (
     VLMCaptioner,
     VLMCaptionerConfig,
     build_prompt,
     sample_frames,
 )
+from ivlr_gym.data.io.demo import Demo, write_demos
 from ivlr_gym.errors import IVLRError, MissingModelError
 from ivlr_gym.trace import RECORD_FIELDS
 
@@ -213,7 +213,7 @@ def test_raw_answers_are_deterministic_and_garbage_is_rejected(tiny_vlm, caplog)
     raw = cap.caption(demo, SEGMENTS, demo.frames())
     assert len(raw) == len(SEGMENTS) and all(isinstance(r, str) for r in raw)
     assert cap.caption(demo, SEGMENTS, demo.frames()) == raw
-    with caplog.at_level(logging.INFO, logger="ivlr_gym.data.filters"):
+    with caplog.at_level(logging.INFO, logger="ivlr_gym.data.annotate.filters"):
         kept, report = apply_filters(raw, cap.scene_objects(demo), INSTRUCTION)
     assert kept == [] and report.counts[INVALID_JSON] == len(SEGMENTS)
     assert "invalid_json" in caplog.text
@@ -277,7 +277,7 @@ def test_build_traces_with_the_vlm(tiny_vlm, tmp_path):
 
 
 def test_cli_passes_the_vlm_folder(tiny_vlm, tmp_path, monkeypatch):
-    import ivlr_gym.data.pseudotrace as pseudotrace
+    import ivlr_gym.data.annotate.pseudotrace as pseudotrace
 
     calls = []
     monkeypatch.setattr(pseudotrace, "build_traces", lambda *a, **kw: calls.append((a, kw)) or TraceBuildReport("x"))

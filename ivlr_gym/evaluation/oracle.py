@@ -10,13 +10,13 @@ How an oracle trace is made, before the policy's episode starts (:class:`OracleT
 1. a second env of the same kind (the evaluation env's id and make kwargs, the trace
    generator left out) is pinned to the episode's seed and ``task_id``/``episode`` options;
 2. the suite's scripted expert (:data:`ivlr_gym.entry_points.DEFAULT_EXPERTS`) plays it
-   through the demo collectors' own rollout (:func:`ivlr_gym.data.collect.rollout`,
-   :func:`ivlr_gym.data.collect_libero.record_episode`; SimplerEnv, a ManiSkill backend, goes
+   through the demo collectors' own rollout (:func:`ivlr_gym.data.collect.collect.rollout`,
+   :func:`ivlr_gym.data.collect.collect_libero.record_episode`; SimplerEnv, a ManiSkill backend, goes
    through the former, untested here) — frames, actions, proprio and privileged state, ending
    at the first success as a demo does;
 3. the demo goes through the code ``ivlr-gym traces build`` runs
-   (:func:`ivlr_gym.data.pseudotrace.trace_line`: UVD, the privileged captioner, the filters)
-   and :func:`~ivlr_gym.data.pseudotrace.trace_from_line`, with ``traces build``'s defaults;
+   (:func:`ivlr_gym.data.annotate.pseudotrace.trace_line`: UVD, the privileged captioner, the filters)
+   and :func:`~ivlr_gym.data.annotate.pseudotrace.trace_from_line`, with ``traces build``'s defaults;
 4. keyframes are resized to the trace wrapper's keyframe size.
 
 :class:`OracleTraceWrapper` sits right outside the trace hook: at reset the hook generates the
@@ -42,7 +42,7 @@ from ivlr_gym.evaluation.fidelity import ImageEncoder, policy_encoder, score_tra
 from ivlr_gym.trace import Trace, find_trace_hook, find_wrapper, resize_image
 
 if TYPE_CHECKING:
-    from ivlr_gym.data.demo import Demo
+    from ivlr_gym.data.io.demo import Demo
 
 
 SPEC_ONLY_KWARGS = ("kind", "key", "trace_generator", "max_stages", "keyframe_size")
@@ -81,9 +81,9 @@ class PseudoTraceSettings:
     the shipped training traces were made."""
 
     captioner: str | None = None
-    """A :func:`ivlr_gym.data.captioners.make_captioner` name (None: privileged state)."""
+    """A :func:`ivlr_gym.data.annotate.captioners.make_captioner` name (None: privileged state)."""
     min_interval: int | None = None
-    """UVD minimum stage length (None: :data:`ivlr_gym.data.pseudotrace.DEFAULT_MIN_INTERVAL`)."""
+    """UVD minimum stage length (None: :data:`ivlr_gym.data.annotate.pseudotrace.DEFAULT_MIN_INTERVAL`)."""
     camera: str | None = None
     view_transform: str = "none"
 
@@ -154,11 +154,11 @@ class OracleTracer:
         env, expert = self._ready()
         env.episode = episode
         if self.kind == "libero":
-            from ivlr_gym.data.collect_libero import record_episode
+            from ivlr_gym.data.collect.collect_libero import record_episode
 
             demo, ok = record_episode(env, expert, episode.task_id, episode.episode, live_images=True)
         else:
-            from ivlr_gym.data.collect import rollout
+            from ivlr_gym.data.collect.collect import rollout
 
             demo, ok = rollout(env, expert, episode.seed)
         demo.env_id = self.env_id  # the captioner names objects by the env's task
@@ -167,9 +167,9 @@ class OracleTracer:
 
     def trace(self, episode: EpisodeSpec, keyframe_size: tuple[int, int] | None = None) -> OracleRollout:
         """Play ``episode`` with the expert and annotate the rollout like ``traces build``."""
-        from ivlr_gym.data.captioners import make_captioner
-        from ivlr_gym.data.pseudotrace import DEFAULT_MIN_INTERVAL, trace_from_line, trace_line
-        from ivlr_gym.data.uvd import UVDConfig
+        from ivlr_gym.data.annotate.captioners import make_captioner
+        from ivlr_gym.data.annotate.pseudotrace import DEFAULT_MIN_INTERVAL, trace_from_line, trace_line
+        from ivlr_gym.data.annotate.uvd import UVDConfig
 
         start = time.perf_counter()
         demo, ok = self.rollout(episode)

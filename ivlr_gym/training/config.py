@@ -46,7 +46,7 @@ class DataConfig:
     """Train on these demos only (default: all)."""
     lerobot_mapping: str | dict | None = None
     """For a LeRobotDataset ``demos`` folder: the name of a known feature mapping
-    (:data:`ivlr_gym.data.lerobot.KNOWN_MAPPINGS`) or a dict of :class:`LeRobotMapping` fields;
+    (:data:`ivlr_gym.data.io.lerobot.KNOWN_MAPPINGS`) or a dict of :class:`LeRobotMapping` fields;
     None detects it from the feature names."""
     cache_dir: str | None = None
     """Latent cache folder (default: ``<demos>.ivlr-cache`` beside the file)."""

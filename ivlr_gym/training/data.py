@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 import torch
 
-from ivlr_gym.data.demo import DemoFormatError, data_identity, demo_obs_keys, read_demos
+from ivlr_gym.data.io.demo import DemoFormatError, data_identity, demo_obs_keys, read_demos
 from ivlr_gym.images import IMAGE_CONVENTIONS, ROBOSUITE_CONVENTIONS, image_convention_of  # noqa: F401
 from ivlr_gym.images import convert as convert_images
 from ivlr_gym.model.flow import shift_time
@@ -92,7 +92,7 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
         DataError: missing state keys, traces that do not match the demos (naming the ids),
             keyframe indices outside a demo.
     """
-    from ivlr_gym.data.pseudotrace import default_traces_path, read_trace_lines
+    from ivlr_gym.data.annotate.pseudotrace import default_traces_path, read_trace_lines
 
     path = Path(cfg.demos)
     if not path.exists():

@@ -4,10 +4,10 @@ For every demo of an HDF5 file:
 
 1. camera-view normalisation of its third-person frames (:data:`VIEW_TRANSFORMS`; e.g. the
    180° rotation LIBERO's agentview needs), recorded as metadata;
-2. UVD boundaries on those frames (:func:`ivlr_gym.data.uvd.segment_frames`); the keyframe of
+2. UVD boundaries on those frames (:func:`ivlr_gym.data.annotate.uvd.segment_frames`); the keyframe of
    each stage is its segment's last frame;
 3. one record per segment from the captioner (default: privileged state);
-4. :func:`ivlr_gym.data.filters.apply_filters` against the scene's objects and the instruction;
+4. :func:`ivlr_gym.data.annotate.filters.apply_filters` against the scene's objects and the instruction;
 5. one JSON line in ``traces.jsonl`` beside the HDF5.
 
 Why JSON lines and keyframe *indices* rather than images: the frames are already in the HDF5;
@@ -25,11 +25,11 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from ivlr_gym.data.captioners import Captioner, make_captioner
-from ivlr_gym.data.demo import Demo, read_demos
-from ivlr_gym.data.embedders import Embedder
-from ivlr_gym.data.filters import FilterConfig, apply_filters
-from ivlr_gym.data.uvd import UVDConfig, segment_frames, segments
+from ivlr_gym.data.annotate.captioners import Captioner, make_captioner
+from ivlr_gym.data.annotate.embedders import Embedder
+from ivlr_gym.data.annotate.filters import FilterConfig, apply_filters
+from ivlr_gym.data.annotate.uvd import UVDConfig, segment_frames, segments
+from ivlr_gym.data.io.demo import Demo, read_demos
 from ivlr_gym.errors import TraceFormatError
 from ivlr_gym.images import VIEW_TRANSFORMS as IMAGE_VIEW_TRANSFORMS
 from ivlr_gym.images import view_transform
@@ -140,7 +140,7 @@ def build_traces(
     Args:
         out_jsonl: default ``traces.jsonl`` beside the HDF5.
         embedder: UVD embedder (default the weight-free :class:`PooledColorEmbedder`).
-        captioner: a :class:`Captioner`, a name of :data:`ivlr_gym.data.captioners.CAPTIONERS`
+        captioner: a :class:`Captioner`, a name of :data:`ivlr_gym.data.annotate.captioners.CAPTIONERS`
             (``"vlm:DIR"`` names the model folder too), or None (privileged state; the VLM when
             ``vlm_path`` is given).
         min_interval: UVD's minimum stage length in frames (default :data:`DEFAULT_MIN_INTERVAL`).
@@ -148,7 +148,7 @@ def build_traces(
         camera: obs key of the frames to segment (default the third-person camera).
         view_transform: a :data:`VIEW_TRANSFORMS` entry applied before UVD and captioning.
         vlm_path: local model folder of the ``"vlm"`` captioner
-            (:class:`ivlr_gym.data.vlm_captioner.VLMCaptioner`).
+            (:class:`ivlr_gym.data.annotate.vlm_captioner.VLMCaptioner`).
         lerobot_mapping: how a LeRobotDataset's features map to cameras/state/action
             (:func:`ivlr_gym.data.read_demos`); None detects it.
     """

@@ -4,7 +4,7 @@
 ``AutoModelForImageTextToText`` whose processor has a chat template) the task instruction,
 a few ordered frames of one segment and the segment's keyframe index, and asks for one record
 in the appendix schema (:data:`ivlr_gym.trace.RECORD_FIELDS`). It returns the raw answers:
-:func:`ivlr_gym.data.filters.apply_filters` parses them and logs what it rejects, so a
+:func:`ivlr_gym.data.annotate.filters.apply_filters` parses them and logs what it rejects, so a
 malformed answer costs one stage, never the build.
 
 Why these choices:
@@ -27,12 +27,12 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
-from ivlr_gym.data.captioners import PrivilegedStateCaptioner
+from ivlr_gym.data.annotate.captioners import PrivilegedStateCaptioner
 from ivlr_gym.errors import MissingModelError, SetupError
 from ivlr_gym.trace import RECORD_FIELDS
 
 if TYPE_CHECKING:
-    from ivlr_gym.data.demo import Demo
+    from ivlr_gym.data.io.demo import Demo
 
 EXAMPLE_MODEL = "Qwen/Qwen2.5-VL-7B-Instruct"
 """The checkpoint the download hint names (any chat image-text-to-text model works)."""

@@ -2,11 +2,11 @@
 
 A captioner turns a demo and its segments into records
 ``{stage_id, caption, objects, gripper_action, spatial_relation, keyframe_index}``
-(:data:`ivlr_gym.trace.RECORD_FIELDS`), or raw texts that :func:`ivlr_gym.data.filters.apply_filters`
+(:data:`ivlr_gym.trace.RECORD_FIELDS`), or raw texts that :func:`ivlr_gym.data.annotate.filters.apply_filters`
 parses. :class:`PrivilegedStateCaptioner` is the default for simulated demos: it reads the
-per-step privileged state that :mod:`ivlr_gym.data.collect` records, so its captions are
+per-step privileged state that :mod:`ivlr_gym.data.collect.collect` records, so its captions are
 correct by construction (up to the thresholds below) and serve as the oracle a VLM annotator
-is compared against. The VLM annotator itself is :class:`ivlr_gym.data.vlm_captioner.VLMCaptioner`
+is compared against. The VLM annotator itself is :class:`ivlr_gym.data.annotate.vlm_captioner.VLMCaptioner`
 (``make_captioner("vlm", model_path=DIR)``, ``--captioner vlm --vlm-path DIR``).
 
 How a segment is described (frames ``first..last`` inclusive):
@@ -40,7 +40,7 @@ from ivlr_gym.entry_points import load_entry_point
 from ivlr_gym.trace import validate_record
 
 if TYPE_CHECKING:
-    from ivlr_gym.data.demo import Demo
+    from ivlr_gym.data.io.demo import Demo
 
 STATIC_ACTORS = ("table-workspace", "ground", "table")
 """Actors that are scenery, never task objects."""
@@ -203,7 +203,7 @@ class PrivilegedStateCaptioner:
             raise ValueError(
                 f"demo {demo.demo_id!r} has no privileged object poses (privileged keys: "
                 f"{sorted(demo.privileged)[:8]}); PrivilegedStateCaptioner needs demos recorded by "
-                "ivlr_gym.data.collect (objects/<name>/pos, tcp_pos); use a VLM captioner otherwise"
+                "ivlr_gym.data.collect.collect (objects/<name>/pos, tcp_pos); use a VLM captioner otherwise"
             )
         return {a: _Track(a, np.asarray(demo.privileged[f"objects/{a}/pos"], np.float64)) for a in self.actors(demo)}
 
@@ -424,7 +424,7 @@ class PrivilegedStateCaptioner:
 
 CAPTIONERS: dict[str, Any] = {
     "privileged": PrivilegedStateCaptioner,
-    "vlm": "ivlr_gym.data.vlm_captioner:make_vlm_captioner",
+    "vlm": "ivlr_gym.data.annotate.vlm_captioner:make_vlm_captioner",
 }
 """Captioner names for the CLI (``--captioner``) → factory taking the captioner's options, or
 its ``"module:attr"`` entry point, imported only when asked for (the VLM annotator's module

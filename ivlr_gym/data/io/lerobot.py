@@ -1,4 +1,4 @@
-"""LeRobotDataset folders (v2.0/v2.1 and v3.0) ↔ :class:`~ivlr_gym.data.demo.Demo`.
+"""LeRobotDataset folders (v2.0/v2.1 and v3.0) ↔ :class:`~ivlr_gym.data.io.demo.Demo`.
 
 Why: most LIBERO training data in use is a LeRobotDataset (``lerobot/libero``,
 ``HuggingFaceVLA/libero``, ``physical-intelligence/libero``), and LeRobot users train their
@@ -39,8 +39,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ivlr_gym.contract import ACTION_DIM
-from ivlr_gym.data.demo_record import Demo, DemoFormatError, _json_default
-from ivlr_gym.data.video import VideoEncoding, VideoReader, VideoWriter
+from ivlr_gym.data.io.demo_record import Demo, DemoFormatError, _json_default
+from ivlr_gym.data.io.video import VideoEncoding, VideoReader, VideoWriter
 
 INFO_PATH = "meta/info.json"
 IVLR_PATH = "meta/ivlr_demos.jsonl"

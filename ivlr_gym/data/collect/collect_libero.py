@@ -8,7 +8,7 @@ state of every step; :func:`render_states` then restores those states in worker 
 renders only the frames of successful episodes. Rendering of one demo overlaps the acting of the
 next, so collection is bounded by rendering the stored frames.
 
-A demo (LIBERO/robomimic layout, :mod:`ivlr_gym.data.demo`) holds, with L = T + 1 steps:
+A demo (LIBERO/robomimic layout, :mod:`ivlr_gym.data.io.demo`) holds, with L = T + 1 steps:
 
 * ``obs/agentview_rgb``, ``obs/eye_in_hand_rgb`` (L, H, W, 3) in the env's image convention,
   ``obs/ee_states`` (L, 6), ``obs/gripper_states`` (L, 2);
@@ -34,8 +34,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from ivlr_gym.data.collect import CollectReport, _stack
-from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.data.collect.collect import CollectReport, _stack
+from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
 from ivlr_gym.entry_points import make_expert
 
 COLLECTOR = "LiberoExpert"

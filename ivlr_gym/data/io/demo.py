@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 
-from ivlr_gym.data.demo_record import (
+from ivlr_gym.data.io.demo_record import (
     IMAGE_PREFERENCE,  # noqa: F401  (re-exported)
     RESERVED_METADATA,
     Demo,
@@ -244,7 +244,7 @@ def read_demos(
     (the layout is detected).
 
     Args:
-        path: ``.hdf5``/``.h5`` file, or a LeRobotDataset root (:mod:`ivlr_gym.data.lerobot`).
+        path: ``.hdf5``/``.h5`` file, or a LeRobotDataset root (:mod:`ivlr_gym.data.io.lerobot`).
         keys: observation keys to load (``None``: all). A key also selects everything under
             it (``"sensor_data/base_camera"``); skipping cameras makes reading much faster.
         ids: demo ids to load, in file order (``None``: all).
@@ -260,7 +260,7 @@ def read_demos(
     """
     path = Path(path)
     if path.is_dir():
-        from ivlr_gym.data.lerobot import read_lerobot
+        from ivlr_gym.data.io.lerobot import read_lerobot
 
         demos = read_lerobot(path, keys=keys, ids=ids, mapping=lerobot_mapping)
     else:
@@ -284,7 +284,7 @@ def demo_ids(path: str | Path) -> list[str]:
     """The demo ids in ``path`` (file order, or a LeRobotDataset's) without loading any array."""
     path = Path(path)
     if path.is_dir():
-        from ivlr_gym.data.lerobot import lerobot_demo_ids
+        from ivlr_gym.data.io.lerobot import lerobot_demo_ids
 
         return lerobot_demo_ids(path)
     with _open(path, "r") as f:
@@ -298,7 +298,7 @@ def demo_obs_keys(path: str | Path, lerobot_mapping: Any = None) -> list[str]:
     """The observation keys of the first demo in ``path`` (file or LeRobotDataset), no array read."""
     path = Path(path)
     if path.is_dir():
-        from ivlr_gym.data.lerobot import lerobot_obs_keys
+        from ivlr_gym.data.io.lerobot import lerobot_obs_keys
 
         return lerobot_obs_keys(path, lerobot_mapping)
     with _open(path, "r") as f:
@@ -315,7 +315,7 @@ def data_identity(path: str | Path) -> dict[str, Any]:
     """What makes a demo source's contents what they are, for caches keyed on it."""
     path = Path(path)
     if path.is_dir():
-        from ivlr_gym.data.lerobot import source_identity
+        from ivlr_gym.data.io.lerobot import source_identity
 
         return source_identity(path)
     st = path.stat()

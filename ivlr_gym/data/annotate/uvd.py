@@ -45,10 +45,10 @@ from typing import TYPE_CHECKING, Callable, Literal, Sequence, Union
 
 import numpy as np
 
-from ivlr_gym.data.embedders import Embedder, PooledColorEmbedder, check_frames
+from ivlr_gym.data.annotate.embedders import Embedder, PooledColorEmbedder, check_frames
 
 if TYPE_CHECKING:
-    from ivlr_gym.data.demo import Demo
+    from ivlr_gym.data.io.demo import Demo
 
 Smoothing = Literal["kernel", "savgol"] | None
 Distances = Union[np.ndarray, Callable[[int], np.ndarray]]

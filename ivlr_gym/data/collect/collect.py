@@ -6,7 +6,7 @@ actions are the ones a policy would send. :class:`policies.maniskill_expert.Mani
 plans with ManiSkill's own ``solve`` functions (mplib) and tracks the plan closed-loop *through
 the harness action*, so the recorded actions replay in the harness env from the episode seed.
 
-What a demo holds (LIBERO/robomimic layout, see :mod:`ivlr_gym.data.demo`), with L = T + 1
+What a demo holds (LIBERO/robomimic layout, see :mod:`ivlr_gym.data.io.demo`), with L = T + 1
 observation steps (the initial observation plus one after every action — UVD needs the final
 frame as the goal):
 
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from ivlr_gym.data.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
 from ivlr_gym.entry_points import make_expert
 from ivlr_gym.envs.base import episode_seed
 
