@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.data.io.formats import FORMATS, format_of
 
 INSTRUCTION = "put both the alphabet soup and the tomato sauce in the basket"
 
@@ -277,6 +278,20 @@ def test_errors_name_file_and_key(tmp_path):
     write_maniskill(ms, json_file=False)
     with pytest.raises(FileNotFoundError, match=r"traj.json"):
         read_demos(ms)
+
+
+def test_one_registry_recognises_every_format(tmp_path):
+    libero, maniskill, folder = tmp_path / "demos.hdf5", tmp_path / "traj.h5", tmp_path / "lerobot"
+    write_demos(libero, [make_demo(0)])
+    write_maniskill(maniskill)
+    folder.mkdir()
+    assert [format_of(p).name for p in (libero, maniskill, folder)] == ["libero", "maniskill", "lerobot"]
+    assert FORMATS["libero"].write is write_demos and FORMATS["maniskill"].write is None
+    (tmp_path / "text.hdf5").write_text("hello")
+    with pytest.raises(DemoFormatError, match=r"text.hdf5: cannot be opened as HDF5.*Known demo formats: lerobot: "):
+        format_of(tmp_path / "text.hdf5")
+    with pytest.raises(FileNotFoundError, match="nope.h5 does not exist"):
+        format_of(tmp_path / "nope.h5")
 
 
 def test_demo_validation():

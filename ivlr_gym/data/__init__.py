@@ -2,8 +2,8 @@
 
 Three concepts, one subpackage each:
 
-* :mod:`ivlr_gym.data.io` — storage: the in-memory :class:`Demo` and its formats (LIBERO/robomimic
-  and ManiSkill3 HDF5, LeRobotDataset folders with their mp4 cameras);
+* :mod:`ivlr_gym.data.io` — storage: the in-memory :class:`Demo` and its formats behind one
+  registry (LIBERO/robomimic and ManiSkill3 HDF5, LeRobotDataset folders with mp4 cameras);
 * :mod:`ivlr_gym.data.collect` — demos from the scripted experts (ManiSkill, LIBERO), with
   replay checks;
 * :mod:`ivlr_gym.data.annotate` — pseudo-traces: UVD stage boundaries on frame embeddings,

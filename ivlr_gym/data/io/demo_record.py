@@ -1,7 +1,7 @@
 """The in-memory demonstration record (:class:`Demo`) and its error type: the lowest layer of
-the demo code, which every file format (:mod:`ivlr_gym.data.io.demo` for HDF5,
+the demo code, which every file format (:mod:`ivlr_gym.data.io.hdf5` for HDF5,
 :mod:`ivlr_gym.data.io.lerobot` for LeRobotDataset folders) imports, so the formats do not import
-each other to share it. ``ivlr_gym.data.io.demo`` re-exports every name here."""
+each other to share it. ``ivlr_gym.data.io.demo`` re-exports every public name here."""
 
 from __future__ import annotations
 
