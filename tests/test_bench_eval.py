@@ -3,7 +3,7 @@ where it happens (a short PushCube run: 1 episode of 12 steps with the shipped f
 
 import pytest
 
-from ivlr_gym.bench_eval import CORE, PARTS, SplitTimer, bench_eval_env
+from ivlr_gym.bench.evaluation import CORE, PARTS, SplitTimer, bench_eval_env
 
 
 def test_split_timer_is_exclusive_and_restores():

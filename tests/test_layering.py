@@ -15,9 +15,11 @@ from ivlr_gym.evaluation import StressTest
 from ivlr_gym.trace import TraceHook
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ivlr_gym"
-APP_MODULES = {"cli.py", "bench.py", "bench_lerobot.py", "bench_train.py", "experiments.py"}
-"""Application entry points on top of all three packages: the console script, the benchmarks,
-and the experiment grid (which builds its rows' policies through ``cli.load_policy``)."""
+BENCH_APPS = ("bench", "bench.env", "bench.lerobot", "bench.train")
+APP_MODULES = {f"ivlr_gym.{m}" for m in ("cli", *BENCH_APPS, "experiments")}
+"""Application entry points on top of all three packages: the console script, the benchmarks
+(all but ``bench.timing`` and ``bench.evaluation``, which are core), and the experiment grid
+(which builds its rows' policies through ``cli.load_policy``)."""
 UPPER = ("wrappers", "policies")
 
 
@@ -38,7 +40,7 @@ def _offending_imports(path: Path) -> list[str]:
 
 
 def test_core_source_imports_no_upper_layer_and_not_its_top_package():
-    modules = [p for p in PACKAGE.rglob("*.py") if p.name not in APP_MODULES or p.parent != PACKAGE]
+    modules = [p for p in PACKAGE.rglob("*.py") if _module_name(p) not in APP_MODULES]
     assert len(modules) > 30
     offenders = [hit for p in modules for hit in _offending_imports(p)]
     assert offenders == [], "core imports an upper layer or `ivlr_gym` itself:\n" + "\n".join(offenders)
@@ -87,8 +89,7 @@ def main():
     import ivlr_gym
     from ivlr_gym.evaluation import EvalConfig, evaluate
 
-    app = {f"ivlr_gym.{m}" for m in ("cli", "bench", "bench_lerobot", "bench_train", "experiments")}
-    names = [m.name for m in pkgutil.walk_packages(ivlr_gym.__path__, "ivlr_gym.") if m.name not in app]
+    names = [m.name for m in pkgutil.walk_packages(ivlr_gym.__path__, "ivlr_gym.") if m.name not in APP_MODULES]
     for name in names:
         importlib.import_module(name)
     gym.register("LayerProbe-v0", entry_point="layer_probe:make_fake")
@@ -103,7 +104,7 @@ def main():
 
 
 def test_core_runs_with_the_upper_layers_blocked(tmp_path):
-    (tmp_path / "layer_probe.py").write_text(PROBE)
+    (tmp_path / "layer_probe.py").write_text(PROBE.replace("APP_MODULES", repr(sorted(APP_MODULES))))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(PACKAGE.parent / "tests")])}
     out = subprocess.run([sys.executable, "-c", "import layer_probe; layer_probe.main()"], capture_output=True,
                          text=True, cwd=PACKAGE.parent, env=env, timeout=300)  # fmt: skip

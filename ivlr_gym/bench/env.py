@@ -15,7 +15,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ivlr_gym.bench_timing import paired  # noqa: F401  (re-exported: the timing helper lives there)
+from ivlr_gym.bench.timing import paired
 from ivlr_gym.trace import Stage, Trace
 
 
@@ -351,14 +351,14 @@ def _print_rows(rows: list[tuple[str, dict[str, float]]]) -> None:
 
 def main(what: str, args: Any) -> int:
     if what in ("eval", "render"):  # an episode's wall time split into its parts; a render's stages
-        from ivlr_gym import bench_eval
+        from ivlr_gym.bench import evaluation
 
-        return bench_eval.main(what, args)
+        return evaluation.main(what, args)
     if what == "model":
         _print_rows(bench_model())
         return 0
     if what == "train":
-        from ivlr_gym.bench_train import bench_train
+        from ivlr_gym.bench.train import bench_train
 
         _print_rows(
             bench_train(
@@ -367,7 +367,7 @@ def main(what: str, args: Any) -> int:
         )
         return 0
     if what == "lerobot":
-        from ivlr_gym.bench_lerobot import bench_lerobot
+        from ivlr_gym.bench.lerobot import bench_lerobot
 
         _print_rows(bench_lerobot(args.demos or "demos/pushcube/pushcube_64.hdf5", pairs=args.pairs))
         return 0

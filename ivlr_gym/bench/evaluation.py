@@ -230,7 +230,7 @@ def profile_maniskill_render(image_size: int = 64, repeats: int = 10, wrist: boo
     cams = list(scene.sensors.values())
     names = [c.config.shader_config.texture_names for c in cams]
     out: dict[str, float] = {"cameras": float(len(cams)), "image_size": float(image_size)}
-    from ivlr_gym.bench_timing import paired
+    from ivlr_gym.bench.timing import paired
 
     # the adapter's render vs ManiSkill's own sensor path (what the adapter called before the
     # wrist camera drew without its housing): same frames, ABBA pairs

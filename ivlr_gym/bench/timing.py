@@ -1,6 +1,5 @@
-"""Timing helpers the benchmarks share (``ivlr-gym bench …``): the lowest layer of the bench
-modules, so :mod:`ivlr_gym.bench` (the dispatcher) and :mod:`ivlr_gym.bench_train`,
-:mod:`ivlr_gym.bench_lerobot`, :mod:`ivlr_gym.bench_eval` import it without importing each other."""
+"""Timing helpers the benchmarks share (``ivlr-gym bench …``): the lowest layer of
+:mod:`ivlr_gym.bench`, so every benchmark module imports it without importing another."""
 
 from __future__ import annotations
 

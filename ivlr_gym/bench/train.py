@@ -71,7 +71,7 @@ def _reference_samples(dataset, plans, demos_path: str, limit: int) -> list:
 
 def bench_train(demos: str, pairs: int = 6, memory_demos: int = 500) -> list[tuple[str, dict[str, float]]]:
 
-    from ivlr_gym.bench_timing import paired
+    from ivlr_gym.bench.timing import paired
     from ivlr_gym.model.sequence import collate
     from ivlr_gym.training.data import load_episodes
     from ivlr_gym.training.loop import build_dataset, build_model, make_loader

@@ -28,7 +28,7 @@ def _frames_128(tmp: Path, n_demos: int) -> Path:
 
 
 def bench_decode(n_demos: int = 6, pairs: int = 6) -> list[tuple[str, dict[str, float]]]:
-    from ivlr_gym.bench_timing import paired
+    from ivlr_gym.bench.timing import paired
     from ivlr_gym.data.io.demo import read_demos
     from ivlr_gym.data.io.lerobot import read_info, read_lerobot, write_lerobot
     from ivlr_gym.data.io.video import VideoReader
@@ -77,8 +77,8 @@ def _timed(fn) -> float:
 
 def bench_training(demos: str, pairs: int = 6, steps: int = 4) -> list[tuple[str, dict[str, float]]]:
     """Set-up and step time of training on ``demos`` (HDF5 + traces.jsonl) vs its LeRobot copy."""
-    from ivlr_gym.bench_timing import paired
-    from ivlr_gym.bench_train import _config
+    from ivlr_gym.bench.timing import paired
+    from ivlr_gym.bench.train import _config
     from ivlr_gym.data.annotate.pseudotrace import default_traces_path
     from ivlr_gym.data.io.demo import read_demos
     from ivlr_gym.data.io.lerobot import write_lerobot
