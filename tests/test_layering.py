@@ -15,7 +15,7 @@ from ivlr_gym.evaluation import StressTest
 from ivlr_gym.trace import TraceHook
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ivlr_gym"
-BENCH_APPS = ("bench", "bench.env", "bench.lerobot", "bench.train")
+BENCH_APPS = ("bench", "bench.env", "bench.model", "bench.collect", "bench.lerobot", "bench.train")
 APP_MODULES = {f"ivlr_gym.{m}" for m in ("cli", *BENCH_APPS, "experiments")}
 """Application entry points on top of all three packages: the console script, the benchmarks
 (all but ``bench.timing`` and ``bench.evaluation``, which are core), and the experiment grid

@@ -396,7 +396,7 @@ def test_state_rotation_is_continuous_where_axis_angle_flips():
 
 
 def test_latency_bench_reports_trace_first_action_and_rate():
-    from ivlr_gym.bench.env import bench_latency
+    from ivlr_gym.bench.model import bench_latency
 
     ((name, row),) = bench_latency(("tiny",), devices=["cpu"], repeats=1)
     assert "tiny" in name and "cpu" in name
