@@ -84,7 +84,7 @@ def test_evaluate_puts_episode_extra_in_the_record(tmp_path):
     assert line["extra"]["expert_failure"] == "planner said no"
 
 
-# ---- data/demo.py: no silent empty instruction -----------------------------------------------------
+# ---- data/io/hdf5.py: no silent empty instruction --------------------------------------------------
 def _maniskill_file(path, env_id: str):
     with h5py.File(path, "w") as f:
         g = f.create_group("traj_0")
