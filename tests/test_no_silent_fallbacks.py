@@ -84,7 +84,7 @@ def test_evaluate_puts_episode_extra_in_the_record(tmp_path):
     assert line["extra"]["expert_failure"] == "planner said no"
 
 
-# ---- data/demo.py: no silent empty instruction -----------------------------------------------------
+# ---- data/io/hdf5.py: no silent empty instruction --------------------------------------------------
 def _maniskill_file(path, env_id: str):
     with h5py.File(path, "w") as f:
         g = f.create_group("traj_0")
@@ -100,7 +100,7 @@ def _maniskill_file(path, env_id: str):
 
 
 def test_demo_without_a_known_instruction_warns_naming_the_file(tmp_path):
-    from ivlr_gym.data.demo import read_demos
+    from ivlr_gym.data.io.demo import read_demos
 
     path = tmp_path / "mystery.h5"
     _maniskill_file(path, "NoSuchTask-v1")

@@ -1,8 +1,5 @@
-"""Demonstrations in memory (:class:`Demo`) and on disk (LIBERO/robomimic HDF5, ManiSkill3).
-
-Why one in-memory type: UVD, the VLM annotator and training only need frames, actions and
-the instruction; where a demo came from (a LIBERO download, a ManiSkill motion-planning
-solution, a scripted expert here) should not matter past this module.
+"""Demos in HDF5 files: the LIBERO/robomimic layout (read and written) and ManiSkill3
+trajectory files (read only): two formats of :mod:`ivlr_gym.data.io.formats`.
 
 On-disk layout written by :func:`write_demos` — the LIBERO/robomimic one, so the original
 LIBERO datasets load unchanged and files written here load in LIBERO/robomimic tooling::
@@ -34,7 +31,7 @@ key creates the nested groups again.
 
 ManiSkill3 trajectory files (``RecordEpisode``: ``traj_<k>/{actions, obs, env_states,
 terminated, truncated, success, rewards}`` plus the sibling ``.json`` with ``env_info`` and
-``episodes``) are read by :func:`read_demos` too. Their observations have T+1 steps (the
+``episodes``) are read by :func:`read_maniskill`. Their observations have T+1 steps (the
 final observation is kept, which UVD needs as the goal frame); ``env_states`` becomes
 ``privileged["env_states/..."]``.
 """
@@ -49,8 +46,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 
-from ivlr_gym.data.demo_record import (
-    IMAGE_PREFERENCE,  # noqa: F401  (re-exported)
+from ivlr_gym.data.io.demo_record import (
     RESERVED_METADATA,
     Demo,
     DemoFormatError,
@@ -233,93 +229,77 @@ def _free_name(data: "h5py.Group", demo_id: str) -> str:
 
 
 # ---- reading ------------------------------------------------------------------------------
-def read_demos(
-    path: str | Path,
-    keys: Sequence[str] | None = None,
-    ids: Sequence[str] | None = None,
-    instruction: str | None = None,
-    lerobot_mapping: Any = None,
-) -> list[Demo]:
-    """Read every demo of a LIBERO/robomimic or ManiSkill3 file or a LeRobotDataset folder
-    (the layout is detected).
+def layout(path: Path) -> str | None:
+    """``"libero"`` or ``"maniskill"`` for an HDF5 file of that layout, else None: how the
+    format registry recognises a file, so it never raises."""
+    import h5py
 
-    Args:
-        path: ``.hdf5``/``.h5`` file, or a LeRobotDataset root (:mod:`ivlr_gym.data.lerobot`).
-        keys: observation keys to load (``None``: all). A key also selects everything under
-            it (``"sensor_data/base_camera"``); skipping cameras makes reading much faster.
-        ids: demo ids to load, in file order (``None``: all).
-        instruction: overrides the instruction read from the file (ManiSkill files have none;
-            they default to ivlr-gym's instruction for the env id).
-        lerobot_mapping: for a LeRobotDataset, a ``LeRobotMapping``, the name of a known one or
-            a dict (None: detected from the feature names).
-
-    Raises:
-        FileNotFoundError: ``path`` (or a ManiSkill file's ``.json``) does not exist.
-        DemoFormatError: the file is in neither layout, or a group/key/shape is wrong; the
-            message names the file and the key.
-    """
-    path = Path(path)
-    if path.is_dir():
-        from ivlr_gym.data.lerobot import read_lerobot
-
-        demos = read_lerobot(path, keys=keys, ids=ids, mapping=lerobot_mapping)
-    else:
-        with _open(path, "r") as f:
-            kind = _layout(f, path)
-            if kind == "libero":
-                demos = _read_libero(f, path, keys, ids)
-            else:
-                demos = _read_maniskill(f, path, keys, ids)
-    if ids is not None:
-        missing = sorted(set(ids) - {d.demo_id for d in demos})
-        if missing:
-            raise DemoFormatError(f"{path}: no demo(s) {missing}; ids in the file: {demo_ids(path)}")
-    if instruction is not None:
-        for demo in demos:
-            demo.instruction = instruction
-    return demos
+    if not path.is_file():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            return _layout(f)
+    except OSError:
+        return None
 
 
-def demo_ids(path: str | Path) -> list[str]:
-    """The demo ids in ``path`` (file order, or a LeRobotDataset's) without loading any array."""
-    path = Path(path)
-    if path.is_dir():
-        from ivlr_gym.data.lerobot import lerobot_demo_ids
+def describe(path: Path) -> str:
+    """What a file of neither layout is, for the error that no demo format matches it."""
+    import h5py
 
-        return lerobot_demo_ids(path)
+    try:
+        with h5py.File(path, "r") as f:
+            return (
+                "neither a LIBERO/robomimic file (no 'data' group) nor a ManiSkill3 trajectory "
+                f"file (no 'traj_<k>' groups); top-level keys: {sorted(f)[:10]}"
+            )
+    except OSError as exc:
+        return f"cannot be opened as HDF5 ({exc})"
+
+
+def file_identity(path: Path) -> dict[str, Any]:
+    """The file's path, size and modification time (for caches keyed on the data)."""
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def read_libero(path: Path, keys: Sequence[str] | None = None, ids: Sequence[str] | None = None) -> list[Demo]:
+    """The demos of a LIBERO/robomimic file (``keys``/``ids`` as in :func:`~ivlr_gym.data.io.demo.read_demos`)."""
     with _open(path, "r") as f:
-        if _layout(f, path) == "libero":
-            data = f["data"]
-            return [_stored_id(data[n], n) for n in _demo_names(data)]
+        return _read_libero(f, path, keys, ids)
+
+
+def libero_ids(path: Path) -> list[str]:
+    """Stored ids (``ivlr_demo_id``, else the group name) in ``demo_<k>`` order, no array read."""
+    with _open(path, "r") as f:
+        data = f["data"]
+        return [_stored_id(data[n], n) for n in _demo_names(data)]
+
+
+def libero_obs_keys(path: Path) -> list[str]:
+    with _open(path, "r") as f:
+        data = f["data"]
+        names = _demo_names(data)
+        return sorted(_leaf_names(data[names[0]]["obs"])) if names else []
+
+
+def read_maniskill(path: Path, keys: Sequence[str] | None = None, ids: Sequence[str] | None = None) -> list[Demo]:
+    """The episodes of a ManiSkill3 trajectory file and its sibling ``.json``."""
+    with _open(path, "r") as f:
+        return _read_maniskill(f, path, keys, ids)
+
+
+def maniskill_ids(path: Path) -> list[str]:
+    """The ``traj_<k>`` names in the order of the sibling JSON's episodes."""
+    with _open(path, "r") as f:
         return [name for name, _ in _maniskill_episodes(path, f)[1]]
 
 
-def demo_obs_keys(path: str | Path, lerobot_mapping: Any = None) -> list[str]:
-    """The observation keys of the first demo in ``path`` (file or LeRobotDataset), no array read."""
-    path = Path(path)
-    if path.is_dir():
-        from ivlr_gym.data.lerobot import lerobot_obs_keys
-
-        return lerobot_obs_keys(path, lerobot_mapping)
+def maniskill_obs_keys(path: Path) -> list[str]:
     with _open(path, "r") as f:
-        if _layout(f, path) == "libero":
-            data = f["data"]
-            names = _demo_names(data)
-            return sorted(_leaf_names(data[names[0]]["obs"])) if names else []
         name = _maniskill_episodes(path, f)[1][0][0]
         obs = f[name].get("obs")
         return sorted(_leaf_names(obs)) if obs is not None and hasattr(obs, "visititems") else ["state"]
-
-
-def data_identity(path: str | Path) -> dict[str, Any]:
-    """What makes a demo source's contents what they are, for caches keyed on it."""
-    path = Path(path)
-    if path.is_dir():
-        from ivlr_gym.data.lerobot import source_identity
-
-        return source_identity(path)
-    st = path.stat()
-    return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
 def _open(path: Path, mode: str) -> "h5py.File":
@@ -337,17 +317,14 @@ def _open(path: Path, mode: str) -> "h5py.File":
         raise DemoFormatError(f"{path} cannot be opened as HDF5 ({exc})") from exc
 
 
-def _layout(f: "h5py.File", path: Path) -> str:
+def _layout(f: "h5py.File") -> str | None:
     import h5py
 
     if isinstance(f.get("data"), h5py.Group):
         return "libero"
     if any(k.startswith("traj_") for k in f):
         return "maniskill"
-    raise DemoFormatError(
-        f"{path}: neither a LIBERO/robomimic file (no 'data' group) nor a ManiSkill3 trajectory "
-        f"file (no 'traj_<k>' groups); top-level keys: {sorted(f)[:10]}"
-    )
+    return None
 
 
 def _demo_names(data: "h5py.Group") -> list[str]:

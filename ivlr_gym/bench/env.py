@@ -1,0 +1,121 @@
+"""``ivlr-gym bench env``: harness overhead, render-on-demand and parallel-evaluation ratios.
+
+Each ratio compares two things measured in the same run, interleaved in blocks so a noisy
+machine affects both sides alike; the medians over blocks are reported.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from ivlr_gym.bench.timing import paired
+from ivlr_gym.trace import Stage, Trace
+
+
+class StaticTrace:
+    """A fixed 8-stage trace with keyframes, so the wrapper copies real-sized arrays."""
+
+    def __init__(self, stages: int = 8, size: int = 64) -> None:
+        rng = np.random.default_rng(0)
+        self.trace = Trace(
+            [Stage(f"stage {i}", rng.integers(0, 255, (size, size, 3), dtype=np.uint8)) for i in range(stages)]
+        )
+
+    def generate_trace(self, obs: dict[str, np.ndarray]) -> Trace:
+        return self.trace
+
+
+def bench_overhead(env_id: str, steps: int, pairs: int = 12, **make_kwargs: Any) -> dict[str, float]:
+    """Wrapped step (adapter + TraceWrapper + gymnasium's make wrappers) vs the raw backend step."""
+    import gymnasium as gym
+
+    env = gym.make(env_id, trace_generator=StaticTrace(), **make_kwargs)
+    base = env.unwrapped
+    steps = min(steps, base.max_episode_steps)  # both sides step one episode, no reset inside
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.3, 0.3, (steps, 7)).astype(np.float32)
+    env.reset(seed=0)  # loads the task, so the backend exists
+    raw_step = _raw_stepper(base)
+
+    def wrapped_block() -> float:
+        env.reset(seed=0)
+        base.request_images(False)
+        start = time.perf_counter()
+        for a in actions:
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        return (time.perf_counter() - start) / steps
+
+    def raw_block() -> float:
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for a in actions:
+            raw_step(a)
+        return (time.perf_counter() - start) / steps
+
+    raw, wrapped, ratio = paired(raw_block, wrapped_block, pairs)
+    env.close()
+    return {"raw_ms": 1e3 * raw, "wrapped_ms": 1e3 * wrapped, "ratio": ratio}
+
+
+def _raw_stepper(base) -> Callable[[np.ndarray], Any]:
+    """The backend's own step with the action already in its convention (no harness code)."""
+    from ivlr_gym.envs.libero import LiberoEnv
+
+    if isinstance(base, LiberoEnv):
+        sim = base.backend
+        return lambda a: sim.step(a.astype(np.float64))
+    from ivlr_gym.envs.maniskill import harness_to_backend_action
+
+    ms = base.backend
+    return lambda a, conv=harness_to_backend_action: ms.step(conv(a))
+
+
+def bench_render_on_demand(steps: int, every: int = 8) -> dict[str, float]:
+    """LIBERO-Long agentview + wrist at 128 px: images every step vs every ``every``-th step."""
+    import gymnasium as gym
+
+    env = gym.make("IVLR-LiberoLong-v0", task_id=0)
+    base = env.unwrapped
+    zero = np.zeros(7, np.float32)
+    zero[6] = -1
+
+    def run(period: int) -> float:
+        env.reset(seed=0, options={"task_id": 0, "episode": 0})
+        start = time.perf_counter()
+        for t in range(steps):
+            base.request_images(t % period == period - 1)
+            env.step(zero)
+        return steps / (time.perf_counter() - start)
+
+    every_step, sparse, ratio = paired(lambda: run(1), lambda: run(every), pairs=4)
+    env.close()
+    return {"steps_per_s_every_step": every_step, f"steps_per_s_every_{every}": sparse, "ratio": ratio}
+
+
+def bench_parallel(episodes: int) -> dict[str, float]:
+    """Episodes/hour of evaluate() on state-only ManiSkill PickCube with 1 and 2 workers.
+
+    ``total``: wall clock including worker start-up (spawn, imports, env creation);
+    ``steady``: from the ``w``-th to the last finished episode, i.e. once all workers run.
+    """
+    import ivlr_gym
+    from policies import RandomPolicy
+
+    out = {}
+    for workers in (1, 2):
+        start = time.time()
+        result = ivlr_gym.evaluate(
+            RandomPolicy(), "IVLR-ManiSkill-PickCube-v0", episodes=episodes, workers=workers,
+            progress=False, env_kwargs={"wrist": False},
+        )
+        done = sorted(r.finished_at for r in result.records)
+        out[f"total_eph_{workers}w"] = episodes * 3600 / (done[-1] - start)
+        out[f"steady_eph_{workers}w"] = (episodes - workers) * 3600 / (done[-1] - done[workers - 1])
+    out["total_ratio"] = out["total_eph_2w"] / out["total_eph_1w"]
+    out["ratio"] = out["steady_eph_2w"] / out["steady_eph_1w"]
+    return out
