@@ -72,8 +72,8 @@ def test_init_state_modes_are_checked():
 
 
 def test_sampled_demo_ids_and_reset_options():
-    from ivlr_gym.data.collect_libero import _reset_options, libero_demo_id
-    from ivlr_gym.data.demo import Demo
+    from ivlr_gym.data.collect.collect_libero import _reset_options, libero_demo_id
+    from ivlr_gym.data.io.demo import Demo
 
     assert libero_demo_id(0, 3) == "task0_init3" and libero_demo_id(0, 3, sampled_seed=1) == "task0_seed1_3"
     demo = Demo(demo_id="d", actions=np.zeros((1, 7), np.float32), obs={})
