@@ -67,6 +67,8 @@ class CollectReport:
         return 3600.0 * len(self.written) / self.seconds if self.seconds > 0 else float("nan")
 
     def summary(self) -> str:
+        if not self.attempts:  # nothing left to do: no rates to speak of
+            return f"{self.env_id}: {len(self.skipped)} demos already present, none to collect → {self.out_path}"
         return (
             f"{self.env_id}: wrote {len(self.written)} demos ({len(self.skipped)} already present), "
             f"{self.attempts} rollouts, success rate {self.success_rate:.2f}, "
