@@ -3,8 +3,8 @@
 # header says why each setting departs from the paper's Appendix B) on 50 demos of the scripted
 # LIBERO expert from *sampled* starts (`ivlr-gym collect --env IVLR-LiberoLong-v0 --tasks 0 -n 50
 # --libero-init sampled --seed 1`), so the 50 official init states the report uses stay held out;
-#   * 800 steps (what two cores allow for both variants within a session), self_keyframes from
-#     step 300, refreshed every 150;
+#   * 600 steps and self_keyframes from step 250, refreshed every 150, as for PushCube (what two
+#     cores allowed for both variants beside the StackCube runs within a session);
 #   * no evaluation during training: evaluate the last checkpoint apart on the official states
 #     (`ivlr-gym eval --checkpoint ... --tasks 0`).
 # checkpoints/libero_long_task0/{full,no_trace} are this recipe's seed 0; docs/results.md says what
@@ -12,7 +12,7 @@
 out_dir: runs/libero_long_task0/full
 seed: 0
 batch_size: 32
-max_steps: 800
+max_steps: 600
 save_every: 100
 log_every: 10
 data:
@@ -39,6 +39,6 @@ eval:
 threads: 1                       # two runs (full, no_trace) share the two cores
 self_keyframes:
   fraction: 0.5
-  start: 300
+  start: 250
   every: 150
   samples: 2
