@@ -172,7 +172,7 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
     def full_pass_pre_encoded() -> None:
         row = copy.deepcopy(context)
         row.query(model.observation_tokens(ctx8.obs), ctx8.state)
-        model._actions_from_hidden(model._run_row(row)[-1])
+        model.action_head.decode(model._run_row(row)[-1])
 
     with torch.no_grad():
         t_cached, t_pre, ratio = paired(cached, per_chunk(full_pass_pre_encoded), pairs=6)

@@ -158,12 +158,17 @@ def build_model(preset_name: str, device: str = "cpu", full_vocab: bool = True):
         return IVLRModel(preset(preset_name, **overrides), tiny_tokenizer())
 
 
+NORMALISATION = ("state_mean", "state_std", "action_head.mean", "action_head.std")
+"""The model's buffers of normalisation statistics (state input, action head)."""
+
+
 def cast_model(model, dtype):
     """``model.to(dtype)`` keeping the action/state normalisation statistics in float32."""
-    stats = {n: b.detach().clone() for n, b in model.named_buffers() if n.endswith(("_mean", "_std")) and "." not in n}
+    stats = {n: b.detach().clone() for n, b in model.named_buffers() if n in NORMALISATION}
     model.to(dtype)
     for name, value in stats.items():
-        setattr(model, name, value.float())
+        owner, _, attr = name.rpartition(".")
+        setattr(model.get_submodule(owner), attr, value.float())
     return model
 
 
@@ -193,7 +198,7 @@ def fixed_batch(model, rows, seed: int = 0):
     """One packed batch as training builds it (a reasoning prefix with noisy keyframe copies,
     then each query's live frames, state and action target), encoded once with ``model``."""
     torch = _torch()
-    from ivlr_gym.model.ivlr import pad_chunk
+    from ivlr_gym.model.action_head import pad_chunk
     from ivlr_gym.model.sequence import collate
 
     gen = torch.Generator().manual_seed(seed)

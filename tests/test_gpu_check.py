@@ -43,3 +43,14 @@ def test_gpu_check_script_on_cpu_writes_valid_json(tmp_path):
     assert step["returncode"] == 0 and step["finite"] and not step["fsdp"]
     assert step["checkpointed_layers"] == 2  # the tiny backbone's two decoder layers
     assert step["losses"]["total"] > 0 and step["step_s"] > 0
+
+
+def test_cast_model_keeps_the_normalisation_statistics_in_float32():
+    import torch
+
+    from ivlr_gym.gpu_check import NORMALISATION, build_model, cast_model
+
+    model = cast_model(build_model("tiny", "cpu"), torch.bfloat16)
+    buffers = dict(model.named_buffers())
+    assert all(buffers[n].dtype == torch.float32 for n in NORMALISATION)
+    assert model.action_head[0].weight.dtype == torch.bfloat16

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from ivlr_gym import Trace
+from ivlr_gym.model.action_head import pad_chunk
 from ivlr_gym.model.config import IVLRConfig, preset
-from ivlr_gym.model.ivlr import CheckpointError, IVLRModel, TraceSample, pad_chunk, sample_flow_noise
+from ivlr_gym.model.ivlr import CheckpointError, IVLRModel, TraceSample, sample_flow_noise
 from ivlr_gym.model.sequence import KIND_ACT, KIND_TEXT, Context, StageInput, collate
 from ivlr_gym.model.tokenizer import build_word_tokenizer
 
@@ -223,15 +224,50 @@ def test_variants_ignore_what_they_should(variant, change):
 
 def test_save_load_same_outputs_and_action_stats(tmp_path):
     m = tiny()
-    m.set_action_stats(np.arange(7) * 0.1, np.full(7, 2.0))
+    m.action_head.set_stats(np.arange(7) * 0.1, np.full(7, 2.0))
     m.set_state_stats(np.arange(11) * 0.1, np.full(11, 3.0))
     m.save_pretrained(tmp_path / "ckpt")
     loaded = IVLRModel.from_pretrained(tmp_path / "ckpt")
     o0, k1, o = rng_images(3, 4)
     ctx = Context(INSTR, o0, ["grasp the bowl"], [k1], o, np.ones(8))
     np.testing.assert_allclose(loaded.decode_actions_uncached(ctx), m.decode_actions_uncached(ctx), atol=1e-6)
-    assert loaded.action_std.tolist() == [2.0] * 7 and loaded.state_std.tolist() == [3.0] * 11
+    assert loaded.action_head.std.tolist() == [2.0] * 7 and loaded.state_std.tolist() == [3.0] * 11
     assert loaded.tokenizer("grasp the bowl").input_ids == m.tokenizer("grasp the bowl").input_ids
+
+
+def _format2(state: dict) -> dict:
+    """``state`` under format 2's names (before the action statistics moved into the action
+    head and the token head's timestep MLP was named ``time_embedder``)."""
+    old = {"action_head.mean": "action_mean", "action_head.std": "action_std"}
+    return {old.get(k, k.replace("time_embedder.", "time_in.", 1)): v for k, v in state.items()}
+
+
+def test_format2_checkpoints_and_training_states_load_under_todays_names(tmp_path):
+    """LEGACY_KEYS: a folder written before the tensors moved loads with the same outputs, and
+    a training state saved then resumes through load_state_dict (as accelerate loads it)."""
+    from safetensors.torch import load_file, load_model, save_file
+
+    m = tiny()
+    m.action_head.set_stats(np.arange(7) * 0.1, np.full(7, 2.0))
+    folder = m.save_pretrained(tmp_path / "ckpt")
+    state = _format2(load_file(str(folder / "model.safetensors")))
+    assert "action_mean" in state and "time_in.0.weight" in state and "action_head.mean" not in state
+    save_file(state, str(folder / "model.safetensors"))
+    meta = json.loads((folder / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps({**meta, "format": 2}))
+    loaded = IVLRModel.from_pretrained(folder)
+    o0, k1, o = rng_images(3, 4)
+    ctx = Context(INSTR, o0, ["grasp the bowl"], [k1], o, np.ones(8))
+    np.testing.assert_array_equal(loaded.decode_actions_uncached(ctx), m.decode_actions_uncached(ctx))
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in m.state_dict().items())
+    resumed = tiny(chunk_size=8)
+    torch.nn.init.zeros_(resumed.action_head[0].weight)
+    resumed.load_state_dict(_format2(m.state_dict()))
+    assert torch.equal(resumed.action_head[0].weight, m.action_head[0].weight)
+    save_file({k: v.contiguous() for k, v in _format2(m.state_dict()).items()}, str(tmp_path / "state.safetensors"))
+    resumed.action_head.set_stats(np.zeros(7), np.ones(7))
+    load_model(resumed, str(tmp_path / "state.safetensors"))  # strict: no key left over or missing
+    assert resumed.action_head.std.tolist() == [2.0] * 7
 
 
 def test_corrupt_checkpoints_raise_clear_errors(tmp_path):

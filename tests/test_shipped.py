@@ -39,7 +39,7 @@ def test_shipped_checkpoint_loads_and_acts(name, tmp_path):
     if variant != "no_trace":  # the trace it generated at reset is in the storyboard
         assert record.storyboard and (tmp_path / variant / record.storyboard).is_file()
         assert record.trace_seconds is not None and record.trace_seconds > 0
-    assert np.isfinite(policy.model.action_mean.numpy()).all()
+    assert np.isfinite(policy.model.action_head.mean.numpy()).all()
 
 
 def test_cli_evaluates_both_shipped_checkpoints_side_by_side(tmp_path, capsys):

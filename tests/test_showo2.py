@@ -317,7 +317,7 @@ def test_flow_head_matches_showo2_formula(showo2):
         raw = model.flow_head(
             hidden, block_owners(kind, patch), cond, pos[None], torch.ones(1, length, length, dtype=torch.bool)
         )
-        got = model.unpatchify(model.head_blocks_to_tokens(raw[:, before + 1 : before + 1 + n]))[0]
+        got = model.unpatchify(model.flow_head.to_tokens(raw[:, before + 1 : before + 1 + n]))[0]
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
 
 
@@ -391,19 +391,19 @@ def test_generation_velocity_equals_training_velocity(showo2):
         row.shared_image(k1)
         batch = collate([row], model.token_dim)
         hidden = model.run(model.embed(batch), batch)
-        raw = model.sequence_head_outputs(hidden, batch)
-        trained = model.head_blocks_to_tokens(raw[batch.noisy].reshape(1, model.n_img, -1))[0]
+        x_tau, t = (tau * k1 + (1 - tau) * x0)[None], torch.tensor([tau])
+        trained = model.flow_head.velocity(hidden, batch, x_tau, t, model.time_embedder)[0]
 
         cache = model.new_cache(with_flow_head=True)
         ctx = model.new_row()
         ctx.text([ids.bos, *model.tokens(s.instruction)], predict=False)
         ctx.shared_image(obs0)
         ctx.text(model.tokens(s.captions[0]) + [ids.img], predict=False)
-        model._forward_row(ctx, cache)
+        model._run_row(ctx, cache)  # into both caches
         query = model.new_row(start=cache.get_seq_length())
-        query.private_image(tau * k1 + (1 - tau) * x0, tau)
-        _, head = model._forward_row(query, cache)
-        sampled = model.head_blocks_to_tokens(head[None, 1:])[0]
+        query.private_image(x_tau[0], tau, noisy=True)
+        hidden, batch, past = model._forward_row(query, cache)
+        sampled = model.flow_head.velocity(hidden, batch, x_tau, t, model.time_embedder, past, cache.head)[0]
     torch.testing.assert_close(sampled, trained, rtol=1e-4, atol=1e-5)
     assert float(trained.abs().mean()) > 1e-3  # the comparison is not between two zeros
 

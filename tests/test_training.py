@@ -85,7 +85,7 @@ def test_loss_falls_and_checkpoints_load(demos, tmp_path):
     for key, factor in (("text", 0.5), ("flow", 0.9), ("action", 0.95)):
         assert after[key] < factor * before[key], (key, before[key], after[key])
     actions = np.concatenate([e.actions for e in load_episodes(cfg.data)])
-    np.testing.assert_allclose(trained.action_mean.numpy(), actions.mean(0), atol=1e-5)  # stats from the data
+    np.testing.assert_allclose(trained.action_head.mean.numpy(), actions.mean(0), atol=1e-5)  # stats from the data
 
 
 def test_every_variant_gets_the_same_fitted_codec(demos, tmp_path):

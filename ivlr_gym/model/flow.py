@@ -4,16 +4,25 @@ Rectified-flow convention (the paper's L_flow): x_τ = (1 − τ)·x0 + τ·x1 w
 x1 the clean latent, target velocity x1 − x0, sampling integrates dx/dτ = v from τ = 0 to 1.
 The head sees the noisy latent tokens, the flow time and the backbone's hidden states at the
 same positions (the multimodal context C); adaLN blocks inject the time as in DiT.
+
+:class:`KeyframeFlowHead` is what the model's loss and trace generation ask of a flow head,
+whichever the config names: this module's per-keyframe :class:`FlowHead`, or Show-o2's head
+over the whole sequence (:class:`~ivlr_gym.model.showo2.SequenceFlowHead`).
 """
 
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import torch
 from torch import nn
+
+if TYPE_CHECKING:
+    from ivlr_gym.model.config import IVLRConfig
+    from ivlr_gym.model.sequence import PackedBatch
 
 
 @dataclass
@@ -41,6 +50,59 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0, s
     return emb if dim % 2 == 0 else torch.nn.functional.pad(emb, (0, 1))
 
 
+class KeyframeFlowHead(nn.Module, ABC):
+    """A flow head behind the one interface the model uses, so the model's loss and trace
+    generation never ask which head is configured. ``time`` is the model's time embedder (the one this head
+    type builds, :meth:`time_embedder`), which a head may condition on."""
+
+    @classmethod
+    @abstractmethod
+    def time_embedder(cls, config: "IVLRConfig", hidden: int) -> nn.Module:
+        """τ (n,) → (n, hidden) timestep tokens for the backbone, as this head type pairs with."""
+
+    @classmethod
+    @abstractmethod
+    def from_config(
+        cls, config: "IVLRConfig", hidden: int, token_dim: int, grid: int, channels: int
+    ) -> "KeyframeFlowHead":
+        """The head of ``config`` for a backbone of width ``hidden`` and ``grid`` × ``grid``
+        latent tokens of ``token_dim`` = ``channels`` × patch² channels."""
+
+    @abstractmethod
+    def velocity(
+        self,
+        hidden: torch.Tensor,
+        batch: "PackedBatch",
+        x_tau: torch.Tensor,
+        tau: torch.Tensor,
+        time: nn.Module,
+        past: int = 0,
+        cache=None,
+    ) -> torch.Tensor:
+        """Velocities (N, n_img, token_dim) of the batch's noisy blocks (``batch.noisy``), whose
+        latents are ``x_tau`` (N, n_img, token_dim) at flow times ``tau`` (N,); ``hidden`` (B, L, d)
+        the backbone's states of ``batch``, after ``past`` positions held in ``cache`` (the head's
+        own, :meth:`new_cache`) while a trace is generated."""
+
+    def new_cache(self):
+        """The head's own KV cache for trace generation; None: it reads the backbone's states only."""
+        return None
+
+    def extend_cache(self, hidden: torch.Tensor, batch: "PackedBatch", time: nn.Module, past: int, cache) -> None:
+        """Keep the head's own cache in step with positions the backbone has just run."""
+
+
+class TimestepTokens(nn.Sequential):
+    """τ → the backbone's timestep token: a sinusoid of 1000·τ, then an MLP."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__(nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+        self.hidden = hidden
+
+    def forward(self, tau: torch.Tensor) -> torch.Tensor:
+        return super().forward(timestep_embedding(tau, self.hidden).to(self[0].weight.dtype))
+
+
 class AdaLNBlock(nn.Module):
     """Transformer block whose norms are shifted/scaled/gated by the time embedding (DiT)."""
 
@@ -62,8 +124,9 @@ class AdaLNBlock(nn.Module):
         return x + gate2 * self.mlp(h)
 
 
-class FlowHead(nn.Module):
-    """v(τ, x_τ, C): predicts the velocity of every latent token of one keyframe."""
+class FlowHead(KeyframeFlowHead):
+    """v(τ, x_τ, C): predicts the velocity of every latent token of one keyframe, from the
+    backbone's states at that keyframe's noisy block (C)."""
 
     def __init__(self, config: FlowHeadConfig) -> None:
         super().__init__()
@@ -78,6 +141,14 @@ class FlowHead(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
+    @classmethod
+    def time_embedder(cls, config: "IVLRConfig", hidden: int) -> nn.Module:
+        return TimestepTokens(hidden)
+
+    @classmethod
+    def from_config(cls, config: "IVLRConfig", hidden: int, token_dim: int, grid: int, channels: int) -> "FlowHead":
+        return cls(FlowHeadConfig(token_dim, hidden, config.flow_hidden, config.flow_depth, config.flow_heads))
+
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x_t (B, L, token_dim), t (B,), cond (B, L, cond_dim) → velocity (B, L, token_dim)."""
         temb = self.t_in(timestep_embedding(t, self.config.hidden).to(x_t.dtype))
@@ -85,6 +156,13 @@ class FlowHead(nn.Module):
         for block in self.blocks:
             x = block(x, temb)
         return self.out(self.norm_out(x))
+
+    def velocity(
+        self, hidden: torch.Tensor, batch: "PackedBatch", x_tau: torch.Tensor, tau: torch.Tensor, time: nn.Module,
+        past: int = 0, cache=None,
+    ) -> torch.Tensor:  # fmt: skip
+        cond = hidden[batch.noisy].reshape(*x_tau.shape[:2], hidden.shape[-1])
+        return self(x_tau, tau, cond)
 
 
 def shift_time(t: torch.Tensor, shift: float | None) -> torch.Tensor:
@@ -98,13 +176,18 @@ def shift_time(t: torch.Tensor, shift: float | None) -> torch.Tensor:
     return t / (t + shift * (1 - t))
 
 
+def interpolate(x0: torch.Tensor, x1: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    """x_τ = τ·x1 + (1 − τ)·x0 of (N, L, C) latents at times τ (N,)."""
+    t = tau[:, None, None]
+    return t * x1 + (1 - t) * x0
+
+
 def noisy_latents(x1: torch.Tensor, generator: torch.Generator | None = None):
     """Sample (x0, τ, x_τ) for the flow loss; τ is logit-normal as in SD3 (mid-noise weighted)."""
     # drawn on the CPU (where the generator lives), then moved: reproducible on any device
     x0 = torch.randn(x1.shape, generator=generator).to(x1)
     tau = torch.sigmoid(torch.randn(x1.shape[0], generator=generator)).to(x1)
-    x_tau = (1 - tau)[:, None, None] * x0 + tau[:, None, None] * x1
-    return x0, tau, x_tau
+    return x0, tau, interpolate(x0, x1, tau)
 
 
 def flow_loss(v_pred: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,10 @@ runs only the live observation, the state and ``[ACT]`` against it and crops the
 so a step costs the same however long the trace is. Every piece is built with the same
 :class:`~ivlr_gym.model.sequence.RowBuilder` as the training rows, so what the decoder meets
 here is what it was trained on: clean keyframes after sampling, an ODE query that sees the
-context up to its ``[IMG]``, an action query that sees the prefix and itself.
+context up to its ``[IMG]``, an action query that sees the prefix and itself. The flow head
+and the action head are asked through their interfaces
+(:class:`~ivlr_gym.model.flow.KeyframeFlowHead`, :class:`~ivlr_gym.model.action_head.ActionHead`),
+whichever flow head the config names.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import torch
 from transformers import DynamicCache
 
 from ivlr_gym.model.flow import ode_sample
-from ivlr_gym.model.sequence import Context, RowBuilder, collate
+from ivlr_gym.model.sequence import Context, PackedBatch, RowBuilder, collate
 
 if TYPE_CHECKING:
     from ivlr_gym.trace import Trace
@@ -27,25 +30,25 @@ class GenerationMixin:
     """Trace generation and cached decoding of :class:`~ivlr_gym.model.ivlr.IVLRModel`."""
 
     def new_cache(self, with_flow_head: bool = False):
-        """The backbone's KV cache; ``with_flow_head`` adds the sequence flow head's own cache
-        (kept in step with it), which keyframe sampling needs while a trace is generated."""
-        head = self.flow_head.new_cache() if with_flow_head and self.sequence_flow else None
-        return PrefixCache(self.backbone.config, head)
+        """The backbone's KV cache; ``with_flow_head`` adds the flow head's own cache if it has
+        one (kept in step with it), which keyframe sampling needs while a trace is generated."""
+        return PrefixCache(self.backbone.config, self.flow_head.new_cache() if with_flow_head else None)
 
     def _run_row(self, row: RowBuilder, cache=None) -> torch.Tensor:
-        """Hidden states (n, d) of one row's new positions after ``cache`` (appended to it)."""
-        return self._forward_row(row, cache)[0]
+        """Hidden states (n, d) of one row's new positions after ``cache`` (appended to it, and
+        to the flow head's cache it carries: that head must see every position)."""
+        hidden, batch, past = self._forward_row(row, cache)
+        head_cache = getattr(cache, "head", None)
+        if head_cache is not None:
+            self.flow_head.extend_cache(hidden, batch, self.time_embedder, past, head_cache)
+        return hidden[0]
 
-    def _forward_row(self, row: RowBuilder, cache=None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Hidden states (n, d) and, when ``cache`` carries the sequence flow head's cache, that
-        head's raw outputs (n, token_dim) — it must see every position to keep its cache whole."""
+    def _forward_row(self, row: RowBuilder, cache=None) -> tuple[torch.Tensor, PackedBatch, int]:
+        """The backbone alone over one row after ``cache``: hidden states (1, n, d), the row as a
+        batch on the model's device, and the number of positions cached before it."""
         batch = collate([row], self.token_dim).to(self.device)
         past = cache.get_seq_length() if cache is not None else 0
-        hidden = self.run(self.embed(batch), batch, cache=cache)
-        head_cache = getattr(cache, "head", None)
-        if head_cache is None:
-            return hidden[0], None
-        return hidden[0], self.sequence_head_outputs(hidden, batch, past, head_cache)[0]
+        return self.run(self.embed(batch), batch, cache=cache), batch, past
 
     def context_row(self, ctx: Context, start: int = 0) -> RowBuilder:
         """Instruction, o_0 and the clean trace of ``ctx`` as one row (the cached context z)."""
@@ -53,13 +56,6 @@ class GenerationMixin:
         obs0 = self.encode_images(np.asarray(ctx.obs0)[None])[0] if self.config.uses_trace else None
         row.prefix(self.tokens(ctx.instruction), obs0, self.stage_inputs(ctx), predict=False)
         return row
-
-    def _actions_from_hidden(self, h: torch.Tensor) -> np.ndarray:
-        cfg = self.config
-        chunk = self.action_head(h).reshape(cfg.chunk_size, cfg.action_dim)
-        # de-normalise in float32 whatever the model's dtype: in bf16 the statistics and the sum
-        # would round to 8 significant bits (≈ 0.4 % of an action)
-        return (chunk.float() * self.action_std.float() + self.action_mean.float()).cpu().numpy()
 
     # ---- actions ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -77,14 +73,14 @@ class GenerationMixin:
         row.query(self.observation_tokens(Context("", obs=obs).obs), state)
         hidden = self._run_row(row, cache)
         truncate_cache(cache, past)
-        return self._actions_from_hidden(hidden[-1])
+        return self.action_head.decode(hidden[-1])
 
     @torch.no_grad()
     def decode_actions_uncached(self, ctx: Context) -> np.ndarray:
         """The same prediction from the full context in one pass, for tests and benchmarks."""
         row = self.context_row(ctx)
         row.query(self.observation_tokens(ctx.obs), ctx.state)
-        return self._actions_from_hidden(self._run_row(row)[-1])
+        return self.action_head.decode(self._run_row(row)[-1])
 
     # ---- the trace --------------------------------------------------------------------------
     @torch.no_grad()
@@ -181,12 +177,11 @@ class GenerationMixin:
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
             row = self.new_row(start=past)
-            row.private_image(x[0], float(tau[0]))
-            hidden, head = self._forward_row(row, cache)
+            row.private_image(x[0], float(tau[0]), noisy=True)
+            hidden, batch, _ = self._forward_row(row, cache)
+            v = self.flow_head.velocity(hidden, batch, x, tau.to(x.dtype), self.time_embedder, past, cache.head)
             truncate_cache(cache, past)
-            if head is not None:  # sequence head: its outputs at the block's latent tokens
-                return self.head_blocks_to_tokens(head[None, 1:])
-            return self.flow_head(x, tau.to(x.dtype), hidden[None, 1:])
+            return v
 
         x0 = torch.randn((1, self.n_img, self.token_dim), generator=generator).to(self.device, self.dtype)
         cfg = self.config

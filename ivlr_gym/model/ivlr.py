@@ -4,7 +4,10 @@ This module holds the network — backbone (transformers' Qwen2), latent-patch i
 tokens, the LM, flow and action heads — and its losses. Two sets of image/time/flow parts share
 everything else, chosen by config: the light ones of the tiny preset, and Show-o2 1.5B's
 (:mod:`ivlr_gym.model.showo2`: dual-path image embedding, its timestep embedder, the flow head
-over the whole sequence). The sequence layout and attention rules live in
+over the whole sequence). The flow heads are interchangeable behind
+:class:`~ivlr_gym.model.flow.KeyframeFlowHead` (:data:`FLOW_HEADS`, each with the timestep
+embedder it pairs with); the action head, its normalisation, loss and decoding are
+:mod:`ivlr_gym.model.action_head`. The sequence layout and attention rules live in
 :mod:`ivlr_gym.model.sequence`, trace generation and cached decoding in
 :mod:`ivlr_gym.model.generation`, saving and loading in :mod:`ivlr_gym.model.persistence`.
 
@@ -27,13 +30,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from ivlr_gym.model.config import IVLRConfig, SemanticConfig, SequenceHeadConfig
-from ivlr_gym.model.flow import FlowHead, FlowHeadConfig, flow_loss, shift_time, timestep_embedding
+from ivlr_gym.model.action_head import ActionHead, pad_chunk
+from ivlr_gym.model.config import IVLRConfig, SemanticConfig
+from ivlr_gym.model.flow import FlowHead, KeyframeFlowHead, flow_loss, interpolate, shift_time
 from ivlr_gym.model.generation import GenerationMixin
 from ivlr_gym.model.persistence import (
     CheckpointError,
     load_backbone,
     load_pretrained,
+    rename_legacy_keys,
     save_pretrained,
 )
 from ivlr_gym.model.sequence import (
@@ -52,16 +57,13 @@ from ivlr_gym.model.sequence import (
     attention_allowed,
     collate,
 )
-from ivlr_gym.model.showo2 import (
-    DualPathImageEmbedder,
-    SequenceFlowHead,
-    TimeEmbedder,
-    block_owners,
-    head_output_permutation,
-)
+from ivlr_gym.model.showo2 import DualPathImageEmbedder, SequenceFlowHead
 from ivlr_gym.model.tokenizer import MASK_TOKEN, TRACE_TOKENS
 
-__all__ = ["CheckpointError", "IVLRModel", "LossWeights", "TraceSample", "count_parameters_meta"]
+__all__ = ["CheckpointError", "FLOW_HEADS", "IVLRModel", "LossWeights", "TraceSample", "count_parameters_meta"]
+
+FLOW_HEADS: dict[str, type[KeyframeFlowHead]] = {"token": FlowHead, "sequence": SequenceFlowHead}
+"""The flow head of each ``IVLRConfig.flow_head_type``."""
 
 
 @dataclass
@@ -142,8 +144,7 @@ class IVLRModel(GenerationMixin, nn.Module):
         self.token_dim = self.codec.latent_channels * p * p
         vocab = backbone.get_input_embeddings().num_embeddings
         channels = self.codec.latent_channels
-        self.patch_in = self.image_encoder = self.patch_pos = self.time_in = None
-        self.image_embedder = self.time_embedder = None
+        self.patch_in = self.image_encoder = self.patch_pos = self.image_embedder = None
         if config.image_embedder == "dual_path":  # Show-o2's: generation patches + SigLIP path, fused
             self.image_embedder = DualPathImageEmbedder(channels, p, d, SemanticConfig(**config.semantic))
         else:
@@ -151,29 +152,16 @@ class IVLRModel(GenerationMixin, nn.Module):
             width = config.image_encoder_width
             self.image_encoder = LatentEncoder(channels, width, p, d) if width else None
             self.patch_pos = nn.Parameter(torch.randn(self.n_img, d) * 0.02)
-        sequence_head = config.flow_head_type == "sequence"  # Show-o2's head over the whole sequence
-        if sequence_head:
-            head = SequenceHeadConfig(**config.sequence_head)
-            self.time_embedder = TimeEmbedder(head.hidden, d, head.frequency_dim)
-        else:
-            self.time_in = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        flow_head = FLOW_HEADS[config.flow_head_type]
+        self.time_embedder = flow_head.time_embedder(config, d)
         self.state_in = nn.Linear(self.state_features_dim, d)
         self.act_query = nn.Parameter(torch.randn(d) * 0.02)
         self.lm_head = nn.Linear(d, vocab, bias=False)
         self.tied_lm_head = bool(getattr(backbone.config, "tie_word_embeddings", False))
         if self.tied_lm_head:  # Qwen2.5-1.5B shares its input embedding with the LM head
             self.lm_head.weight = backbone.get_input_embeddings().weight
-        if sequence_head:
-            self.flow_head = SequenceFlowHead(d, self.token_dim, head)
-            self.register_buffer("head_perm", head_output_permutation(self.grid, p, channels), persistent=False)
-        else:
-            head = FlowHeadConfig(self.token_dim, d, config.flow_hidden, config.flow_depth, config.flow_heads)
-            self.flow_head = FlowHead(head)
-        self.action_head = nn.Sequential(
-            nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, config.chunk_size * config.action_dim)
-        )
-        self.register_buffer("action_mean", torch.zeros(config.action_dim))
-        self.register_buffer("action_std", torch.ones(config.action_dim))
+        self.flow_head = flow_head.from_config(config, d, self.token_dim, self.grid, channels)
+        self.action_head = ActionHead(d, config.chunk_size, config.action_dim)
         self.register_buffer("state_mean", torch.zeros(self.state_features_dim))
         self.register_buffer("state_std", torch.ones(self.state_features_dim))
         eoc, img, eot = tokenizer.convert_tokens_to_ids(list(TRACE_TOKENS))
@@ -186,6 +174,7 @@ class IVLRModel(GenerationMixin, nn.Module):
             pad=tokenizer.pad_token_id,
         )
         self.layout = RowLayout(config.uses_trace, config.uses_captions, config.uses_keyframes, self.n_img)
+        self.register_load_state_dict_pre_hook(_rename_legacy_keys)  # old checkpoints and training states
         self.env_hint: dict | None = None
         """``{"id": env id, "kwargs": make kwargs}`` of the env the model was trained for (saved
         with it), so an evaluation renders what training saw (e.g. 64 px frames)."""
@@ -194,11 +183,6 @@ class IVLRModel(GenerationMixin, nn.Module):
     @property
     def hidden(self) -> int:
         return self.backbone.config.hidden_size
-
-    @property
-    def sequence_flow(self) -> bool:
-        """Show-o2's flow head over the whole sequence (else the per-keyframe token head)."""
-        return self.config.flow_head_type == "sequence"
 
     @property
     def device(self) -> torch.device:
@@ -229,11 +213,6 @@ class IVLRModel(GenerationMixin, nn.Module):
             else:
                 groups["other"].append(param)
         return groups
-
-    def set_action_stats(self, mean: Sequence[float], std: Sequence[float]) -> None:
-        """μ/σ of the training actions; predictions are de-normalised with them."""
-        self.action_mean.copy_(torch.as_tensor(np.asarray(mean, dtype=np.float32)))
-        self.action_std.copy_(torch.as_tensor(np.asarray(std, dtype=np.float32)).clamp_min(1e-6))
 
     @property
     def state_features_dim(self) -> int:
@@ -290,10 +269,7 @@ class IVLRModel(GenerationMixin, nn.Module):
 
     def time_tokens(self, tau: torch.Tensor) -> torch.Tensor:
         """(n,) flow times → (n, d) timestep-token embeddings."""
-        tau = tau.reshape(-1).to(self.device)
-        if self.time_embedder is not None:
-            return self.time_embedder(tau.to(self.dtype))
-        return self.time_in(timestep_embedding(tau, self.hidden).to(self.dtype))
+        return self.time_embedder(tau.reshape(-1).to(self.device))
 
     def image_embeddings(self, images: torch.Tensor) -> torch.Tensor:
         """(N, n_img, token_dim) latent tokens → (N, n_img, d) input embeddings."""
@@ -303,20 +279,6 @@ class IVLRModel(GenerationMixin, nn.Module):
         if self.image_encoder is not None:  # the semantic path, once per image of the batch
             tokens = tokens + self.image_encoder(self.unpatchify(images))
         return tokens + self.patch_pos
-
-    def sequence_head_outputs(
-        self, hidden: torch.Tensor, batch: PackedBatch, past: int = 0, cache=None
-    ) -> torch.Tensor:
-        """The sequence flow head's raw (B, L, token_dim) outputs at every position of ``batch``
-        (``past``: positions already in ``cache``, the head's own KV cache while generating)."""
-        owner = block_owners(batch.kind, batch.patch)
-        cond = self.time_embedder.condition(batch.tau[batch.kind == KIND_TIME].to(self.dtype))
-        mask = attention_allowed(batch.segment, batch.block, batch.valid, past)
-        return self.flow_head(hidden, owner, cond, batch.position, mask, cache)
-
-    def head_blocks_to_tokens(self, raw: torch.Tensor) -> torch.Tensor:
-        """(N, n_img, token_dim) head outputs of image blocks, Show-o2's order → latent tokens."""
-        return raw.reshape(raw.shape[0], -1)[:, self.head_perm].reshape(raw.shape)
 
     # ---- the network ----------------------------------------------------------------------
     def embed(self, batch: PackedBatch) -> torch.Tensor:
@@ -369,28 +331,16 @@ class IVLRModel(GenerationMixin, nn.Module):
             losses["text"] = self.lm_head(zero).sum() * 0.0
 
         if batch.flow_x1 is not None:
-            noisy = batch.noisy
             x0, x1 = batch.flow_x0.to(self.dtype), batch.flow_x1.to(self.dtype)
             tau = batch.flow_tau.to(self.dtype)
-            if self.sequence_flow:  # the head runs over the sequence: up to the last noisy position suffices
-                end = int(noisy.any(0).nonzero().max()) + 1
-                raw = self.sequence_head_outputs(hidden[:, :end], batch.slice(end))
-                v = self.head_blocks_to_tokens(raw[noisy[:, :end]].reshape(-1, self.n_img, self.token_dim))
-            else:
-                cond = hidden[noisy].reshape(-1, self.n_img, self.hidden)
-                x_tau = tau[:, None, None] * x1 + (1 - tau[:, None, None]) * x0
-                v = self.flow_head(x_tau, tau, cond)
+            v = self.flow_head.velocity(hidden, batch, interpolate(x0, x1, tau), tau, self.time_embedder)
             losses["flow"] = flow_loss(v.float(), x0.float(), x1.float())
         else:
             losses["flow"] = sum(p.sum() for p in self.flow_head.parameters()) * 0.0
 
         act = batch.kind == KIND_ACT
         if act.any() and batch.actions is not None:
-            cfg = self.config
-            pred = self.action_head(hidden[act]).reshape(-1, cfg.chunk_size, cfg.action_dim).float()
-            target = (batch.actions.float() - self.action_mean) / self.action_std
-            keep = (~batch.action_pad)[..., None].expand_as(pred)
-            losses["action"] = torch.abs(pred - target)[keep].mean()
+            losses["action"] = self.action_head.loss(hidden[act], batch.actions, batch.action_pad)
         else:
             losses["action"] = self.action_head(zero).sum() * 0.0
         return losses
@@ -504,16 +454,9 @@ def axis_angle_to_rot6d(rotvec: torch.Tensor) -> torch.Tensor:
     return rot[..., :, :2].transpose(-1, -2).reshape(*rotvec.shape[:-1], 6)
 
 
-def pad_chunk(actions: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:
-    """A (≤ K, A) chunk → (K, A) with the last action repeated, and the padding mask."""
-    actions = np.asarray(actions, dtype=np.float32)
-    if len(actions) == 0:
-        raise ValueError("an action target needs at least one action")
-    n = min(len(actions), chunk)
-    out = np.repeat(actions[n - 1 : n], chunk, axis=0)
-    out[:n] = actions[:n]
-    pad = np.arange(chunk) >= n
-    return out, pad
+def _rename_legacy_keys(module: nn.Module, state: dict, prefix: str, *args) -> None:
+    """Load-state pre-hook: tensors saved under names they have since left keep loading."""
+    rename_legacy_keys(state, prefix)
 
 
 def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> dict[str, int]:
@@ -546,7 +489,7 @@ def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> 
         "backbone": count(model.backbone),
         "lm_head": 0 if model.tied_lm_head else count(model.lm_head),  # a tied head is the input embedding
         "image_input": count(model.patch_in, model.image_encoder, model.patch_pos, model.image_embedder),
-        "time_input": count(model.time_in, model.time_embedder),
+        "time_input": count(model.time_embedder),
         "flow_head": count(model.flow_head),
         "action": count(model.state_in, model.act_query, model.action_head),
         "codec": count(model.codec),

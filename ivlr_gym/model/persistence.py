@@ -3,7 +3,8 @@
 
 Every way a folder can be wrong — a missing file, unreadable weights, tensors of other
 shapes, a checkpoint of another variant — raises :class:`CheckpointError` naming the file and
-the mismatch, before any weight is copied into a model.
+the mismatch, before any weight is copied into a model. Tensors that moved to another module
+since a folder was written load under their new names (:data:`LEGACY_KEYS`).
 """
 
 from __future__ import annotations
@@ -24,8 +25,20 @@ if TYPE_CHECKING:
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 TOKENIZER_FILE = "tokenizer.json"
-FORMAT = 2
-"""2: the state normalisation buffers and the ``[MASK]`` token were added."""
+FORMAT = 3
+"""2: the state normalisation buffers and the ``[MASK]`` token were added. 3: the action
+statistics moved into the action head and the token head's timestep MLP took the one name
+both flow heads' time embedders have (:data:`LEGACY_KEYS`)."""
+READS = (2, 3)
+"""Formats this version loads: format 2 through :func:`rename_legacy_keys`."""
+LEGACY_KEYS = (
+    ("action_mean", "action_head.mean"),
+    ("action_std", "action_head.std"),
+    ("time_in.", "time_embedder."),
+)
+"""(format 2's name or name prefix, today's) of every tensor that has moved. Applied on every
+load — :func:`load_pretrained`, and ``IVLRModel.load_state_dict`` through a pre-hook (the
+training state a run resumes from) — so old checkpoints and result folders load and resume."""
 
 _QWEN_SHAPE_KEYS = (
     "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads", "num_key_value_heads",
@@ -48,8 +61,8 @@ def save_pretrained(model: "IVLRModel", folder: str | os.PathLike, state_dict: d
         "ivlr": model.config.to_dict(),
         "backbone": model.backbone.config.to_dict(),
         "codec": model.codec.config_dict(),
-        "action_mean": model.action_mean.tolist(),
-        "action_std": model.action_std.tolist(),
+        "action_mean": model.action_head.mean.tolist(),
+        "action_std": model.action_head.std.tolist(),
         "env": model.env_hint,
         "format": FORMAT,
     }
@@ -78,9 +91,9 @@ def read_config(folder: str | os.PathLike) -> tuple[dict[str, Any], IVLRConfig]:
         config = IVLRConfig.from_dict(meta["ivlr"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{folder / CONFIG_FILE} is not an IVLR config: {exc}") from exc
-    if meta.get("format", 1) != FORMAT:
+    if meta.get("format", 1) not in READS:
         raise CheckpointError(
-            f"{folder / CONFIG_FILE} has checkpoint format {meta.get('format', 1)}, this version reads {FORMAT}; "
+            f"{folder / CONFIG_FILE} has checkpoint format {meta.get('format', 1)}, this version reads {READS}; "
             "retrain or convert it with the ivlr-gym version that wrote it"
         )
     return meta, config
@@ -128,11 +141,21 @@ def load_pretrained(cls: type["IVLRModel"], folder: str | os.PathLike, variant: 
         state = load_file(str(folder / WEIGHTS_FILE))
     except (SafetensorError, OSError, RuntimeError) as exc:
         raise CheckpointError(f"{folder / WEIGHTS_FILE} is not a readable safetensors file: {exc}") from exc
+    rename_legacy_keys(state)
     check_state(model, state, folder / WEIGHTS_FILE)
     model.load_state_dict(state, strict=not model.tied_lm_head)
     model.env_hint = meta.get("env")
     model.eval()
     return model
+
+
+def rename_legacy_keys(state: dict[str, torch.Tensor], prefix: str = "") -> dict[str, torch.Tensor]:
+    """Rename, in place, the keys after ``prefix`` that :data:`LEGACY_KEYS` lists to today's names."""
+    for key in list(state):
+        for old, new in LEGACY_KEYS:
+            if key.startswith(prefix + old):
+                state[prefix + new + key[len(prefix + old) :]] = state.pop(key)
+    return state
 
 
 def check_state(model: torch.nn.Module, state: dict[str, torch.Tensor], where: Path | str) -> None:

@@ -17,13 +17,18 @@ this package's token layout.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from ivlr_gym.model.config import SemanticConfig, SequenceHeadConfig
-from ivlr_gym.model.flow import timestep_embedding
-from ivlr_gym.model.sequence import KIND_IMAGE, KIND_TIME
+from ivlr_gym.model.flow import KeyframeFlowHead, timestep_embedding
+from ivlr_gym.model.sequence import KIND_IMAGE, KIND_TIME, attention_allowed
+
+if TYPE_CHECKING:
+    from ivlr_gym.model.config import IVLRConfig
+    from ivlr_gym.model.sequence import PackedBatch
 
 
 class PatchEmbed(nn.Module):
@@ -97,8 +102,9 @@ class TimestepMLP(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(frequency_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
 
     def forward(self, tau: torch.Tensor) -> torch.Tensor:
-        freq = timestep_embedding(tau.reshape(-1), self.frequency_dim, scale=1.0)
-        return self.mlp(freq.to(self.mlp[0].weight.dtype))
+        dtype = self.mlp[0].weight.dtype  # τ in the weights' dtype first, as the model has always fed it
+        freq = timestep_embedding(tau.reshape(-1).to(dtype), self.frequency_dim, scale=1.0)
+        return self.mlp(freq.to(dtype))
 
 
 class TimeEmbedder(nn.Module):
@@ -178,15 +184,17 @@ class FinalLayer(nn.Module):
         return self.linear(_modulate(self.norm_final(x), shift, scale))
 
 
-class SequenceFlowHead(nn.Module):
+class SequenceFlowHead(KeyframeFlowHead):
     """Show-o2's flow head: ``diff_proj`` → modulated blocks over the whole sequence → final layer.
 
     It sees every position the backbone saw, under the same attention mask; at the timestep
     token and latent tokens of an image block, the block's τ modulates it. ``forward`` returns
-    the raw ``p·p·c`` outputs of every position (see the module docstring for their order).
+    the raw ``p·p·c`` outputs of every position (see the module docstring for their order);
+    :meth:`to_tokens` puts an image block's outputs in this package's token layout. While a
+    trace is generated it keeps a KV cache of its own, in step with the backbone's.
     """
 
-    def __init__(self, backbone_hidden: int, out_dim: int, config: SequenceHeadConfig) -> None:
+    def __init__(self, backbone_hidden: int, config: SequenceHeadConfig, grid: int, patch: int, channels: int) -> None:
         super().__init__()
         from transformers.models.qwen3.modeling_qwen3 import Qwen3RotaryEmbedding
 
@@ -197,8 +205,22 @@ class SequenceFlowHead(nn.Module):
         else:
             self.diff_proj = nn.Identity()
         self.diffusion_head_a = nn.ModuleList(ModulatedBlock(self.qwen3_config, i) for i in range(config.layers))
-        self.diffusion_head_b = FinalLayer(h, out_dim)
+        self.diffusion_head_b = FinalLayer(h, patch * patch * channels)
         self.rotary = Qwen3RotaryEmbedding(self.qwen3_config)
+        self.register_buffer("head_perm", head_output_permutation(grid, patch, channels), persistent=False)
+
+    @classmethod
+    def time_embedder(cls, config: "IVLRConfig", hidden: int) -> nn.Module:
+        """Show-o2's timestep embedder: its ``time_embed`` conditions this head, its projection
+        makes the backbone's timestep tokens."""
+        head = SequenceHeadConfig(**config.sequence_head)
+        return TimeEmbedder(head.hidden, hidden, head.frequency_dim)
+
+    @classmethod
+    def from_config(
+        cls, config: "IVLRConfig", hidden: int, token_dim: int, grid: int, channels: int
+    ) -> "SequenceFlowHead":
+        return cls(hidden, SequenceHeadConfig(**config.sequence_head), grid, config.patch_size, channels)
 
     def new_cache(self):
         from transformers import DynamicCache
@@ -215,6 +237,34 @@ class SequenceFlowHead(nn.Module):
         for block in self.diffusion_head_a:
             x = block(x, cond, owner, rope, m, cache)
         return self.diffusion_head_b(x, cond, owner)
+
+    def outputs(
+        self, hidden: torch.Tensor, batch: "PackedBatch", time: nn.Module, past: int = 0, cache=None
+    ) -> torch.Tensor:
+        """The raw (B, L, token_dim) outputs at every position of ``batch`` (``past``: positions
+        already in ``cache``); ``time.condition`` turns the blocks' τ into their adaLN condition."""
+        owner = block_owners(batch.kind, batch.patch)
+        cond = time.condition(batch.tau[batch.kind == KIND_TIME])
+        mask = attention_allowed(batch.segment, batch.block, batch.valid, past)
+        return self(hidden, owner, cond, batch.position, mask, cache)
+
+    def to_tokens(self, raw: torch.Tensor) -> torch.Tensor:
+        """(N, n_img, token_dim) outputs of image blocks, Show-o2's order → latent tokens."""
+        return raw.reshape(raw.shape[0], -1)[:, self.head_perm].reshape(raw.shape)
+
+    def velocity(
+        self, hidden: torch.Tensor, batch: "PackedBatch", x_tau: torch.Tensor, tau: torch.Tensor, time: nn.Module,
+        past: int = 0, cache=None,
+    ) -> torch.Tensor:  # fmt: skip
+        # the noisy latents reach this head through the sequence (x_tau gives their shape only);
+        # the head runs up to the last noisy position, which suffices
+        noisy = batch.noisy
+        end = int(noisy.any(0).nonzero().max()) + 1
+        raw = self.outputs(hidden[:, :end], batch.slice(end), time, past, cache)
+        return self.to_tokens(raw[noisy[:, :end]].reshape(x_tau.shape))
+
+    def extend_cache(self, hidden: torch.Tensor, batch: "PackedBatch", time: nn.Module, past: int, cache) -> None:
+        self.outputs(hidden, batch, time, past, cache)
 
 
 def block_owners(kind: torch.Tensor, patch: torch.Tensor) -> torch.Tensor:

@@ -32,8 +32,8 @@ import torch
 from ivlr_gym.data.demo import DemoFormatError, data_identity, demo_obs_keys, read_demos
 from ivlr_gym.images import IMAGE_CONVENTIONS, ROBOSUITE_CONVENTIONS, image_convention_of  # noqa: F401
 from ivlr_gym.images import convert as convert_images
+from ivlr_gym.model.action_head import pad_chunk
 from ivlr_gym.model.flow import shift_time
-from ivlr_gym.model.ivlr import pad_chunk
 from ivlr_gym.model.sequence import PackedBatch, RowBuilder, StageInput, collate
 from ivlr_gym.training import augment
 from ivlr_gym.training.config import AugmentConfig, DataConfig

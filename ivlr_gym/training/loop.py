@@ -87,7 +87,7 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
         model = IVLRModel(config, build_word_tokenizer(texts))
     codec_seed = cfg.seed if cfg.data.codec_seed is None else cfg.data.codec_seed
     info["codec"] = fit_codec(model, cfg.data, episodes, codec_seed, progress)
-    model.set_action_stats(*normalisation_stats([e.actions for e in episodes]))
+    model.action_head.set_stats(*normalisation_stats([e.actions for e in episodes]))
     model.set_state_stats(*normalisation_stats([model.state_features(e.states).numpy() for e in episodes]))
     model.env_hint = env_hint(cfg, episodes)
     return model, info
