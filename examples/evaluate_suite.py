@@ -1,6 +1,6 @@
 """Evaluate a policy on a suite's protocol with resumable results, videos and trace storyboards.
 
-    python examples/evaluate_suite.py IVLR-ManiSkill-StackCube-v0 maniskill-expert 4
+python examples/evaluate_suite.py IVLR-ManiSkill-StackCube-v0 maniskill-expert 4
 """
 
 import sys

@@ -1,6 +1,6 @@
 """stable-baselines3's evaluate_policy on a trace-wrapped IVLR env, unchanged.
 
-    python examples/sb3_evaluate_policy.py
+python examples/sb3_evaluate_policy.py
 """
 
 import gymnasium as gym

@@ -114,6 +114,4 @@ def axis_angle_to_euler_xyz(rotvec) -> np.ndarray:
     r02 = kx * kz * v + ky * s
     r12 = ky * kz * v - kx * s
     r22 = c + kz * kz * v
-    return np.array(
-        [math.atan2(-r12, r22), math.asin(max(-1.0, min(1.0, r02))), math.atan2(-r01, r00)]
-    )
+    return np.array([math.atan2(-r12, r22), math.asin(max(-1.0, min(1.0, r02))), math.atan2(-r01, r00)])

@@ -74,9 +74,7 @@ def check_env_id(env_id: str) -> EnvEntry:
         return ENTRIES[env_id]
     close = difflib.get_close_matches(env_id, ENV_IDS, n=3)
     hint = f" Did you mean {' or '.join(close)}?" if close else ""
-    raise UnknownEnvError(
-        f"unknown env id {env_id!r}.{hint} Known ids: {', '.join(ENV_IDS)}"
-    )
+    raise UnknownEnvError(f"unknown env id {env_id!r}.{hint} Known ids: {', '.join(ENV_IDS)}")
 
 
 def list_envs() -> list[str]:

@@ -92,9 +92,7 @@ def validate_record(record: Any, where: str = "record") -> dict[str, Any]:
     for key, kind in RECORD_FIELDS.items():
         value = record[key]
         if isinstance(value, bool) or not isinstance(value, kind):
-            raise TraceFormatError(
-                f"{where}: field {key!r} has type {type(value).__name__}, expected {kind}"
-            )
+            raise TraceFormatError(f"{where}: field {key!r} has type {type(value).__name__}, expected {kind}")
     if not all(isinstance(o, str) for o in record["objects"]):
         raise TraceFormatError(f"{where}: 'objects' must be a list of strings")
     return record
@@ -140,9 +138,7 @@ class Trace:
         return cls(stages, instruction=instruction, metadata=dict(metadata or {}))
 
     def to_json(self) -> str:
-        return json.dumps(
-            {"instruction": self.instruction, "metadata": self.metadata, "stages": self.to_records()}
-        )
+        return json.dumps({"instruction": self.instruction, "metadata": self.metadata, "stages": self.to_records()})
 
     @classmethod
     def from_json(cls, text: str) -> "Trace":
@@ -152,9 +148,7 @@ class Trace:
             raise TraceFormatError(f"trace JSON does not parse: {exc}") from exc
         if not isinstance(data, dict) or not isinstance(data.get("stages"), list):
             raise TraceFormatError("trace JSON must be an object with a 'stages' list")
-        return cls.from_records(
-            data["stages"], instruction=data.get("instruction", ""), metadata=data.get("metadata")
-        )
+        return cls.from_records(data["stages"], instruction=data.get("instruction", ""), metadata=data.get("metadata"))
 
     def save(self, folder: str | os.PathLike) -> Path:
         """Write ``trace.json`` and one ``keyframe_<i>.png`` per stage that has a keyframe."""

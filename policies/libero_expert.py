@@ -123,10 +123,7 @@ def _collision_geoms(sim: Any, body: int, children: bool = True) -> list[int]:
         mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID,
     }  # fmt: skip
     geoms = np.flatnonzero(np.isin(m.geom_bodyid, list(_subtree(m, body) if children else {body})))
-    return [
-        int(g) for g in geoms
-        if (m.geom_contype[g] != 0 or m.geom_conaffinity[g] != 0) and m.geom_type[g] in kinds
-    ]
+    return [int(g) for g in geoms if (m.geom_contype[g] != 0 or m.geom_conaffinity[g] != 0) and m.geom_type[g] in kinds]
 
 
 def geom_clouds(sim: Any, body: int, children: bool = True) -> list[np.ndarray]:

@@ -250,8 +250,7 @@ class ManiSkillExpert(ChunkedPolicy):
                 outcome = "no path (returned -1)" if isinstance(result, int) and result == -1 else "a plan"
                 errors.append(
                     f"attempt {attempt + 1}: the motion planner gave {outcome} of {len(plan)} waypoints that does "
-                    "not reach the task's success in the planning env"
-                    + (f"; it printed: {printed}" if printed else "")
+                    "not reach the task's success in the planning env" + (f"; it printed: {printed}" if printed else "")
                 )
             if best is None or (plan.success and not best.success) or len(best) == 0:
                 best = plan

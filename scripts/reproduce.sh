@@ -5,7 +5,7 @@
 # Each step resumes where an interrupted run stopped. Hours on two CPU cores.
 #   bash scripts/reproduce.sh            # PushCube, what ships in checkpoints/pushcube_selfkf (94 demos;
 #                                        # checkpoints/pushcube holds the earlier 2,000-step recipe's four)
-#   bash scripts/reproduce.sh stackcube  # the StackCube attempt the README reports (142 demos)
+#   bash scripts/reproduce.sh stackcube  # StackCube (100 demos; scripts/multistage.sh also runs its oracle and random rows)
 #   SEEDS="0 1 2" bash scripts/reproduce.sh   # training-seed replicates: runs/<task>/<variant>/seed<N>/,
 #                                             # one codec and data for all; the report shows each seed,
 #                                             # their mean, range and interval. The first seed ships.
@@ -15,7 +15,7 @@ bash scripts/setup.sh
 TASK=${1:-pushcube}
 case "$TASK" in
   pushcube) ENV=IVLR-ManiSkill-PushCube-v0; N_DEMOS=${N_DEMOS:-94}; SHIP=checkpoints/pushcube_selfkf ;;
-  stackcube) ENV=IVLR-ManiSkill-StackCube-v0; N_DEMOS=${N_DEMOS:-142}; SHIP=checkpoints/stackcube ;;
+  stackcube) ENV=IVLR-ManiSkill-StackCube-v0; N_DEMOS=${N_DEMOS:-100}; SHIP=checkpoints/stackcube ;;
   *) echo "unknown task '$TASK' (pushcube or stackcube)" >&2; exit 2 ;;
 esac
 DEMOS=demos/$TASK/${TASK}_64.hdf5

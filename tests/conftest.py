@@ -26,8 +26,14 @@ class FakeSuiteEnv(SuiteEnv):
     suite = "Fake"
     has_wrist = False
 
-    def __init__(self, success_at: int = 5, max_episode_steps: int = 10, tasks: int = 2,
-                 success_until: int | None = None, success_rule: str | None = None):
+    def __init__(
+        self,
+        success_at: int = 5,
+        max_episode_steps: int = 10,
+        tasks: int = 2,
+        success_until: int | None = None,
+        success_rule: str | None = None,
+    ):
         super().__init__(
             [f"task{i}" for i in range(tasks)], None, (16, 16), max_episode_steps, success_rule=success_rule
         )

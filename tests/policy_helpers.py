@@ -46,6 +46,7 @@ class CrashOnEpisode(_OnEpisode):
     def trigger(self) -> None:
         os._exit(3)
 
+
 class RaisesPolicy(RandomPolicy):
     def predict_chunk(self, obs):
         raise RuntimeError("policy bug")

@@ -27,11 +27,15 @@ def _lerp(a, b, n):
 def stack_demo(flags: bool = True) -> Demo:
     """Reach (0-19), grasp at 25, carry above B (30-59), lower, release at 80, retreat (85-89)."""
     a0, b = np.array([0.1, 0.0, 0.02]), np.array([-0.05, 0.05, 0.02])
-    tcp = np.concatenate([
-        _lerp([0.1, 0.0, 0.2], a0, 20), np.repeat(a0[None], 10, 0),
-        _lerp(a0, b + [0, 0, 0.12], 30), _lerp(b + [0, 0, 0.12], b + [0, 0, 0.04], 20),
-        _lerp(b + [0, 0, 0.04], b + [0, 0, 0.2], 10),
-    ])
+    tcp = np.concatenate(
+        [
+            _lerp([0.1, 0.0, 0.2], a0, 20),
+            np.repeat(a0[None], 10, 0),
+            _lerp(a0, b + [0, 0, 0.12], 30),
+            _lerp(b + [0, 0, 0.12], b + [0, 0, 0.04], 20),
+            _lerp(b + [0, 0, 0.04], b + [0, 0, 0.2], 10),
+        ]
+    )
     length = len(tcp)
     held = np.zeros(length, bool)
     held[25:80] = True
@@ -48,8 +52,12 @@ def stack_demo(flags: bool = True) -> Demo:
     if flags:
         priv["evaluate/is_cubeA_grasped"] = held
     return Demo(
-        "demo_0", np.zeros((length - 1, 7)), obs={"gripper_states": fingers},
-        instruction=INSTRUCTION, env_id="IVLR-ManiSkill-StackCube-v0", privileged=priv,
+        "demo_0",
+        np.zeros((length - 1, 7)),
+        obs={"gripper_states": fingers},
+        instruction=INSTRUCTION,
+        env_id="IVLR-ManiSkill-StackCube-v0",
+        privileged=priv,
     )
 
 
@@ -91,8 +99,14 @@ def test_pick_and_place_in_one_segment_and_push():
     priv.pop("evaluate/is_cubeA_grasped")
     length = len(priv["tcp_pos"])
     priv["objects/cubeA/pos"] = _lerp([0.1, 0.0, 0.02], [-0.05, 0.0, 0.02], length)
-    pushed = Demo("d", demo.actions, obs={"gripper_states": np.full((length, 2), 0.04)},
-                  instruction=INSTRUCTION, env_id=demo.env_id, privileged=priv)
+    pushed = Demo(
+        "d",
+        demo.actions,
+        obs={"gripper_states": np.full((length, 2), 0.04)},
+        instruction=INSTRUCTION,
+        env_id=demo.env_id,
+        privileged=priv,
+    )
     (rec,) = cap.caption(pushed, [(0, length - 1)])
     assert rec["caption"].startswith("push the red cube") and rec["caption"].endswith("next to the green cube")
 
@@ -115,8 +129,11 @@ def test_closed_gripper_pushing_an_object_holds_nothing():
     cube = np.stack([np.linspace(0.0, 0.1, length), np.zeros(length), np.full(length, 0.02)], 1)
     tcp = cube - [0.03, 0.0, 0.0]
     demo = Demo(
-        "demo_0", np.zeros((length - 1, 7)), obs={"gripper_states": np.zeros((length, 2))},
-        instruction="push the cube", env_id="IVLR-ManiSkill-PushCube-v0",
+        "demo_0",
+        np.zeros((length - 1, 7)),
+        obs={"gripper_states": np.zeros((length, 2))},
+        instruction="push the cube",
+        env_id="IVLR-ManiSkill-PushCube-v0",
         privileged={"tcp_pos": tcp, "objects/cube/pos": cube},
     )
     cap = PrivilegedStateCaptioner()

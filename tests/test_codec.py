@@ -26,7 +26,7 @@ def rectangles(n: int, size: int = 32, seed: int = 0) -> np.ndarray:
         imgs[i] = rng.integers(0, 256, 3)
         y0, x0 = rng.integers(0, size // 2, 2)
         h, w = rng.integers(size // 4, size // 2, 2)
-        imgs[i, y0:y0 + h, x0:x0 + w] = rng.integers(0, 256, 3)
+        imgs[i, y0 : y0 + h, x0 : x0 + w] = rng.integers(0, 256, 3)
     return imgs
 
 
@@ -102,8 +102,14 @@ def test_conv_rejects_indivisible_size_and_wrong_latents():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("latent_channels", 0), ("num_down", -1), ("base_channels", 12), ("max_channels", 8), ("latent_l2", -1.0),
-     ("scaling_factor", 0.0)],
+    [
+        ("latent_channels", 0),
+        ("num_down", -1),
+        ("base_channels", 12),
+        ("max_channels", 8),
+        ("latent_l2", -1.0),
+        ("scaling_factor", 0.0),
+    ],
 )
 def test_conv_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):

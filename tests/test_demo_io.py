@@ -62,10 +62,12 @@ def h5_tree(path) -> dict:
     """Every attr and dataset of a file, for equality checks."""
     out = {}
     with h5py.File(path, "r") as f:
+
         def visit(name, obj):
             out[name + "@attrs"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in obj.attrs.items()}
             if isinstance(obj, h5py.Dataset):
                 out[name] = obj[()].tolist()
+
         f.visititems(visit)
         out["/@attrs"] = dict(f.attrs)
     return out
@@ -101,8 +103,11 @@ def test_original_libero_file_loads_and_keeps_attrs(tmp_path):
         data = f.create_group("data")
         data.attrs["env_name"] = "Libero_Kitchen_Tabletop_Manipulation"
         data.attrs["problem_info"] = json.dumps(
-            {"problem_name": "libero_kitchen_tabletop_manipulation", "domain_name": "robosuite",
-             "language_instruction": "turn on the stove"}
+            {
+                "problem_name": "libero_kitchen_tabletop_manipulation",
+                "domain_name": "robosuite",
+                "language_instruction": "turn on the stove",
+            }
         )
         data.attrs["macros_image_convention"] = "opengl"
         data.attrs["env_args"] = json.dumps(

@@ -65,8 +65,13 @@ def test_python_blocks_run(page: Path) -> None:
     payload = [(f"{page.relative_to(ROOT)}:{line}", code) for line, code in blocks(page, "python")]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
-        [sys.executable, "-c", RUNNER], input=json.dumps(payload), cwd=ROOT, env=env,
-        capture_output=True, text=True, timeout=220,
+        [sys.executable, "-c", RUNNER],
+        input=json.dumps(payload),
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=220,
     )
     assert proc.returncode == 0, f"a python block of {page.name} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}"
     assert proc.stdout.count("DOCS-BLOCK-OK") == len(payload), proc.stdout
@@ -77,7 +82,7 @@ def _cli_argv(line: str) -> list[str] | None:
     if words and words[0] == "ivlr-gym":
         return words[1:]
     if "ivlr_gym.cli" in words:
-        return words[words.index("ivlr_gym.cli") + 1:]
+        return words[words.index("ivlr_gym.cli") + 1 :]
     return None
 
 

@@ -15,7 +15,11 @@ def test_gpu_check_script_on_cpu_writes_valid_json(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHON=sys.executable)
     proc = subprocess.run(
         ["bash", "scripts/gpu_check.sh", "--device", "cpu", "--preset", "tiny", "--out", str(tmp_path)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     report = json.loads((tmp_path / "gpu_check.json").read_text())
     assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-3000:], report.get("errors"))
@@ -34,8 +38,18 @@ def test_gpu_check_script_on_cpu_writes_valid_json(tmp_path):
     assert all(shipped[v]["max_abs_action_diff"] <= shipped["atol"] for v in ("full", "no_trace"))
 
     inference = parts["inference"]
-    for key in ("trace_s", "stages", "keyframe_s_each", "token_ms_each", "decode_ms", "actions_per_s",
-                "first_action_s", "trace_vs_paper", "actions_vs_paper", "process_max_rss_gib"):
+    for key in (
+        "trace_s",
+        "stages",
+        "keyframe_s_each",
+        "token_ms_each",
+        "decode_ms",
+        "actions_per_s",
+        "first_action_s",
+        "trace_vs_paper",
+        "actions_vs_paper",
+        "process_max_rss_gib",
+    ):
         assert key in inference, key
     assert inference["actions_per_s"] > 0 and inference["keyframes"] <= inference["max_stages"]
 

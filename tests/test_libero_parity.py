@@ -73,8 +73,11 @@ def _assert_same_episode(env: LiberoEnv, obs, rec) -> None:
 
 
 def test_official_fixtures_move_between_episodes(official):
-    moved = max(np.abs(official[k]["fixtures"][n] - official[0]["fixtures"][n]).max()
-                for k in range(1, EPISODES) for n in official[0]["fixtures"])
+    moved = max(
+        np.abs(official[k]["fixtures"][n] - official[0]["fixtures"][n]).max()
+        for k in range(1, EPISODES)
+        for n in official[0]["fixtures"]
+    )
     assert moved > 0.005  # ≈ 1.8 cm: the case this module guards
 
 

@@ -39,7 +39,9 @@ def _expert_with(solver):
 
     expert = ManiSkillExpert(attempts=2)
     expert._env = SimpleNamespace(
-        backend=SimpleNamespace(get_state_dict=lambda: {}), episode=SimpleNamespace(seed=7), backend_id="PushCube-v1",
+        backend=SimpleNamespace(get_state_dict=lambda: {}),
+        episode=SimpleNamespace(seed=7),
+        backend_id="PushCube-v1",
     )
     replay = _FakeReplay()
     expert._planning_env = lambda: replay

@@ -64,4 +64,3 @@ def test_shipped_policy_runs_in_worker_processes():
     result = ivlr_gym.evaluate(policy, hint["id"], episodes=2, seed=3, workers=2, env_kwargs=hint["kwargs"],
                                progress=False, on_error="record")  # fmt: skip
     assert [r.error for r in result.records] == [None, None] and all(r.length > 0 for r in result.records)
-

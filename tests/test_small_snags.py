@@ -17,8 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _lines(tmp_path: Path, ids: list[str]) -> Path:
     path = tmp_path / "traces.jsonl"
-    stage = {"stage_id": 0, "caption": "grasp the bowl", "objects": [], "gripper_action": "close",
-             "spatial_relation": "", "keyframe_index": 0}
+    stage = {
+        "stage_id": 0,
+        "caption": "grasp the bowl",
+        "objects": [],
+        "gripper_action": "close",
+        "spatial_relation": "",
+        "keyframe_index": 0,
+    }
     path.write_text("".join(json.dumps({"demo_id": i, "stages": [stage]}) + "\n" for i in ids))
     return path
 

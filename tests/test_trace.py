@@ -11,10 +11,21 @@ def make_trace() -> Trace:
     rng = np.random.default_rng(0)
     return Trace(
         [
-            Stage("grasp the alphabet soup", rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
-                  objects=["alphabet_soup_1"], gripper_action="close", keyframe_index=12),
-            Stage("place it in the basket", None, objects=["alphabet_soup_1", "basket_1"],
-                  gripper_action="open", spatial_relation="in basket", keyframe_index=40),
+            Stage(
+                "grasp the alphabet soup",
+                rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+                objects=["alphabet_soup_1"],
+                gripper_action="close",
+                keyframe_index=12,
+            ),
+            Stage(
+                "place it in the basket",
+                None,
+                objects=["alphabet_soup_1", "basket_1"],
+                gripper_action="open",
+                spatial_relation="in basket",
+                keyframe_index=40,
+            ),
         ],
         instruction="put the soup in the basket",
         metadata={"annotator": "test"},

@@ -130,8 +130,14 @@ def test_self_keyframes_condition_action_rows_and_resume_exactly(demos, tmp_path
     from ivlr_gym.training.loop import build_dataset, build_model
     from ivlr_gym.training.self_keyframes import SelfKeyframeBank
 
-    switch = {"self_keyframes.fraction": 1.0, "self_keyframes.start": 2, "self_keyframes.every": 3,
-              "self_keyframes.samples": 1, "data.reasoning_fraction": 0.0, "augment.context_mask": False}
+    switch = {
+        "self_keyframes.fraction": 1.0,
+        "self_keyframes.start": 2,
+        "self_keyframes.every": 3,
+        "self_keyframes.samples": 1,
+        "data.reasoning_fraction": 0.0,
+        "augment.context_mask": False,
+    }
     run = dict(max_steps=6, save_every=4, batch_size=2, **switch)
     train(config(demos, tmp_path / "whole", **run), progress=False)
     log = [json.loads(line) for line in (tmp_path / "whole" / "self_keyframes.jsonl").read_text().splitlines()]

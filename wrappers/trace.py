@@ -79,9 +79,7 @@ class TraceWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.trace_generator = trace_generator
         self.max_stages = int(max_stages)
         self.keyframe_size = (int(keyframe_size[0]), int(keyframe_size[1]))
-        self.observation_space = spaces.Dict(
-            {**base.spaces, **trace_spaces(self.max_stages, self.keyframe_size)}
-        )
+        self.observation_space = spaces.Dict({**base.spaces, **trace_spaces(self.max_stages, self.keyframe_size)})
         self._trace: Trace | None = None
         self._arrays: dict[str, np.ndarray] | None = None
 
@@ -101,8 +99,7 @@ class TraceWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ) from exc
         if not isinstance(trace, Trace):
             raise TraceGeneratorError(
-                f"trace generator {generator_name(gen)} returned {type(trace).__name__}, "
-                "expected ivlr_gym.Trace"
+                f"trace generator {generator_name(gen)} returned {type(trace).__name__}, expected ivlr_gym.Trace"
             )
         return trace
 

@@ -110,8 +110,12 @@ def bench_parallel(episodes: int) -> dict[str, float]:
     for workers in (1, 2):
         start = time.time()
         result = ivlr_gym.evaluate(
-            RandomPolicy(), "IVLR-ManiSkill-PickCube-v0", episodes=episodes, workers=workers,
-            progress=False, env_kwargs={"wrist": False},
+            RandomPolicy(),
+            "IVLR-ManiSkill-PickCube-v0",
+            episodes=episodes,
+            workers=workers,
+            progress=False,
+            env_kwargs={"wrist": False},
         )
         done = sorted(r.finished_at for r in result.records)
         out[f"total_eph_{workers}w"] = episodes * 3600 / (done[-1] - start)

@@ -45,6 +45,7 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
             for _ in range(repeats):
                 fn()
             return (time.perf_counter() - start) / repeats
+
         return run
 
     ctx8 = _bench_model_inputs(instruction, 8, size)
@@ -52,8 +53,12 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
     cached = per_chunk(lambda: model.decode_actions(cache8, ctx8.obs, ctx8.state))
     uncached = per_chunk(lambda: model.decode_actions_uncached(ctx8))
     t_cached, t_full, ratio = paired(cached, uncached, pairs=6)
-    rows.append(("cached vs full-context decoding, 8 stages (speed-up)",
-                 {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_full, "ratio": ratio}))
+    rows.append(
+        (
+            "cached vs full-context decoding, 8 stages (speed-up)",
+            {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_full, "ratio": ratio},
+        )
+    )
     # the pure cache gain: the full-context pass with o_0 and the keyframes already encoded
     # (the ratio above also re-encodes them through the codec on every decode)
     context = model.context_row(ctx8)
@@ -61,24 +66,40 @@ def bench_model(repeats: int = 20) -> list[tuple[str, dict[str, float]]]:
     def full_pass_pre_encoded() -> None:
         row = copy.deepcopy(context)
         row.query(model.observation_tokens(ctx8.obs), ctx8.state)
-        model._actions_from_hidden(model._run_row(row)[-1])
+        model.action_head.decode(model._run_row(row)[-1])
 
     with torch.no_grad():
         t_cached, t_pre, ratio = paired(cached, per_chunk(full_pass_pre_encoded), pairs=6)
-    rows.append(("cached vs full-context decoding, 8 stages, context images pre-encoded (pure cache gain)",
-                 {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_pre, "ratio": ratio}))
+    rows.append(
+        (
+            "cached vs full-context decoding, 8 stages, context images pre-encoded (pure cache gain)",
+            {"cached_ms": 1e3 * t_cached, "uncached_ms": 1e3 * t_pre, "ratio": ratio},
+        )
+    )
     ctx2 = _bench_model_inputs(instruction, 2, size)
     cache2 = model.build_prefix(ctx2)
     two = per_chunk(lambda: model.decode_actions(cache2, ctx2.obs, ctx2.state))
     t2, t8, ratio = paired(two, cached, pairs=6)
-    rows.append(("cached decode time, 8 vs 2 stages in the cache",
-                 {"ms_2_stages": 1e3 * t2, "ms_8_stages": 1e3 * t8, "ratio": ratio}))
+    rows.append(
+        (
+            "cached decode time, 8 vs 2 stages in the cache",
+            {"ms_2_stages": 1e3 * t2, "ms_8_stages": 1e3 * t8, "ratio": ratio},
+        )
+    )
     start = time.perf_counter()
     trace, _ = model.generate_trace(instruction, ctx8.obs0, generator=torch.Generator().manual_seed(0), max_stages=8)
     gen_s = time.perf_counter() - start
-    rows.append(("trace generation, tiny preset (8 stages max)",
-                 {"seconds": gen_s, "stages": float(len(trace)), "flow_steps": float(model.config.flow_steps),
-                  "ratio": float("nan")}))
+    rows.append(
+        (
+            "trace generation, tiny preset (8 stages max)",
+            {
+                "seconds": gen_s,
+                "stages": float(len(trace)),
+                "flow_steps": float(model.config.flow_steps),
+                "ratio": float("nan"),
+            },
+        )
+    )
     rows.append(
         (
             "closed-loop actions/s, tiny preset (K = 8 per decode)",

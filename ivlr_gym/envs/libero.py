@@ -263,9 +263,7 @@ class LiberoEnv(SuiteEnv):
             self._load_task(episode.task_id)
             n = len(self._init_states)
             if self.init_states == "official" and episode.episode >= n:
-                raise ValueError(
-                    f"episode {episode.episode} has no official init state: {self.task_name} has {n}"
-                )
+                raise ValueError(f"episode {episode.episode} has no official init state: {self.task_name} has {n}")
             if self.fixtures == "official":
                 state, copies = self._official_rng(episode.task_id, episode.episode)
                 np.random.set_state(state)
@@ -332,9 +330,7 @@ class LiberoEnv(SuiteEnv):
 
     def _proprio(self) -> np.ndarray:
         o = self._raw_obs
-        return np.concatenate(
-            [o["robot0_eef_pos"], quat_to_axis_angle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]]
-        )
+        return np.concatenate([o["robot0_eef_pos"], quat_to_axis_angle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]])
 
     def _render(self) -> dict[str, np.ndarray]:
         raw = self._raw_obs

@@ -47,17 +47,13 @@ class EvaluationError(IVLRError, RuntimeError):
     """An episode failed with an exception and ``on_error="raise"``."""
 
 
-def episode_specs(
-    suite_env: SuiteEnv, episodes: int, tasks: Iterable[int] | None, seed: int
-) -> list[EpisodeSpec]:
+def episode_specs(suite_env: SuiteEnv, episodes: int, tasks: Iterable[int] | None, seed: int) -> list[EpisodeSpec]:
     known = suite_env.task_ids()
     task_ids = list(tasks) if tasks is not None else known
     unknown = [t for t in task_ids if t not in known]
     if unknown:
         raise ValueError(f"tasks {unknown} are not tasks of {suite_env.suite}; its task ids: {known}")
-    return [
-        EpisodeSpec(t, e, episode_seed(seed, t, e)) for t in task_ids for e in range(episodes)
-    ]
+    return [EpisodeSpec(t, e, episode_seed(seed, t, e)) for t in task_ids for e in range(episodes)]
 
 
 def default_episodes(suite_env: SuiteEnv) -> int:

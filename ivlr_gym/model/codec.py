@@ -178,8 +178,7 @@ class ConvCodecConfig:
         for name in ("base_channels", "max_channels"):
             if getattr(self, name) % self.norm_groups:
                 raise ValueError(
-                    f"ConvCodecConfig.{name}={getattr(self, name)} must be divisible by "
-                    f"norm_groups={self.norm_groups}"
+                    f"ConvCodecConfig.{name}={getattr(self, name)} must be divisible by norm_groups={self.norm_groups}"
                 )
         if not self.latent_l2 >= 0:
             raise ValueError(f"ConvCodecConfig.latent_l2 must be >= 0, got {self.latent_l2!r}")
@@ -246,7 +245,9 @@ class ConvAutoencoder(ImageCodec):
         for level in reversed(range(config.num_down)):
             c_in, c_out = config.channels(level + 1), config.channels(level)
             dec += [
-                nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(c_in, c_out, 3, padding=1), _ResBlock(c_out, g)
+                nn.Upsample(scale_factor=2, mode="nearest"),
+                nn.Conv2d(c_in, c_out, 3, padding=1),
+                _ResBlock(c_out, g),
             ]
         dec += [nn.GroupNorm(g, config.base_channels), nn.SiLU(), nn.Conv2d(config.base_channels, 3, 3, padding=1)]
         self.decoder = nn.Sequential(*dec)

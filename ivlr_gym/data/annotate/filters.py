@@ -323,15 +323,15 @@ def apply_filters(
 
     kept: list[dict[str, Any]] = []
     for record in candidates:
-        if kept and _same_stage(kept[-1], record, cfg) and not (
-            state_changed is not None and state_changed(kept[-1], record)
+        if (
+            kept
+            and _same_stage(kept[-1], record, cfg)
+            and not (state_changed is not None and state_changed(kept[-1], record))
         ):
             earlier = kept.pop()
             if record["keyframe_index"] is None:
                 record["keyframe_index"] = earlier["keyframe_index"]
-            report.reject(
-                earlier["stage_id"], DUPLICATE, f"same as stage {record['stage_id']}; merged into it"
-            )
+            report.reject(earlier["stage_id"], DUPLICATE, f"same as stage {record['stage_id']}; merged into it")
         kept.append(record)
     if cfg.renumber:
         for i, record in enumerate(kept):

@@ -80,10 +80,7 @@ class UVDConfig:
         if self.smoothing == "kernel" and not self.gamma > 0:
             raise ValueError(f"gamma must be > 0 for kernel smoothing, got {self.gamma}")
         if self.smoothing == "savgol" and self.savgol_window <= self.savgol_polyorder:
-            raise ValueError(
-                f"savgol_window={self.savgol_window} must exceed "
-                f"savgol_polyorder={self.savgol_polyorder}"
-            )
+            raise ValueError(f"savgol_window={self.savgol_window} must exceed savgol_polyorder={self.savgol_polyorder}")
 
 
 def smooth_curve(curve: np.ndarray, config: UVDConfig | None = None) -> np.ndarray:
@@ -115,9 +112,7 @@ def local_maxima(curve: np.ndarray) -> np.ndarray:
     return np.flatnonzero((y[1:-1] > y[:-2]) & (y[1:-1] > y[2:])) + 1
 
 
-def decompose_with_curves(
-    distances: Distances, config: UVDConfig | None = None
-) -> tuple[list[int], list[np.ndarray]]:
+def decompose_with_curves(distances: Distances, config: UVDConfig | None = None) -> tuple[list[int], list[np.ndarray]]:
     """:func:`decompose` that also returns each iteration's smoothed curve (for plots)."""
     cfg = config or UVDConfig()
     curve_for, length = _curve_source(distances)
@@ -129,9 +124,7 @@ def decompose_with_curves(
             break
         curve = np.asarray(curve_for(goal), dtype=np.float64)
         if curve.shape != (goal + 1,):
-            raise ValueError(
-                f"distance curve for goal {goal} has shape {curve.shape}, expected ({goal + 1},)"
-            )
+            raise ValueError(f"distance curve for goal {goal} has shape {curve.shape}, expected ({goal + 1},)")
         if cfg.normalize and curve[0] > 0:
             curve = curve / curve[0]
         smoothed = smooth_curve(curve, cfg)
@@ -192,9 +185,7 @@ def decompose_embeddings(embeddings: np.ndarray, config: UVDConfig | None = None
     return decompose_with_curves(embedding_distances(embeddings), config)[0]
 
 
-def segment_frames(
-    frames: np.ndarray, embedder: Embedder | None = None, config: UVDConfig | None = None
-) -> list[int]:
+def segment_frames(frames: np.ndarray, embedder: Embedder | None = None, config: UVDConfig | None = None) -> list[int]:
     """Embed uint8 frames (T, H, W, 3) and decompose them; default embedder is weight-free."""
     frames = check_frames(frames)
     embedder = embedder if embedder is not None else PooledColorEmbedder()
@@ -249,6 +240,4 @@ def _curve_source(distances: Distances) -> tuple[Callable[[int], np.ndarray], in
         return (lambda goal: d[: goal + 1]), len(d)
     if d.ndim == 2 and d.shape[0] == d.shape[1] and len(d) >= 1:
         return (lambda goal: d[: goal + 1, goal]), len(d)
-    raise ValueError(
-        f"distances must be a (T,) curve, a (T, T) matrix or a callable, got shape {d.shape}"
-    )
+    raise ValueError(f"distances must be a (T,) curve, a (T, T) matrix or a callable, got shape {d.shape}")

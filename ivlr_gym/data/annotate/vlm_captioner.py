@@ -160,9 +160,7 @@ def check_model_dir(path: str | os.PathLike) -> Path:
     if not folder.is_dir():
         raise MissingModelError(f"VLM folder {folder} does not exist; {hint}")
     names = sorted(p.name for p in folder.iterdir())
-    has_weights = any((folder / w).exists() for w in WEIGHT_FILES) or any(
-        n.endswith(".safetensors") for n in names
-    )
+    has_weights = any((folder / w).exists() for w in WEIGHT_FILES) or any(n.endswith(".safetensors") for n in names)
     if not (folder / "config.json").exists() or not has_weights:
         shown = ", ".join(names[:12]) + (" ..." if len(names) > 12 else "") or "nothing"
         raise MissingModelError(
@@ -231,8 +229,7 @@ class VLMCaptioner:
             model = AutoModelForImageTextToText.from_pretrained(where, dtype=dtype, local_files_only=True)
         except ValueError as exc:
             raise SetupError(
-                f"{where} is not an image-text-to-text model ({exc}); VLMCaptioner needs one such as "
-                f"{EXAMPLE_MODEL}"
+                f"{where} is not an image-text-to-text model ({exc}); VLMCaptioner needs one such as {EXAMPLE_MODEL}"
             ) from exc
         self.processor, self.model = processor, model.to(device).eval()
         return self
@@ -246,9 +243,7 @@ class VLMCaptioner:
         names = PrivilegedStateCaptioner().scene_objects(demo)
         return names or None
 
-    def caption(
-        self, demo: "Demo", segments: Sequence[tuple[int, int]], frames: np.ndarray | None = None
-    ) -> list[str]:
+    def caption(self, demo: "Demo", segments: Sequence[tuple[int, int]], frames: np.ndarray | None = None) -> list[str]:
         """One raw answer per segment, in order (parsed and filtered by the caller)."""
         frames = demo.frames() if frames is None else frames
         if len(frames) == 0:

@@ -54,8 +54,7 @@ class Demo:
         actions = np.asarray(self.actions)
         if actions.ndim != 2 or not np.issubdtype(actions.dtype, np.number):
             raise DemoFormatError(
-                f"{where}: actions must be a numeric (T, A) array, got shape {actions.shape} "
-                f"dtype {actions.dtype}"
+                f"{where}: actions must be a numeric (T, A) array, got shape {actions.shape} dtype {actions.dtype}"
             )
         self.actions = actions.astype(np.float32, copy=False)
         t = len(self.actions)
@@ -95,9 +94,7 @@ class Demo:
         rgb = [k for k in self.obs if k.rsplit("/", 1)[-1].endswith("rgb") or k in IMAGE_PREFERENCE]
         if camera is not None:
             if camera not in self.obs:
-                raise DemoFormatError(
-                    f"demo {self.demo_id!r} has no camera {camera!r}; image keys: {rgb}"
-                )
+                raise DemoFormatError(f"demo {self.demo_id!r} has no camera {camera!r}; image keys: {rgb}")
             return self.obs[camera]
         for key in IMAGE_PREFERENCE:
             if key in self.obs:

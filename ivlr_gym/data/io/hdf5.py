@@ -93,9 +93,7 @@ def write_demos(
         if "data" in f and not isinstance(f["data"], h5py.Group):
             raise DemoFormatError(f"{path}: 'data' is not a group; not a LIBERO/robomimic file")
         if "data" not in f and any(k.startswith("traj_") for k in f):
-            raise DemoFormatError(
-                f"{path} is a ManiSkill3 trajectory file; write LIBERO-layout demos to a new file"
-            )
+            raise DemoFormatError(f"{path} is a ManiSkill3 trajectory file; write LIBERO-layout demos to a new file")
         data = f.require_group("data")
         for name in [n for n in data if n.startswith(_PARTIAL)]:
             del data[name]
@@ -103,9 +101,7 @@ def write_demos(
         shape = _file_shape(data, present) if present else None
         for demo in demos:
             if not isinstance(demo, Demo):
-                raise DemoFormatError(
-                    f"{path}: write_demos takes Demo objects, got {type(demo).__name__}"
-                )
+                raise DemoFormatError(f"{path}: write_demos takes Demo objects, got {type(demo).__name__}")
             if demo.demo_id in present:
                 continue
             shape = _check_shape(shape, _demo_shape(demo), path, demo.demo_id)
