@@ -117,7 +117,7 @@ def _fixture_defaults(inner) -> list[tuple[int, np.ndarray, np.ndarray]]:
 
 class LiberoEnv(SuiteEnv):
     """One LIBERO suite; every task of it, official init states and fixture placements, the
-    suite's step budget (``image_convention``, ``fixtures``: see the module docstring)."""
+    suite's step budget (``image_convention``, ``fixtures``, ``init_states``: see the module docstring)."""
 
     has_wrist = True
     has_grasp_metric = True
