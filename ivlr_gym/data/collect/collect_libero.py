@@ -163,7 +163,9 @@ def _worker_init(env_kwargs: dict[str, Any], threads: int) -> None:
 
 def _render_chunk(task_id: int, states: np.ndarray, seed: int | None = None) -> dict[str, np.ndarray]:
     env = _WORKER_ENV
-    if env._sim_task != task_id or seed is not None:  # a sampled start: its seed places the fixtures
+    placed = env.episode  # the reset the worker's fixtures come from (None before the first)
+    if env._sim_task != task_id or (seed is not None and (placed is None or placed.seed != seed)):
+        # a sampled start's seed places its fixtures: reset once per demo, not once per chunk
         env.reset(seed=seed, options={"task_id": int(task_id), "episode": 0})
     frames = [env.render_state(s) for s in states]
     return {k: np.stack([f[k] for f in frames]) for k in frames[0]}
