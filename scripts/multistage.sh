@@ -47,8 +47,7 @@ train no_trace > "$OUT.no_trace.log" 2>&1
 wait $first
 
 for variant in full no_trace; do  # the first seed's last checkpoint ships
-  model=$($BIN/python -c "import sys; from ivlr_gym.training.checkpoint import resolve_model_dir; print(resolve_model_dir(sys.argv[1]))" "$OUT/$variant/seed${SEEDS%%,*}")
-  rm -rf "${SHIP:?}/$variant" && mkdir -p "$SHIP" && cp -rL "$model" "$SHIP/$variant"
+  PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed${SEEDS%%,*}" "$SHIP/$variant"
 done
 
 $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --checkpoint "$SHIP/no_trace" \

@@ -29,11 +29,7 @@ COMPARE=()
 for variant in $VARIANTS; do
   .venv/bin/ivlr-gym train --config "configs/${TASK}_tiny.yaml" --set data.demos="$DEMOS" \
     --set model.variant="$variant" --set out_dir="runs/$TASK/$variant" --seeds "$SEEDS" --resume --no-progress
-  # the model the run stands for (its eval.select: the last checkpoint in the shipped configs)
-  model=$(.venv/bin/python -c "import sys; from ivlr_gym.training.checkpoint import resolve_model_dir; print(resolve_model_dir(sys.argv[1]))" "runs/$TASK/$variant/seed$FIRST_SEED")
-  rm -rf "$SHIP/$variant"
-  mkdir -p "$SHIP"
-  cp -rL "$model" "$SHIP/$variant"
+  bash scripts/ship_checkpoint.sh "runs/$TASK/$variant/seed$FIRST_SEED" "$SHIP/$variant"
   COMPARE+=(--checkpoint "runs/$TASK/$variant")  # a replicate folder: one row per variant over all SEEDS
 done
 .venv/bin/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" \
