@@ -6,8 +6,10 @@
 # the same EPISODES episodes (seed 0, never used in training), the full ones on their own trace
 # (scored against the oracle's) and on the oracle trace; the expert and random give the ceiling
 # and floor on those episodes. Hours on two cores; each step resumes where it stopped.
-#   bash scripts/gap_experiment.sh                      # 3 seeds, 600 steps, 30 episodes
-#   SEEDS=0 STEPS=300 EPISODES=5 bash scripts/gap_experiment.sh
+# Two of item 4's switches ride on the same recipe, seeds, demos and codec (SWITCHES=0 skips them):
+# (a) trace noise at the sampled keyframes' measured error, (c) heavier keyframe dropout.
+#   bash scripts/gap_experiment.sh                      # 3 seeds, 600 steps, 30 episodes (oracle: 20)
+#   SEEDS=0 STEPS=300 EPISODES=5 SWITCHES=0 bash scripts/gap_experiment.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -17,9 +19,17 @@ DEMOS=demos/pushcube/pushcube_64.hdf5
 SEEDS=${SEEDS:-0,1,2}
 STEPS=${STEPS:-600}
 EPISODES=${EPISODES:-30}
+ORACLE_EPISODES=${ORACLE_EPISODES:-20}
+SWITCHES=${SWITCHES:-1}
 OUT=${OUT:-runs/gap}
 mkdir -p "$OUT"
 SELF_KF=(--set self_keyframes.fraction=0.5 --set self_keyframes.start=250 --set self_keyframes.every=150)
+# (a) σ ~ U(0, 1.2) on half the keyframes: E[σ²] = 0.48, the latent MSE of the keyframes the
+# 600-step models sample (0.54-0.69), against 0.08 at the default 0.5
+NOISE=(--set augment.trace_noise_std=1.2)
+# (c) a masked row (half of them) drops each keyframe with 0.8 instead of 0.3: 40 % of the
+# action rows' keyframes gone instead of 15 %, the captions masked as before
+KFDROP=(--set augment.keyframe_mask_rate=0.8)
 
 $BIN/ivlr-gym collect --env IVLR-ManiSkill-PushCube-v0 -n 94 --seed 1 --image-size 64 --out "$DEMOS" --no-progress
 [ -f "$(dirname "$DEMOS")/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS"
@@ -30,16 +40,23 @@ train() {  # variant, out folder, extra overrides...
     --set model.variant="$variant" --set out_dir="$out" --set max_steps="$STEPS" --set save_every=100 \
     --set eval.env=null --seeds "$SEEDS" --resume --no-progress "$@"
 }
-# The first run fits the codec and caches the latents; the second starts once they exist.
-train full "$OUT/full_selfkf" "${SELF_KF[@]}" > "$OUT.full_selfkf.log" 2>&1 &
+# Two lanes, one per core. The first run fits the codec and caches the latents; the second lane
+# starts once they exist. Each switch trains after its lane's baseline.
+(
+  train full "$OUT/full_selfkf" "${SELF_KF[@]}" > "$OUT.full_selfkf.log" 2>&1
+  [ "$SWITCHES" = 0 ] || train full "$OUT/full_selfkf_noise" "${SELF_KF[@]}" "${NOISE[@]}" > "$OUT.full_selfkf_noise.log" 2>&1
+) &
 first=$!
 until compgen -G "$OUT/full_selfkf/seed*/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
 train no_trace "$OUT/no_trace" > "$OUT.no_trace.log" 2>&1
+[ "$SWITCHES" = 0 ] || train full "$OUT/full_selfkf_kfdrop" "${SELF_KF[@]}" "${KFDROP[@]}" > "$OUT.full_selfkf_kfdrop.log" 2>&1
 wait $first
 
+SWITCH_ROWS=()
+[ "$SWITCHES" = 0 ] || SWITCH_ROWS=(--checkpoint "$OUT/full_selfkf_noise" --checkpoint "$OUT/full_selfkf_kfdrop")
 # One grid: the shipped checkpoints (the earlier recipe, one seed) first, so their cells keep
 # their folders; then each replicate folder as one row group; expert and random rows; the base
 # protocol and the oracle-trace ceiling; Table 3 carries both columns.
 $BIN/python examples/compare_baselines.py --checkpoint checkpoints/pushcube/full --checkpoint checkpoints/pushcube/no_trace \
-  --checkpoint "$OUT/full_selfkf" --checkpoint "$OUT/no_trace" --env-kwarg image_size=64 \
-  --settings base,oracle_trace --episodes "$EPISODES" --out "$OUT/compare" --no-progress
+  --checkpoint "$OUT/full_selfkf" --checkpoint "$OUT/no_trace" "${SWITCH_ROWS[@]}" --env-kwarg image_size=64 \
+  --settings base,oracle_trace --episodes "$EPISODES" --oracle-episodes "$ORACLE_EPISODES" --out "$OUT/compare" --no-progress
