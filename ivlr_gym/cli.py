@@ -75,9 +75,14 @@ LOOKS_LIKE_JSON = re.compile(r"^\s*([\[{\"]|[-+]?\.?\d)")
 """A value that starts like a JSON number, list, object or string: it must parse as one."""
 
 
+PYTHON_CONSTANTS = {"True": True, "False": False, "None": None}
+"""Spellings a Python user types for ``--env-kwarg wrist=False``, read as the constants."""
+
+
 def parse_env_kwargs(pairs: Sequence[str] | None, flag: str = "--env-kwarg") -> dict[str, Any]:
     """``["task_id=3", "image_size=224", "stage=stand-in"]`` → {"task_id": 3, "image_size": 224,
-    "stage": "stand-in"}: JSON values; a bare word is a string. A value that starts like a number,
+    "stage": "stand-in"}: JSON values; Python's ``True``/``False``/``None`` as JSON's; any other
+    bare word is a string. A value that starts like a number,
     list, object or quoted string but is not valid JSON (``0,5``, ``[64``, ``1e``) is an error —
     never silently a string."""
     import json
@@ -87,6 +92,9 @@ def parse_env_kwargs(pairs: Sequence[str] | None, flag: str = "--env-kwarg") -> 
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise SystemExit(f"{flag} expects key=value, got {pair!r}")
+        if value in PYTHON_CONSTANTS:
+            out[key] = PYTHON_CONSTANTS[value]
+            continue
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError as exc:

@@ -187,6 +187,14 @@ def test_cli_kwarg_that_is_not_valid_json_is_an_error(value):
     assert parse_env_kwargs(["stage=stand-in", "image_size=64"]) == {"stage": "stand-in", "image_size": 64}
 
 
+def test_cli_kwarg_reads_python_and_json_constants_alike():
+    from ivlr_gym.cli import parse_env_kwargs
+
+    python = parse_env_kwargs(["wrist=False", "low_poly_housing=True", "step_budget=None"])
+    assert python == parse_env_kwargs(["wrist=false", "low_poly_housing=true", "step_budget=null"])
+    assert python == {"wrist": False, "low_poly_housing": True, "step_budget": None}
+
+
 def test_cli_reports_the_bad_kwarg_in_one_line(capsys):
     from ivlr_gym.cli import main
 

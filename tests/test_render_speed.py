@@ -1,7 +1,8 @@
 """The ManiSkill adapter's render (wrist camera drawn without its own housing, no depth
 read-back) gives frames bit-identical to ManiSkill's own ``_get_obs_sensor_data``, at every step
-of an episode, and rendering never changes an episode: the same seed and actions give the same
-states with images on every step as with none."""
+of an episode, with ``low_poly_housing=False``; with the decimated housing (the default) only a
+few third-person pixels differ. Rendering never changes an episode: the same seed and actions
+give the same states with images on every step as with none."""
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +14,7 @@ from ivlr_gym.envs.maniskill import to_numpy
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("IVLR-ManiSkill-PushCube-v0", image_size=64)
+    e = gym.make("IVLR-ManiSkill-PushCube-v0", image_size=64, low_poly_housing=False)
     yield e
     e.close()
 
@@ -57,3 +58,28 @@ def test_rendering_does_not_change_the_episode(env):
 
     with_images, without = states(True), states(False)
     assert all(np.array_equal(a, b) for a, b in zip(with_images, without))
+
+
+def test_low_poly_housing_changes_a_few_third_person_pixels_only(env):
+    """The decimated housing (≈ 3 % of its triangles) moves a handful of the third-person
+    camera's edge pixels; the wrist frame stays bit-identical, and the copy stays invisible to
+    ManiSkill's own sensor path."""
+    base = env.unwrapped
+    rng = np.random.default_rng(2)
+    env.reset(seed=4)
+    base.low_poly_housing = True
+    try:
+        for t in range(5):
+            ref = _reference_frames(base)
+            new = base._render()
+            assert np.array_equal(new["wrist_image"], ref["wrist_image"]), t
+            changed = int((new["image"] != ref["image"]).any(-1).sum())
+            assert changed <= 0.01 * 64 * 64, (t, changed)
+            assert all(np.array_equal(a, ref[k]) for k, a in _reference_frames(base).items())
+            env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+        (copy,) = base._low_poly_housing()
+        ((housing, _),) = base._wrist_housing()
+        count = lambda body: sum(len(p.triangles) for s in body.render_shapes for p in s.parts)  # noqa: E731
+        assert copy.visibility == 0.0 and count(copy) < 0.05 * count(housing)
+    finally:
+        base.low_poly_housing = False

@@ -215,14 +215,15 @@ def profile_maniskill_render(image_size: int = 64, repeats: int = 10, wrist: boo
     """One render of both PushCube cameras, stage by stage (SAPIEN 3.0): ``scene.update_render``
     (pose sync into the render scene), each camera's ``take_picture`` (the Vulkan draw on
     lavapipe) with and without the wrist camera's housing mesh, ``get_picture`` (read-back to a
-    tensor) and the conversion to numpy; the adapter's whole render against ManiSkill's own
-    sensor path, the triangles drawn, and a state-only step."""
+    tensor) and the conversion to numpy; the adapter's whole render, exact
+    (``low_poly_housing=False``) and with the decimated housing (the default), each against
+    ManiSkill's own sensor path in ABBA pairs; the triangles drawn, and a state-only step."""
     import gymnasium as gym
 
     from ivlr_gym.registration import register_envs
 
     register_envs()
-    env = gym.make("IVLR-ManiSkill-PushCube-v0", image_size=image_size, wrist=wrist)
+    env = gym.make("IVLR-ManiSkill-PushCube-v0", image_size=image_size, wrist=wrist, low_poly_housing=False)
     env.reset(seed=0)
     base = env.unwrapped
     ms = base.backend
@@ -237,6 +238,19 @@ def profile_maniskill_render(image_size: int = 64, repeats: int = 10, wrist: boo
     per = lambda fn: lambda: _median_ms(fn, 2) / 1e3  # noqa: E731
     old, new, ratio = paired(per(ms._get_obs_sensor_data), per(base._render), pairs=max(2, repeats // 2))
     out.update(maniskill_sensor_path_ms=1e3 * old, adapter_render_ms=1e3 * new, adapter_vs_maniskill_ratio=ratio)
+
+    def low_poly_render():
+        base.low_poly_housing = True
+        try:
+            return base._render()
+        finally:
+            base.low_poly_housing = False
+
+    low_poly_render()  # the decimation (or cache read) and the copy's first upload, untimed
+    old, new, ratio = paired(per(ms._get_obs_sensor_data), per(low_poly_render), pairs=max(2, repeats // 2))
+    out.update(
+        low_poly_maniskill_sensor_path_ms=1e3 * old, low_poly_render_ms=1e3 * new, low_poly_vs_maniskill_ratio=ratio
+    )
     out["update_render_ms"] = _median_ms(
         lambda: scene.update_render(update_sensors=True, update_human_render_cameras=False), repeats
     )
@@ -260,9 +274,11 @@ def profile_maniskill_render(image_size: int = 64, repeats: int = 10, wrist: boo
     for sub in scene.sub_scenes:
         for body in sub.render_system.render_bodies:
             name = body.entity.name if body.entity is not None else "?"
+            name = body.name if body.name == base.LOW_POLY_NAME else name
             tris[name] = tris.get(name, 0) + sum(
                 len(p.get_triangles()) for s in body.render_shapes for p in getattr(s, "parts", [])
             )
+    out["low_poly_housing_triangles_k"] = tris.pop(base.LOW_POLY_NAME, 0) / 1e3
     out["scene_triangles_k"] = sum(tris.values()) / 1e3
     out["housing_triangles_k"] = tris.get(base.WRIST_MOUNT_HIDDEN, 0) / 1e3
     shader = cams[0].config.shader_config

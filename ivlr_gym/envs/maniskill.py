@@ -24,6 +24,7 @@ camera frames are captured only when the observation is requested
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Any
 
@@ -31,6 +32,7 @@ import numpy as np
 
 from ivlr_gym.contract import axis_angle_to_euler_xyz, quat_to_axis_angle
 from ivlr_gym.envs.base import EpisodeSpec, ObjectLayout, SuiteEnv
+from ivlr_gym.envs.low_poly import FlatMesh, low_poly
 from ivlr_gym.envs.renderers import vulkan_error
 
 INSTRUCTIONS = {
@@ -88,6 +90,12 @@ def to_numpy(x: Any) -> np.ndarray:
 
 _SAPIEN_PID: int | None = None
 """The process that created a SAPIEN scene here (a fork of it inherits that state)."""
+
+
+@functools.lru_cache(maxsize=4)
+def _low_poly_mesh(filename: str) -> FlatMesh:
+    """One decimation (or cache read) per mesh file and process: every reset rebuilds the scene."""
+    return low_poly(filename)
 
 
 def check_not_forked_from_sapien() -> None:
@@ -152,16 +160,21 @@ class ManiSkillEnv(SuiteEnv):
         deterministic_reset: bool = True,
         instruction: str | None = None,
         success_rule: str | None = None,
+        low_poly_housing: bool = True,
         **backend_kwargs: Any,
     ) -> None:
         """``instruction``: the task's language instruction (required for a task outside
         :data:`INSTRUCTIONS`: a task id is not an instruction a language-conditioned policy
-        was trained on)."""
+        was trained on). ``low_poly_housing`` (default): the third-person camera draws the wrist
+        camera's housing as a decimated copy (:mod:`ivlr_gym.envs.low_poly`): that draw ≈ 3×
+        faster on lavapipe, a few of its 64 px frame's pixels different from ManiSkill's own
+        (docs/suites.md); ``False`` gives ManiSkill's frames bit for bit."""
         if instruction is None and task not in INSTRUCTIONS:
             raise ValueError(f"no instruction known for ManiSkill task {task!r}; pass instruction='...' to gym.make")
         self._task_instruction = instruction or INSTRUCTIONS.get(task, "")
         self.backend_id = task
         self.deterministic_reset = deterministic_reset
+        self.low_poly_housing = bool(low_poly_housing) and wrist  # the housing comes with the wrist camera
         self.suite = f"ManiSkill-{task.split('-v')[0]}"
         self.has_wrist = wrist
         budget = step_budget or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
@@ -260,26 +273,35 @@ class ManiSkillEnv(SuiteEnv):
     """The wrist camera's own housing (``panda_wristcam``): 425 k of the scene's 582 k triangles,
     rigidly behind that camera's lens, so it never shows in the wrist frame — hidden while the
     wrist camera draws (frames bit-identical, ``tests/test_render_speed.py``), ≈ 60 % of that
-    camera's cost on lavapipe. The third-person camera sees it and draws it."""
+    camera's cost on lavapipe. The third-person camera sees it and draws it, or with
+    ``low_poly_housing`` draws its decimated copy (:data:`LOW_POLY_NAME`) instead."""
+    LOW_POLY_NAME = "ivlr_low_poly_housing"
+    """Name of the render body that holds the housing's decimated copy (invisible but to the
+    third-person camera's draw, so ManiSkill's own sensor and video paths never see it)."""
 
     def _render(self) -> dict[str, np.ndarray]:
         """ManiSkill's ``_get_obs_sensor_data`` for the cameras the obs holds, the same calls in
         the same order (one scene update, each camera's picture, its texture transform), except
-        that the wrist camera draws without its own housing (:attr:`WRIST_MOUNT_HIDDEN`)."""
+        that the wrist camera draws without its own housing (:attr:`WRIST_MOUNT_HIDDEN`), and with
+        ``low_poly_housing`` the third-person camera draws the housing's decimated copy."""
         ms = self._ms
         for obj in ms._hidden_objects:
             obj.hide_visual()
         ms.scene.update_render(update_sensors=True, update_human_render_cameras=False)
         wanted = {key: ms.scene.sensors[cam] for key, cam in self.camera_keys.items() if key in self._image_keys()}
         for key, sensor in wanted.items():
-            hidden = self._wrist_housing() if key == "wrist_image" else []
+            hidden, shown = self._housing_swap(key)
             for body, _ in hidden:
                 body.visibility = 0.0
+            for body in shown:
+                body.visibility = 1.0
             try:
                 sensor.capture()  # records the draw with the visibility of now
             finally:
                 for body, visibility in hidden:
                     body.visibility = visibility
+                for body in shown:
+                    body.visibility = 0.0
         frames = {}
         for key, sensor in wanted.items():
             rgb = sensor.get_obs(depth=False, position=False, segmentation=False)["rgb"]  # no depth read-back
@@ -290,19 +312,58 @@ class ManiSkillEnv(SuiteEnv):
             torch.cuda.synchronize()
         return frames
 
+    def _housing_swap(self, key: str) -> tuple[list[tuple[Any, float]], list[Any]]:
+        """What camera ``key`` draws differently from ManiSkill: (bodies hidden with their
+        visibility, bodies shown) — the wrist camera hides the housing; with ``low_poly_housing``
+        the third-person camera swaps it for the decimated copy."""
+        if key == "wrist_image":
+            return self._wrist_housing(), []
+        if key == "image" and self.low_poly_housing:
+            housing = self._wrist_housing()
+            return housing, self._low_poly_housing() if housing else []
+        return [], []
+
+    def _housing_entities(self) -> list[Any]:
+        """The :attr:`WRIST_MOUNT_HIDDEN` entities of the current scene (rebuilt by every
+        deterministic reset, so looked up per render: a few µs)."""
+        return [e for sub in self._ms.scene.sub_scenes for e in sub.entities if e.name == self.WRIST_MOUNT_HIDDEN]
+
     def _wrist_housing(self) -> list[tuple[Any, float]]:
-        """(body, visibility) of the visible render bodies of :attr:`WRIST_MOUNT_HIDDEN` in the current
-        scene (rebuilt by every deterministic reset, so looked up per render: a few µs)."""
+        """(body, visibility) of the visible render bodies of :attr:`WRIST_MOUNT_HIDDEN` (not
+        its decimated copy)."""
         import sapien
 
         bodies = []
-        for sub in self._ms.scene.sub_scenes:
-            for entity in sub.entities:
-                if entity.name == self.WRIST_MOUNT_HIDDEN:
-                    body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
-                    if body is not None and body.visibility > 0:
+        for entity in self._housing_entities():
+            for body in entity.components:
+                if isinstance(body, sapien.render.RenderBodyComponent) and body.name != self.LOW_POLY_NAME:
+                    if body.visibility > 0:
                         bodies.append((body, body.visibility))
         return bodies
+
+    def _low_poly_housing(self) -> list[Any]:
+        """The decimated copy of each housing, attached to the housing's entity (so it moves
+        with the wrist) the first time a scene needs it, invisible outside the third-person draw."""
+        import sapien
+
+        copies = []
+        for entity in self._housing_entities():
+            bodies = [c for c in entity.components if isinstance(c, sapien.render.RenderBodyComponent)]
+            copy = next((b for b in bodies if b.name == self.LOW_POLY_NAME), None)
+            if copy is None:
+                copy = sapien.render.RenderBodyComponent()
+                copy.name = self.LOW_POLY_NAME
+                for shape in bodies[0].render_shapes:
+                    mesh = _low_poly_mesh(shape.filename)
+                    small = sapien.render.RenderShapeTriangleMesh(
+                        mesh.vertices, mesh.triangles, mesh.normals, mesh.uvs, shape.material
+                    )
+                    small.local_pose, small.scale = shape.local_pose, shape.scale
+                    copy.attach(small)
+                entity.add_component(copy)
+                copy.visibility = 0.0
+            copies.append(copy)
+        return copies
 
     def _success(self) -> bool:
         return to_bool(self._info_raw.get("success", False))

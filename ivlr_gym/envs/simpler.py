@@ -290,6 +290,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
             task_id,
             image_size,
             wrist=False,
+            low_poly_housing=False,  # the WidowX carries no wrist-camera housing
             step_budget=step_budget or budget,
             render_mode=render_mode,
             instruction=instruction,

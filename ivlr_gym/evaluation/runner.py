@@ -213,7 +213,8 @@ class _Writer:
 def evaluation_identity(env: gym.Env, env_id: str, policy: Any, config: EvalConfig) -> dict[str, Any]:
     """What must match for two runs to share an out_dir: env id and its plain make kwargs,
     policy name and checkpoint (when the policy has one), the config's base seed and every
-    stress wrapper with all its parameters, and the env's success rule when it is not ``first``.
+    stress wrapper with all its parameters, the env's success rule when it is not ``first``, and
+    ManiSkill's ``low_poly_housing`` when on (its third-person frames differ in a few pixels).
     The other config fields (episodes, tasks, shard, workers...) choose which episodes run, not
     what an episode is. Field names and values are those of every ``config.json`` written so far."""
     kwargs = {}
@@ -232,6 +233,8 @@ def evaluation_identity(env: gym.Env, env_id: str, policy: Any, config: EvalConf
     settings = policy_settings(policy)
     if settings:  # evaluations before the field existed all ran policies with their defaults
         identity["policy_settings"] = settings
+    if getattr(env.unwrapped, "low_poly_housing", False):  # evaluations before it all drew the full mesh
+        identity["low_poly_housing"] = True
     rule = getattr(env.unwrapped, "success_rule", "first")
     if rule != "first":  # evaluations before the rule existed all ended at the first success
         identity["success_rule"] = rule

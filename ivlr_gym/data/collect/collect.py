@@ -280,6 +280,7 @@ def collect_maniskill(
                     "collector": COLLECTOR,
                     "image_size": int(image_size),
                     "wrist": bool(wrist),
+                    "low_poly_housing": bool(env.unwrapped.low_poly_housing),
                     "backend_id": env.unwrapped.backend_id,
                 }
                 write_demos(out_path, [demo])
