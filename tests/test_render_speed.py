@@ -10,6 +10,9 @@ import pytest
 
 import ivlr_gym  # noqa: F401
 from ivlr_gym.envs.maniskill import to_numpy
+from ivlr_gym.evaluation import EvalConfig
+from ivlr_gym.evaluation.runner import evaluation_identity
+from policies import RandomPolicy
 
 
 @pytest.fixture(scope="module")
@@ -81,5 +84,9 @@ def test_low_poly_housing_changes_a_few_third_person_pixels_only(env):
         ((housing, _),) = base._wrist_housing()
         count = lambda body: sum(len(p.triangles) for s in body.render_shapes for p in s.parts)  # noqa: E731
         assert copy.visibility == 0.0 and count(copy) < 0.05 * count(housing)
+        on = evaluation_identity(env, "IVLR-ManiSkill-PushCube-v0", RandomPolicy(), EvalConfig())
+        base.low_poly_housing = False
+        off = evaluation_identity(env, "IVLR-ManiSkill-PushCube-v0", RandomPolicy(), EvalConfig())
+        assert on.get("low_poly_housing") is True and "low_poly_housing" not in off  # never resumes into exact frames
     finally:
         base.low_poly_housing = False
