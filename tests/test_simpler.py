@@ -90,6 +90,11 @@ def test_sink_task_has_no_stand_in(tmp_path):
         gym.make("IVLR-SimplerWidowX-Carrot-v0", stage="flat", asset_dir=tmp_path)
 
 
+def test_panda_only_option_is_named():
+    with pytest.raises(ValueError, match="low_poly_housing is a ManiSkill Panda option"):
+        gym.make("IVLR-SimplerWidowX-Carrot-v0", low_poly_housing=True)
+
+
 def test_asset_folder_comes_from_the_kwarg_then_ms_asset_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("MS_ASSET_DIR", str(tmp_path / "env"))
     assert simpler.asset_root() == tmp_path / "env"

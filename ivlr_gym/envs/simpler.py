@@ -280,6 +280,11 @@ class SimplerWidowXEnv(ManiSkillEnv):
     ) -> None:
         if task not in SIMPLER_TASKS:
             raise ValueError(f"unknown SimplerEnv-WidowX task {task!r}; known: {sorted(SIMPLER_TASKS)}")
+        if "low_poly_housing" in backend_kwargs:
+            raise ValueError(
+                "low_poly_housing is a ManiSkill Panda option (its wrist-camera housing); the "
+                "SimplerEnv-WidowX twins have no such mesh: leave it out of gym.make"
+            )
         backend_id, instruction, budget = SIMPLER_TASKS[task]
         check_assets(asset_paths(asset_dir))
         check_stage(task, stage, asset_dir)
