@@ -100,8 +100,11 @@ def test_rotation_action_turns_hand_about_commanded_axis(stackcube_env):
 
 
 def test_episode_depends_on_its_seed_alone(stackcube_env):
-    """Same seed + actions → same trajectory, whatever ran before (PhysX caches are rebuilt)."""
+    """Same seed + actions → same trajectory, whatever ran before (PhysX caches are rebuilt),
+    over rebuilds with and without ManiSkill's forced garbage collection."""
     base = stackcube_env.unwrapped
+    base.FULL_GC_EVERY = 2  # an instance attribute: this env only
+    rebuilds = getattr(base, "_rebuilds", 0)
     actions = np.random.default_rng(3).uniform(-0.5, 0.5, (25, 7)).astype(np.float32)
 
     def rollout(seed):
@@ -113,7 +116,10 @@ def test_episode_depends_on_its_seed_alone(stackcube_env):
 
     first = rollout(11)
     rollout(12)
+    rollout(13)
     again = rollout(11)
+    del base.FULL_GC_EVERY
+    assert base._rebuilds - rebuilds == 4
     np.testing.assert_array_equal(first[0], again[0])
     np.testing.assert_array_equal(first[1], again[1])
 

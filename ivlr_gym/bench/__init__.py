@@ -65,9 +65,10 @@ def main(what: str, args: Any) -> int:
         return 0
     if what != "env":
         raise SystemExit(f"unknown benchmark {what!r}")
-    from ivlr_gym.bench.env import bench_overhead, bench_parallel, bench_render_on_demand
+    from ivlr_gym.bench.env import bench_overhead, bench_parallel, bench_render_on_demand, bench_reset
 
     rows: list[tuple[str, dict[str, float]]] = []
+    rows.append(("deterministic reset ManiSkill PushCube, policy loaded (gc every 8th vs each)", bench_reset()))
     rows.append(
         (
             "overhead ManiSkill StackCube (state)",

@@ -97,6 +97,32 @@ def bench_render_on_demand(steps: int, every: int = 8) -> dict[str, float]:
     return {"steps_per_s_every_step": every_step, f"steps_per_s_every_{every}": sparse, "ratio": ratio}
 
 
+def bench_reset(pairs: int = 6, resets: int = 8) -> dict[str, float]:
+    """The deterministic ManiSkill reset (scene rebuilt) of PushCube, both 64 px cameras, in a
+    process that holds a trained policy (an evaluation's heap): ManiSkill's forced full
+    ``gc.collect()`` on every rebuild vs on every 8th (the adapter's default on a CPU renderer)."""
+    import gymnasium as gym
+
+    from ivlr_gym.bench.evaluation import DEFAULT_CHECKPOINT
+    from policies.ivlr import IVLRPolicy
+
+    policy = IVLRPolicy.from_pretrained(DEFAULT_CHECKPOINT)  # noqa: F841  (its tensors and modules are the heap)
+    env = gym.make("IVLR-ManiSkill-PushCube-v0", image_size=64)
+    base = env.unwrapped
+    env.reset(seed=0)
+
+    def block(every: int) -> float:
+        base.FULL_GC_EVERY = every
+        start = time.perf_counter()
+        for seed in range(resets):
+            env.reset(seed=seed)
+        return (time.perf_counter() - start) / resets
+
+    forced, amortised, ratio = paired(lambda: block(1), lambda: block(8), pairs)
+    env.close()
+    return {"forced_gc_ms": 1e3 * forced, "gc_every_8th_ms": 1e3 * amortised, "ratio": ratio}
+
+
 def bench_parallel(episodes: int) -> dict[str, float]:
     """Episodes/hour of evaluate() on state-only ManiSkill PickCube with 1 and 2 workers.
 

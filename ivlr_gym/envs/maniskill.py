@@ -24,7 +24,9 @@ camera frames are captured only when the observation is requested
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import gc
 import os
 from typing import Any
 
@@ -90,6 +92,21 @@ def to_numpy(x: Any) -> np.ndarray:
 
 _SAPIEN_PID: int | None = None
 """The process that created a SAPIEN scene here (a fork of it inherits that state)."""
+
+
+class _NoForcedCollect:
+    """The ``gc`` module as ManiSkill's ``_clear`` sees it during a rebuild that skips its
+    forced full collection (:meth:`ManiSkillEnv._scene_rebuild`)."""
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(gc, name)
+
+    @staticmethod
+    def collect(generation: int = 2) -> int:
+        return 0
+
+
+_NO_FORCED_COLLECT = _NoForcedCollect()
 
 
 @functools.lru_cache(maxsize=4)
@@ -251,13 +268,43 @@ class ManiSkillEnv(SuiteEnv):
 
     # ---- hooks --------------------------------------------------------------------------
     def _reset_backend(self, episode: EpisodeSpec) -> None:
-        self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed, options=self._reset_options())
+        with self._scene_rebuild():
+            self._obs_raw, self._info_raw = self._ms.reset(seed=episode.seed, options=self._reset_options())
         self.has_grasp_metric = bool(grasp_keys(self._info_raw))
+
+    FULL_GC_EVERY = 8
+    """With a CPU render device, ManiSkill's forced ``gc.collect()`` runs on every 8th scene
+    rebuild only (:meth:`_scene_rebuild`)."""
+
+    @contextlib.contextmanager
+    def _scene_rebuild(self):
+        """Around a reset that rebuilds the scene: ManiSkill's ``_clear`` forces a full
+        ``gc.collect()`` to hand CUDA memory back at once — on a CPU render device over the whole
+        heap of an evaluation process (torch, the policy) for ≈ 60 % of the reset's time and no
+        memory that Python's own collections would not free. With a CPU render device it runs on
+        every :attr:`FULL_GC_EVERY`-th rebuild here (the old scenes, ≈ 4 MB each, wait at most that
+        long); on CUDA, or with ``deterministic_reset=False``, it stays as ManiSkill has it.
+        Garbage collection never touches the simulation, so episodes are unchanged."""
+        import mani_skill.envs.sapien_env as sapien_env
+
+        ms = self._ms
+        if not self.deterministic_reset or ms.backend.render_device.is_cuda():
+            yield
+            return
+        self._rebuilds = getattr(self, "_rebuilds", 0) + 1
+        full = self._rebuilds % self.FULL_GC_EVERY == 0
+        real = sapien_env.gc
+        sapien_env.gc = real if full else _NO_FORCED_COLLECT
+        try:
+            yield
+        finally:
+            sapien_env.gc = real
 
     def _reset_options(self, **extra: Any) -> dict[str, Any]:
         """PhysX keeps contact/solver caches across plain resets, so the same seed and actions
-        drift by ~0.5 mm depending on earlier episodes; rebuilding the scene (≈ 0.16 s here)
-        makes an episode depend on its seed alone. ``deterministic_reset=False`` skips it."""
+        drift by ~0.5 mm depending on earlier episodes; rebuilding the scene (≈ 0.1–0.2 s here,
+        :meth:`_scene_rebuild`) makes an episode depend on its seed alone.
+        ``deterministic_reset=False`` skips it."""
         return {"reconfigure": True, **extra} if self.deterministic_reset else dict(extra)
 
     def _backend_step(self, action: np.ndarray) -> None:

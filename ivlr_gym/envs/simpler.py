@@ -334,7 +334,7 @@ class SimplerWidowXEnv(ManiSkillEnv):
         # Bridge twins enumerate their official setups by episode_id (object positions ×
         # orientations); without it ManiSkill draws random ones and 24 trials repeat some.
         backend = self._ms
-        with bound_assets(self.asset_root):
+        with bound_assets(self.asset_root), self._scene_rebuild():
             self._obs_raw, self._info_raw = backend.reset(
                 seed=episode.seed, options=self._reset_options(episode_id=episode.episode)
             )
