@@ -280,7 +280,7 @@ class ManiSkillEnv(SuiteEnv):
     def _scene_rebuild(self):
         """Around a reset that rebuilds the scene: ManiSkill's ``_clear`` forces a full
         ``gc.collect()`` to hand CUDA memory back at once — on a CPU render device over the whole
-        heap of an evaluation process (torch, the policy) for ≈ 60 % of the reset's time and no
+        heap of an evaluation process (torch, the policy) for 60–75 % of the reset's time and no
         memory that Python's own collections would not free. With a CPU render device it runs on
         every :attr:`FULL_GC_EVERY`-th rebuild here (the old scenes, ≈ 4 MB each, wait at most that
         long); on CUDA, or with ``deterministic_reset=False``, it stays as ManiSkill has it.
