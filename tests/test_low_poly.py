@@ -38,3 +38,12 @@ def test_cached_after_the_first_call_and_remade_when_broken(sphere, monkeypatch)
 def test_missing_mesh_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere.stl"):
         lp.low_poly(tmp_path / "nowhere.stl")
+
+
+def test_an_unwritable_cache_still_gives_the_mesh_and_says_so(sphere, tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the cache folder would go")
+    monkeypatch.setenv("IVLR_CACHE", str(blocker))
+    with pytest.warns(UserWarning, match="IVLR_CACHE"):
+        mesh = lp.low_poly(sphere, faces=500)
+    assert len(mesh.triangles) <= 1000

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,10 +58,15 @@ def low_poly(source: str | os.PathLike, faces: int = LOW_POLY_FACES) -> FlatMesh
         except (OSError, ValueError, KeyError):
             pass  # a broken cache file is made again below
     mesh = _decimate(source, faces)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, vertices=mesh.vertices, triangles=mesh.triangles, normals=mesh.normals)
-    os.replace(tmp, path)  # atomic: parallel evaluation workers never read a half-written file
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, vertices=mesh.vertices, triangles=mesh.triangles, normals=mesh.normals)
+        os.replace(tmp, path)  # atomic: parallel evaluation workers never read a half-written file
+    except OSError as exc:  # a read-only home: the mesh is still right, only made again next time
+        warnings.warn(
+            f"could not cache the low-poly mesh in {path.parent} ({exc}); set IVLR_CACHE to a writable folder"
+        )
     return mesh
 
 
