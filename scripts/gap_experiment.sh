@@ -10,6 +10,9 @@
 # (a) trace noise at the sampled keyframes' measured error, (c) heavier keyframe dropout.
 #   bash scripts/gap_experiment.sh                      # 3 seeds, 600 steps, 30 episodes (oracle: 20)
 #   SEEDS=0 STEPS=300 EPISODES=5 SWITCHES=0 bash scripts/gap_experiment.sh
+# The committed tables (docs/results.md) were measured on ManiSkill's exact frames; demos and
+# episodes now draw the wrist-camera housing decimated by default (docs/suites.md), a few pixels
+# apart, so a fresh run reproduces them within their intervals, not bit for bit.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
