@@ -104,7 +104,7 @@ def test_episode_depends_on_its_seed_alone(stackcube_env):
     over rebuilds with and without ManiSkill's forced garbage collection."""
     base = stackcube_env.unwrapped
     base.FULL_GC_EVERY = 2  # an instance attribute: this env only
-    rebuilds = getattr(base, "_rebuilds", 0)
+    rebuilds = base._rebuilds
     actions = np.random.default_rng(3).uniform(-0.5, 0.5, (25, 7)).astype(np.float32)
 
     def rollout(seed):

@@ -192,6 +192,7 @@ class ManiSkillEnv(SuiteEnv):
         self.backend_id = task
         self.deterministic_reset = deterministic_reset
         self.low_poly_housing = bool(low_poly_housing) and wrist  # the housing comes with the wrist camera
+        self._rebuilds = 0  # scene rebuilds so far (:meth:`_scene_rebuild`)
         self.suite = f"ManiSkill-{task.split('-v')[0]}"
         self.has_wrist = wrist
         budget = step_budget or MAX_EPISODE_STEPS.get(task) or self._registered_budget(task)
@@ -291,7 +292,7 @@ class ManiSkillEnv(SuiteEnv):
         if not self.deterministic_reset or ms.backend.render_device.is_cuda():
             yield
             return
-        self._rebuilds = getattr(self, "_rebuilds", 0) + 1
+        self._rebuilds += 1
         full = self._rebuilds % self.FULL_GC_EVERY == 0
         real = sapien_env.gc
         sapien_env.gc = real if full else _NO_FORCED_COLLECT
@@ -336,8 +337,9 @@ class ManiSkillEnv(SuiteEnv):
             obj.hide_visual()
         ms.scene.update_render(update_sensors=True, update_human_render_cameras=False)
         wanted = {key: ms.scene.sensors[cam] for key, cam in self.camera_keys.items() if key in self._image_keys()}
+        housing = self._wrist_housing()  # once per render: each camera's draw leaves it as it found it
         for key, sensor in wanted.items():
-            hidden, shown = self._housing_swap(key)
+            hidden, shown = self._housing_swap(key, housing)
             for body, _ in hidden:
                 body.visibility = 0.0
             for body in shown:
@@ -359,15 +361,15 @@ class ManiSkillEnv(SuiteEnv):
             torch.cuda.synchronize()
         return frames
 
-    def _housing_swap(self, key: str) -> tuple[list[tuple[Any, float]], list[Any]]:
-        """What camera ``key`` draws differently from ManiSkill: (bodies hidden with their
-        visibility, bodies shown) — the wrist camera hides the housing; with ``low_poly_housing``
-        the third-person camera swaps it for the decimated copy."""
+    def _housing_swap(self, key: str, housing: list[tuple[Any, float]]) -> tuple[list[tuple[Any, float]], list[Any]]:
+        """What camera ``key`` draws differently from ManiSkill, given the visible ``housing``
+        (:meth:`_wrist_housing`): (bodies hidden with their visibility, bodies shown) — the wrist
+        camera hides the housing; with ``low_poly_housing`` the third-person camera swaps it for
+        the decimated copy."""
         if key == "wrist_image":
-            return self._wrist_housing(), []
+            return housing, []
         if key == "image" and self.low_poly_housing:
-            housing = self._wrist_housing()
-            return housing, self._low_poly_housing() if housing else []
+            return housing, self._low_poly_housing(housing)
         return [], []
 
     def _housing_entities(self) -> list[Any]:
@@ -388,19 +390,20 @@ class ManiSkillEnv(SuiteEnv):
                         bodies.append((body, body.visibility))
         return bodies
 
-    def _low_poly_housing(self) -> list[Any]:
-        """The decimated copy of each housing, attached to the housing's entity (so it moves
-        with the wrist) the first time a scene needs it, invisible outside the third-person draw."""
+    def _low_poly_housing(self, housing: list[tuple[Any, float]] | None = None) -> list[Any]:
+        """The decimated copy of each body of ``housing`` (default: :meth:`_wrist_housing`),
+        attached to that body's entity (so it moves with the wrist) the first time a scene needs
+        it, invisible outside the third-person draw."""
         import sapien
 
         copies = []
-        for entity in self._housing_entities():
-            bodies = [c for c in entity.components if isinstance(c, sapien.render.RenderBodyComponent)]
-            copy = next((b for b in bodies if b.name == self.LOW_POLY_NAME), None)
+        for body, _ in self._wrist_housing() if housing is None else housing:
+            entity = body.entity
+            copy = next((c for c in entity.components if getattr(c, "name", None) == self.LOW_POLY_NAME), None)
             if copy is None:
                 copy = sapien.render.RenderBodyComponent()
                 copy.name = self.LOW_POLY_NAME
-                for shape in bodies[0].render_shapes:
+                for shape in body.render_shapes:
                     mesh = _low_poly_mesh(shape.filename)
                     small = sapien.render.RenderShapeTriangleMesh(
                         mesh.vertices, mesh.triangles, mesh.normals, mesh.uvs, shape.material
