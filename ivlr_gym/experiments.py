@@ -123,13 +123,16 @@ def expert_for(env_id: str) -> str | None:
     return None
 
 
-def cell_folder(root: Path, row: Row, env_id: str, setting: Setting, seed: int, env_kwargs: dict) -> Path:
-    """``root/<env>/<row>/<setting>-<digest>``: the digest covers every parameter of the cell."""
+CELL_FILE = "cell.json"
+"""Each cell folder's parameters without the row's display name (:func:`find_cell_folder`)."""
+
+
+def _cell_key(row: Row, env_id: str, setting: Setting, seed: int, env_kwargs: dict, named: bool = True) -> dict:
     from wrappers.stress import StressSpec
 
-    identity = {k: v for k, v in asdict(row).items() if k not in ("group", "train_seed")}
+    drop = ("group", "train_seed") if named else ("group", "train_seed", "name")
     key = {
-        "row": identity,
+        "row": {k: v for k, v in asdict(row).items() if k not in drop},
         "env": env_id,
         "env_kwargs": env_kwargs,
         "stress": [StressSpec.parse(s).describe() for s in setting.stress],
@@ -137,8 +140,40 @@ def cell_folder(root: Path, row: Row, env_id: str, setting: Setting, seed: int, 
     }
     if setting.trace_source != "self":  # older cells keep their folders
         key["trace_source"] = setting.trace_source
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return json.loads(json.dumps(key, sort_keys=True, default=str))
+
+
+def cell_folder(root: Path, row: Row, env_id: str, setting: Setting, seed: int, env_kwargs: dict) -> Path:
+    """``root/<env>/<row>/<setting>-<digest>``: the digest covers every parameter of the cell."""
+    key = _cell_key(row, env_id, setting, seed, env_kwargs)
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
     return root / _slug(env_id) / _slug(row.name) / f"{setting.name}-{digest}"
+
+
+def find_cell_folder(root: Path, row: Row, env_id: str, setting: Setting, seed: int, env_kwargs: dict) -> Path:
+    """The folder a cell resumes in: its own (:func:`cell_folder`) if it exists, else one that
+    ran the same parameters under another row name — a replicate row's name depends on the
+    other checkpoints of the grid (``IVLR-full seed0`` alone, ``IVLR-full [runs/x] seed0``
+    beside another full group), so a larger grid would otherwise evaluate finished cells again.
+    Folders are matched by their :data:`CELL_FILE`, which :func:`run_grid` writes."""
+    own = cell_folder(root, row, env_id, setting, seed, env_kwargs)
+    if own.is_dir():
+        return own
+    key = _cell_key(row, env_id, setting, seed, env_kwargs, named=False)
+    for path in sorted(root.glob(f"{_slug(env_id)}/*/{setting.name}-*/{CELL_FILE}")):
+        try:
+            if json.loads(path.read_text()) == key:
+                return path.parent
+        except (OSError, json.JSONDecodeError):
+            continue  # an unreadable marker only means that folder is not reused
+    return own
+
+
+def _mark_cell(folder: Path, row: Row, env_id: str, setting: Setting, seed: int, env_kwargs: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / CELL_FILE).exists():
+        key = _cell_key(row, env_id, setting, seed, env_kwargs, named=False)
+        (folder / CELL_FILE).write_text(json.dumps(key, indent=1, sort_keys=True) + "\n")
 
 
 def _slug(text: str) -> str:
@@ -183,7 +218,8 @@ def run_grid(
                 for setting in settings:
                     if setting.needs_trace and not reads_trace:
                         continue
-                    folder = cell_folder(root, row, env_id, setting, seed, kwargs)
+                    folder = find_cell_folder(root, row, env_id, setting, seed, kwargs)
+                    _mark_cell(folder, row, env_id, setting, seed, kwargs)
                     log(f"[compare] {row.name} · {env_id} · {setting.name} → {folder}")
                     result = ivlr_gym.evaluate(
                         policy, env, episodes=(setting_episodes or {}).get(setting.name, episodes), seed=seed,

@@ -178,6 +178,29 @@ def test_tables_show_a_replicate_group_as_one_row(tmp_path):
     assert cell_folder(tmp_path, row, "E", setting, 0, {}) == cell_folder(tmp_path, grouped, "E", setting, 0, {})
 
 
+def test_a_cell_resumes_in_the_folder_it_ran_in_under_another_row_name(tmp_path):
+    """A replicate row's name depends on the grid's other checkpoints; its finished cells do not."""
+    import hashlib
+
+    from ivlr_gym.experiments import _mark_cell, cell_folder, find_cell_folder
+
+    setting, kw = ex.Setting("base"), {"image_size": 64}
+    alone = ex.Row("IVLR-full seed0", "ivlr", "runs/x/seed0", kind="ivlr")
+    beside = ex.Row("IVLR-full [runs/x] seed0", "ivlr", "runs/x/seed0", kind="ivlr")
+    other = ex.Row("IVLR-full [runs/y] seed0", "ivlr", "runs/y/seed0", kind="ivlr")
+    key = {"row": {"name": alone.name, "policy": "ivlr", "checkpoint": "runs/x/seed0", "kwargs": [], "kind": "ivlr"},
+           "env": "E", "env_kwargs": kw, "stress": [], "seed": 0}  # fmt: skip
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
+    assert cell_folder(tmp_path, alone, "E", setting, 0, kw).name == f"base-{digest}"  # old folders keep their names
+    first = find_cell_folder(tmp_path, alone, "E", setting, 0, kw)
+    assert first == cell_folder(tmp_path, alone, "E", setting, 0, kw) and not first.exists()
+    _mark_cell(first, alone, "E", setting, 0, kw)
+    assert find_cell_folder(tmp_path, beside, "E", setting, 0, kw) == first
+    assert find_cell_folder(tmp_path, other, "E", setting, 0, kw) != first  # another checkpoint: another cell
+    assert find_cell_folder(tmp_path, beside, "E", setting, 1, kw) != first  # other episodes: another cell
+    assert find_cell_folder(tmp_path, beside, "E", ex.Setting("stale_trace", ("stale_trace",)), 0, kw) != first
+
+
 # ---- honest selection ------------------------------------------------------------------------
 def test_select_best_needs_30_validation_episodes_on_other_seeds():
     best = {"eval": {"select": "best", "env": ENV, "episodes": 10, "seed": 1000}}
