@@ -196,6 +196,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
     check_output(args.out, "--out")
     if args.env.startswith("IVLR-Libero"):
+        if args.exact_housing:
+            raise ValueError("--exact-housing is a ManiSkill option (the Panda wrist camera's housing); leave it out")
         from ivlr_gym.data.collect.collect_libero import collect_libero
 
         tasks = parse_tasks(args.tasks)
@@ -211,7 +213,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
     report = collect_maniskill(
         args.env, args.n, args.out, seed=args.seed, image_size=args.image_size,
-        wrist=not args.no_wrist, progress=not args.no_progress,
+        wrist=not args.no_wrist, progress=not args.no_progress, low_poly_housing=not args.exact_housing,
     )  # fmt: skip
     print(report.summary())
     return 0
@@ -356,6 +358,11 @@ def _add_data_commands(sub: Any) -> None:
     co.add_argument("--seed", type=int, default=0, help="base seed of the episode seeds")
     co.add_argument("--image-size", type=int, default=128)
     co.add_argument("--no-wrist", action="store_true", help="third-person camera only")
+    co.add_argument(
+        "--exact-housing", action="store_true",
+        help="ManiSkill: the third-person frames draw the wrist camera's housing exactly, not decimated "
+        "(as files collected before the decimated housing; low_poly_housing=False)",
+    )  # fmt: skip
     co.add_argument("--no-progress", action="store_true")
     co.add_argument("--tasks", default=None, help="LIBERO: comma-separated task ids (default all)")
     co.add_argument("--workers", type=int, default=2, help="LIBERO: render processes")

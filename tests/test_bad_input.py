@@ -381,6 +381,10 @@ CLI_CASES = [
     (["eval", "--policy", "random", "--out", "{tmp}/file.txt"], "--out {tmp}/file.txt: is a file, not a folder"),
     (["eval", "--policy", "random", "--tasks", "0;3"], "--tasks expects comma-separated task ids"),
     (["collect", "-n", "2", "--seed", "-3", "--out", "{tmp}/d.hdf5"], "--seed must be >= 0, got -3"),
+    (
+        ["collect", "--env", "IVLR-LiberoLong-v0", "-n", "2", "--exact-housing", "--out", "{tmp}/d.hdf5"],
+        "--exact-housing is a ManiSkill option",
+    ),
     (["train", "--set", "optim.lr=fast", "--set", "data.demos=x.hdf5"], "optim.lr='fast'"),
 ]
 

@@ -12,8 +12,8 @@ from ivlr_gym.cli import main as cli_main
 from ivlr_gym.data.annotate.captioners import PrivilegedStateCaptioner
 from ivlr_gym.data.annotate.pseudotrace import DEFAULT_MIN_INTERVAL, build_traces, default_traces_path, load_traces
 from ivlr_gym.data.annotate.uvd import UVDConfig, segment_demo, segments
-from ivlr_gym.data.collect.collect import collect_maniskill, replay_check, replay_demo
-from ivlr_gym.data.io.demo import read_demos
+from ivlr_gym.data.collect.collect import _check_housing, collect_maniskill, replay_check, replay_demo
+from ivlr_gym.data.io.demo import DemoFormatError, read_demos
 from ivlr_gym.envs.base import episode_seed
 from ivlr_gym.trace import validate_record
 
@@ -48,6 +48,9 @@ def test_collect_reads_back_and_resumes(demo_file):
     assert again.written == [] and again.attempts == 0
     with pytest.raises(Exception, match="--seed"):
         collect_maniskill(ENV, 3, demo_file, seed=1, progress=False)
+    _check_housing(demo_file, False)  # no wrist camera: nothing decimated
+    with pytest.raises(DemoFormatError, match="housing exactly.*draws it decimated.*pass --exact-housing"):
+        _check_housing(demo_file, True)
 
 
 def test_replay_reproduces_success(demo_file):

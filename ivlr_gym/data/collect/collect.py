@@ -176,7 +176,7 @@ def rollout(env: Any, expert: Any, seed: int, images: bool = True) -> tuple[Demo
     return demo, success
 
 
-def _make_env(env_id: str, image_size: int, wrist: bool) -> Any:
+def _make_env(env_id: str, image_size: int, wrist: bool, low_poly_housing: bool = True) -> Any:
     import gymnasium as gym
 
     from ivlr_gym.registration import register_envs
@@ -188,7 +188,8 @@ def _make_env(env_id: str, image_size: int, wrist: bool) -> Any:
             f"collect_maniskill needs a harness ManiSkill env id like "
             f"'IVLR-ManiSkill-StackCube-v0', got {env_id!r}; list them with `ivlr-gym list-envs`"
         )
-    return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule="first")  # a demo ends at its success
+    kwargs = {"low_poly_housing": low_poly_housing} if wrist else {}  # without a wrist camera there is no housing
+    return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule="first", **kwargs)  # ends at its success
 
 
 def _existing(
@@ -220,6 +221,20 @@ def _existing(
     return set(ids)
 
 
+def _check_housing(out_path: Path, want: bool) -> None:
+    """A file keeps one third-person rendering of the wrist-camera housing (exact or decimated)."""
+    first = read_demos(out_path, keys=["ee_states"], ids=demo_ids(out_path)[:1])[0]
+    # files from before the decimated housing existed carry no key: their frames are exact
+    have = bool(first.metadata.get("low_poly_housing", False)) if first.metadata.get("wrist") else False
+    if have != want:
+        raise DemoFormatError(
+            f"{out_path} holds demos whose third-person frames draw the wrist-camera housing "
+            f"{'decimated' if have else 'exactly'}, this collection draws it {'decimated' if want else 'exactly'}; "
+            f"a file keeps one rendering: {'leave out' if have else 'pass'} --exact-housing as before "
+            "or write to a new file"
+        )
+
+
 def collect_maniskill(
     env_id: str,
     n: int,
@@ -230,6 +245,7 @@ def collect_maniskill(
     progress: bool = True,
     max_attempts: int | None = None,
     expert: Any = None,
+    low_poly_housing: bool = True,
 ) -> CollectReport:
     """Collect ``n`` successful expert demos of ``env_id`` into ``out_path`` (resumable).
 
@@ -238,10 +254,13 @@ def collect_maniskill(
     ``max_attempts`` (default ``2 n + 10``) rollouts were played by this call. ``expert`` (an
     instance, a class or a ``"module:Class"`` string) replaces the scripted ManiSkill expert
     (:data:`ivlr_gym.entry_points.DEFAULT_EXPERTS`); it is bound to the env and closed at the end.
+    ``low_poly_housing`` is the env's flag (the third-person frames draw the wrist camera's
+    housing decimated; False: exactly, as files collected before the flag did).
 
     Raises:
         ValueError: ``env_id`` is not a harness ManiSkill id.
-        DemoFormatError: ``out_path`` holds another env's demos or another ``seed``'s.
+        DemoFormatError: ``out_path`` holds another env's demos, another ``seed``'s, or frames
+            of another image size, camera set or housing rendering.
     """
     from tqdm.auto import tqdm
 
@@ -252,9 +271,11 @@ def collect_maniskill(
     if have >= n:
         report.skipped = sorted(present)
         return report
+    if present:
+        _check_housing(out_path, bool(low_poly_housing and wrist))
     limit = max_attempts if max_attempts is not None else 2 * n + 10
     t0 = time.perf_counter()
-    env = _make_env(env_id, image_size, wrist)
+    env = _make_env(env_id, image_size, wrist, low_poly_housing)
     expert = make_expert("maniskill", expert)
     expert.bind(env)
     bar = tqdm(total=n, initial=have, disable=not progress, desc=f"collect {env_id}")
