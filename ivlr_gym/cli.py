@@ -191,11 +191,14 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         ("--seed", args.seed, 0),
         ("--image-size", args.image_size, 8),
         ("--workers", args.workers, 1),
+        ("--after-success", args.after_success, 0),
     ):
         if value < low:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
     check_output(args.out, "--out")
     if args.env.startswith("IVLR-Libero"):
+        if args.after_success:
+            raise ValueError("--after-success is a ManiSkill option; LIBERO demos end at their success")
         if args.exact_housing:
             raise ValueError("--exact-housing is a ManiSkill option (the Panda wrist camera's housing); leave it out")
         from ivlr_gym.data.collect.collect_libero import collect_libero
@@ -214,6 +217,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     report = collect_maniskill(
         args.env, args.n, args.out, seed=args.seed, image_size=args.image_size,
         wrist=not args.no_wrist, progress=not args.no_progress, low_poly_housing=not args.exact_housing,
+        after_success=args.after_success,
     )  # fmt: skip
     print(report.summary())
     return 0
@@ -362,6 +366,11 @@ def _add_data_commands(sub: Any) -> None:
         "--exact-housing", action="store_true",
         help="ManiSkill: the third-person frames draw the wrist camera's housing exactly, not decimated "
         "(as files collected before the decimated housing; low_poly_housing=False)",
+    )  # fmt: skip
+    co.add_argument(
+        "--after-success", type=int, default=0, metavar="N",
+        help="ManiSkill: record N expert steps past the first success (default 0: a demo ends at it); "
+        "where success is the release (StackCube), the release then spans more than one action",
     )  # fmt: skip
     co.add_argument("--no-progress", action="store_true")
     co.add_argument("--tasks", default=None, help="LIBERO: comma-separated task ids (default all)")

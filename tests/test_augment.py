@@ -89,13 +89,13 @@ class _Cache:
         return self.tokens[t]
 
 
-def _dataset(aug: AugmentConfig, reasoning: float = 0.0):
+def _dataset(aug: AugmentConfig, reasoning: float = 0.0, **data):
     texts = ["stack the cube", "grasp the red cube", "lift the red cube", "place the red cube"]
     model = IVLRModel(preset("tiny", observation_keys=("image",)), build_word_tokenizer(texts))
     ep = Episode("d0", texts[0], np.zeros((30, 7), np.float32), np.zeros((31, 8), np.float32), "upright",
                  captions=texts[1:], keyframes=[10, 20, 30])  # fmt: skip
     cache = _Cache(model.n_img, model.token_dim)
-    cfg = DataConfig(demos="unused.hdf5", reasoning_fraction=reasoning)
+    cfg = DataConfig(demos="unused.hdf5", reasoning_fraction=reasoning, **data)
     return model, RowDataset(model, [ep] * 200, {"image": cache}, cfg, aug, seed=0)
 
 
@@ -122,3 +122,16 @@ def test_row_augmentation_rates_and_identity_when_off():
         for s, k in zip(plan.stages, (10, 20, 30)):
             np.testing.assert_array_equal(s.keyframe, data.latents["image"].frame("d0", k))
         assert plan.shifts is None
+
+
+@pytest.mark.parametrize("hold", [False, True])
+def test_chunks_past_the_demo_end_repeat_its_last_action_and_count_only_when_held(hold):
+    model, data = _dataset(AugmentConfig(obs_shift=0), hold_last_action=hold)
+    ep = data.episodes[0]
+    ep.actions[-1, 6] = -1.0  # the release: the demo's last action
+    plan = data.plan(0)
+    plan.steps[0] = len(ep.actions) - 3  # a chunk of K = 8 that starts 3 steps before the end
+    row = data.row(plan, queries=[0])
+    target, pad = row.actions[0], row.action_pad[0]
+    np.testing.assert_array_equal(target[2:, 6], -1.0)  # the last action, repeated
+    assert pad.tolist() == ([False] * 8 if hold else [False] * 3 + [True] * 5)

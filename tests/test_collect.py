@@ -53,6 +53,20 @@ def test_collect_reads_back_and_resumes(demo_file):
         _check_housing(demo_file, True)
 
 
+def test_after_success_records_the_expert_past_its_first_success(tmp_path, demo_file):
+    """StackCube's success is the release: with after_success the demo holds more than one opening action."""
+    path = tmp_path / "after.hdf5"
+    report = collect_maniskill(ENV, 1, path, seed=0, image_size=64, wrist=False, progress=False, after_success=5)
+    assert report.written == ["demo_0"]
+    demo, plain = read_demos(path)[0], read_demos(demo_file, ids=["demo_0"])[0]
+    assert demo.metadata["after_success"] == 5 and demo.num_steps == plain.num_steps + 5  # the same episode, run on
+    np.testing.assert_allclose(demo.actions[: plain.num_steps], plain.actions, atol=1e-6)
+    assert (demo.actions[plain.num_steps - 1 :, 6] == -1).all()  # the gripper stays open
+    assert demo.success and demo.privileged["evaluate/success"][-1]
+    with pytest.raises(DemoFormatError, match="5 steps past their first success.*asks for 0.*--after-success 5"):
+        collect_maniskill(ENV, 2, path, seed=0, image_size=64, wrist=False, progress=False)
+
+
 def test_replay_reproduces_success(demo_file):
     first, second = read_demos(demo_file)
     assert replay_demo(first)  # a new env

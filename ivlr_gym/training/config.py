@@ -44,6 +44,12 @@ class DataConfig:
     augmented trace as context only."""
     demo_ids: list[str] | None = None
     """Train on these demos only (default: all)."""
+    hold_last_action: bool = False
+    """Action chunks that run past a demo's end repeat its last action and count in L_action (as
+    diffusion policy's sequence sampler pads), instead of being left out. Collected demos end on
+    the step that first succeeds; where that step is the release (StackCube: success needs the
+    cube let go), only one action per demo opens the gripper, and a policy trained without this
+    carries the cube onto its target and never lets go."""
     lerobot_mapping: str | dict | None = None
     """For a LeRobotDataset ``demos`` folder: the name of a known feature mapping
     (:data:`ivlr_gym.data.io.lerobot.KNOWN_MAPPINGS`) or a dict of :class:`LeRobotMapping` fields;

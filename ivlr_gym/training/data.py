@@ -459,7 +459,8 @@ class RowDataset(torch.utils.data.Dataset):
                     for f, seed in zip(frames, plan.shifts[j])
                 ]
             row.query(frames, ep.states[t])
-            row.action_target(*pad_chunk(ep.actions[t : t + self.chunk], self.chunk))
+            target, pad = pad_chunk(ep.actions[t : t + self.chunk], self.chunk)
+            row.action_target(target, np.zeros_like(pad) if self.cfg.hold_last_action else pad)
         return row
 
     def __getitem__(self, index: int) -> tuple[RowBuilder, str]:

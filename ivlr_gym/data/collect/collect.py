@@ -130,9 +130,16 @@ def fresh_reset(env: Any, seed: int) -> tuple[dict[str, np.ndarray], dict[str, A
     return env.reset(seed=int(seed))
 
 
-def rollout(env: Any, expert: Any, seed: int, images: bool = True) -> tuple[Demo, bool]:
-    """Play one expert episode from ``seed``; return the recorded demo (id ``"rollout"``) and success."""
+def rollout(env: Any, expert: Any, seed: int, images: bool = True, after_success: int = 0) -> tuple[Demo, bool]:
+    """Play one expert episode from ``seed``; return the recorded demo (id ``"rollout"``) and success.
+
+    It ends where the env ends it (``success_rule="first"``: at the first success), or, with
+    ``after_success`` > 0 on an env that does not end at success, that many expert steps after
+    the first success (or at the budget): on tasks whose success is the release, a demo that
+    stops there holds one action that lets go."""
     inner = env.unwrapped
+    if after_success and inner.success_rule == "first":
+        raise ValueError("after_success needs an env that runs on after success (success_rule='once' or 'end')")
     obs, info = fresh_reset(env, seed)
     expert.reset(int(seed))
     inner.request_images(images)
@@ -148,14 +155,17 @@ def rollout(env: Any, expert: Any, seed: int, images: bool = True) -> tuple[Demo
         priv.append(privileged_step(env))
 
     record(obs)
-    success = False
+    success, first = False, None
     while True:
         action = np.asarray(expert.act(obs), np.float32)
         actions.append(action)
         obs, _, terminated, truncated, info = env.step(action)
         record(obs)
-        success = bool(info.get("success", False))
-        if terminated or truncated:
+        now = bool(info.get("success_now", info.get("success", False)))
+        if now and first is None:
+            first = len(actions)
+        success = bool(info.get("success", False)) if not after_success else first is not None and now
+        if terminated or truncated or (after_success and first is not None and len(actions) - first >= after_success):
             break
     state = np.stack(states)
     obs_out = {k: np.stack(v) for k, v in frames.items() if v}
@@ -176,7 +186,7 @@ def rollout(env: Any, expert: Any, seed: int, images: bool = True) -> tuple[Demo
     return demo, success
 
 
-def _make_env(env_id: str, image_size: int, wrist: bool, low_poly_housing: bool = True) -> Any:
+def _make_env(env_id: str, image_size: int, wrist: bool, low_poly_housing: bool = True, after_success: int = 0) -> Any:
     import gymnasium as gym
 
     from ivlr_gym.registration import register_envs
@@ -189,7 +199,8 @@ def _make_env(env_id: str, image_size: int, wrist: bool, low_poly_housing: bool 
             f"'IVLR-ManiSkill-StackCube-v0', got {env_id!r}; list them with `ivlr-gym list-envs`"
         )
     kwargs = {"low_poly_housing": low_poly_housing} if wrist else {}  # without a wrist camera there is no housing
-    return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule="first", **kwargs)  # ends at its success
+    rule = "once" if after_success else "first"  # a demo ends at its success, or runs on after it
+    return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule=rule, **kwargs)
 
 
 def _existing(
@@ -235,6 +246,17 @@ def _check_housing(out_path: Path, want: bool) -> None:
         )
 
 
+def _check_after_success(out_path: Path, want: int) -> None:
+    """A file keeps one episode end (at the first success, or N steps after it)."""
+    first = read_demos(out_path, keys=["ee_states"], ids=demo_ids(out_path)[:1])[0]
+    have = int(first.metadata.get("after_success", 0))  # files from before the option end at success
+    if have != want:
+        raise DemoFormatError(
+            f"{out_path} holds demos recorded {have} steps past their first success, this collection asks "
+            f"for {want}; a file keeps one episode end: use --after-success {have} as before or write to a new file"
+        )
+
+
 def collect_maniskill(
     env_id: str,
     n: int,
@@ -246,6 +268,7 @@ def collect_maniskill(
     max_attempts: int | None = None,
     expert: Any = None,
     low_poly_housing: bool = True,
+    after_success: int = 0,
 ) -> CollectReport:
     """Collect ``n`` successful expert demos of ``env_id`` into ``out_path`` (resumable).
 
@@ -256,6 +279,8 @@ def collect_maniskill(
     (:data:`ivlr_gym.entry_points.DEFAULT_EXPERTS`); it is bound to the env and closed at the end.
     ``low_poly_housing`` is the env's flag (the third-person frames draw the wrist camera's
     housing decimated; False: exactly, as files collected before the flag did).
+    ``after_success``: expert steps recorded after the first success (:func:`rollout`); a demo
+    counts only if it is still a success at its last step.
 
     Raises:
         ValueError: ``env_id`` is not a harness ManiSkill id.
@@ -273,9 +298,10 @@ def collect_maniskill(
         return report
     if present:
         _check_housing(out_path, bool(low_poly_housing and wrist))
+        _check_after_success(out_path, int(after_success))
     limit = max_attempts if max_attempts is not None else 2 * n + 10
     t0 = time.perf_counter()
-    env = _make_env(env_id, image_size, wrist, low_poly_housing)
+    env = _make_env(env_id, image_size, wrist, low_poly_housing, int(after_success))
     expert = make_expert("maniskill", expert)
     expert.bind(env)
     bar = tqdm(total=n, initial=have, disable=not progress, desc=f"collect {env_id}")
@@ -288,7 +314,7 @@ def collect_maniskill(
                 k += 1
                 continue
             s = episode_seed(seed, 0, k)
-            demo, ok = rollout(env, expert, s)
+            demo, ok = rollout(env, expert, s, after_success=int(after_success))
             report.attempts += 1
             report.steps += demo.num_steps
             if ok:
@@ -302,6 +328,7 @@ def collect_maniskill(
                     "image_size": int(image_size),
                     "wrist": bool(wrist),
                     "low_poly_housing": bool(env.unwrapped.low_poly_housing),
+                    "after_success": int(after_success),
                     "backend_id": env.unwrapped.backend_id,
                 }
                 write_demos(out_path, [demo])
