@@ -48,8 +48,9 @@ class DataConfig:
     """Action chunks that run past a demo's end repeat its last action and count in L_action (as
     diffusion policy's sequence sampler pads), instead of being left out. Collected demos end on
     the step that first succeeds; where that step is the release (StackCube: success needs the
-    cube let go), only one action per demo opens the gripper, and a policy trained without this
-    carries the cube onto its target and never lets go."""
+    cube let go), only one action per demo opens the gripper. Measured there, this alone did not
+    teach the release; demos collected with ``--after-success`` add the steps after it
+    (docs/results.md)."""
     lerobot_mapping: str | dict | None = None
     """For a LeRobotDataset ``demos`` folder: the name of a known feature mapping
     (:data:`ivlr_gym.data.io.lerobot.KNOWN_MAPPINGS`) or a dict of :class:`LeRobotMapping` fields;
