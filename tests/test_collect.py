@@ -48,9 +48,10 @@ def test_collect_reads_back_and_resumes(demo_file):
     assert again.written == [] and again.attempts == 0
     with pytest.raises(Exception, match="--seed"):
         collect_maniskill(ENV, 3, demo_file, seed=1, progress=False)
-    _check_housing(demo_file, False)  # no wrist camera: nothing decimated
+    settings = demos[0].metadata
+    _check_housing(demo_file, settings, False)  # no wrist camera: nothing decimated
     with pytest.raises(DemoFormatError, match="housing exactly.*draws it decimated.*pass --exact-housing"):
-        _check_housing(demo_file, True)
+        _check_housing(demo_file, settings, True)
 
 
 def test_after_success_records_the_expert_past_its_first_success(tmp_path, demo_file):

@@ -198,19 +198,19 @@ def _make_env(env_id: str, image_size: int, wrist: bool, low_poly_housing: bool 
             f"collect_maniskill needs a harness ManiSkill env id like "
             f"'IVLR-ManiSkill-StackCube-v0', got {env_id!r}; list them with `ivlr-gym list-envs`"
         )
-    kwargs = {"low_poly_housing": low_poly_housing} if wrist else {}  # without a wrist camera there is no housing
     rule = "once" if after_success else "first"  # a demo ends at its success, or runs on after it
-    return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule=rule, **kwargs)
+    return gym.make(env_id, image_size=image_size, wrist=wrist, success_rule=rule, low_poly_housing=low_poly_housing)
 
 
 def _existing(
     out_path: Path, env_id: str, seed: int, image_size: int | None = None, wrist: bool | None = None
-) -> set[str]:
+) -> tuple[set[str], dict[str, Any]]:
+    """Demo ids already in the file and the first demo's metadata (the file's settings)."""
     if not out_path.exists():
-        return set()
+        return set(), {}
     ids = demo_ids(out_path)
     if not ids:
-        return set()
+        return set(), {}
     first = read_demos(out_path, keys=["ee_states"], ids=ids[:1])[0]
     if first.env_id != env_id:
         raise DemoFormatError(
@@ -229,14 +229,13 @@ def _existing(
                 f"{out_path} holds demos collected with {key}={have!r}, this collection asks for {key}={want!r}; "
                 f"a file keeps one image size and camera set: use {flag} as before or write to a new file"
             )
-    return set(ids)
+    return set(ids), first.metadata
 
 
-def _check_housing(out_path: Path, want: bool) -> None:
+def _check_housing(out_path: Path, metadata: dict[str, Any], want: bool) -> None:
     """A file keeps one third-person rendering of the wrist-camera housing (exact or decimated)."""
-    first = read_demos(out_path, keys=["ee_states"], ids=demo_ids(out_path)[:1])[0]
     # files from before the decimated housing existed carry no key: their frames are exact
-    have = bool(first.metadata.get("low_poly_housing", False)) if first.metadata.get("wrist") else False
+    have = bool(metadata.get("low_poly_housing", False)) if metadata.get("wrist") else False
     if have != want:
         raise DemoFormatError(
             f"{out_path} holds demos whose third-person frames draw the wrist-camera housing "
@@ -246,10 +245,9 @@ def _check_housing(out_path: Path, want: bool) -> None:
         )
 
 
-def _check_after_success(out_path: Path, want: int) -> None:
+def _check_after_success(out_path: Path, metadata: dict[str, Any], want: int) -> None:
     """A file keeps one episode end (at the first success, or N steps after it)."""
-    first = read_demos(out_path, keys=["ee_states"], ids=demo_ids(out_path)[:1])[0]
-    have = int(first.metadata.get("after_success", 0))  # files from before the option end at success
+    have = int(metadata.get("after_success", 0))  # files from before the option end at success
     if have != want:
         raise DemoFormatError(
             f"{out_path} holds demos recorded {have} steps past their first success, this collection asks "
@@ -290,15 +288,15 @@ def collect_maniskill(
     from tqdm.auto import tqdm
 
     out_path = Path(out_path)
-    present = _existing(out_path, env_id, seed, int(image_size), bool(wrist))
+    present, settings = _existing(out_path, env_id, seed, int(image_size), bool(wrist))
     report = CollectReport(env_id=env_id, out_path=str(out_path))
     have = len(present)
     if have >= n:
         report.skipped = sorted(present)
         return report
     if present:
-        _check_housing(out_path, bool(low_poly_housing and wrist))
-        _check_after_success(out_path, int(after_success))
+        _check_housing(out_path, settings, bool(low_poly_housing and wrist))
+        _check_after_success(out_path, settings, int(after_success))
     limit = max_attempts if max_attempts is not None else 2 * n + 10
     t0 = time.perf_counter()
     env = _make_env(env_id, image_size, wrist, low_poly_housing, int(after_success))
