@@ -235,6 +235,45 @@ def test_save_load_same_outputs_and_action_stats(tmp_path):
     assert loaded.tokenizer("grasp the bowl").input_ids == m.tokenizer("grasp the bowl").input_ids
 
 
+def test_binary_gripper_is_a_logistic_choice_decoded_to_plus_or_minus_one(tmp_path):
+    """Entry 6 as a two-way choice: its loss is the logistic loss on the target's sign (the
+    other entries keep L1), its decoded value is exactly ±1, and the switch survives a reload."""
+    from ivlr_gym.model.action_head import ActionHead
+
+    torch.manual_seed(0)
+    head = ActionHead(16, 4, 7, binary_dims=(6,))
+    head.set_stats(np.full(7, 0.2), np.full(7, 0.5))
+    hidden = torch.randn(3, 16)
+    actions = torch.randn(3, 4, 7)
+    actions[..., 6] = torch.tensor([1.0, -1.0, 1.0, -1.0])
+    pad = torch.zeros(3, 4, dtype=torch.bool)
+    pad[2, 2:] = True
+    pred = head(hidden).reshape(3, 4, 7)
+    per_entry = torch.abs(pred - (actions - 0.2) / 0.5)
+    per_entry[..., 6] = torch.nn.functional.binary_cross_entropy_with_logits(
+        pred[..., 6], (actions[..., 6] > 0).float(), reduction="none"
+    )
+    expected = per_entry[~pad].mean()
+    torch.testing.assert_close(head.loss(hidden, actions, pad), expected)
+    assert not torch.allclose(ActionHead(16, 4, 7).loss(hidden, actions, pad), expected)  # it is a different loss
+
+    with torch.no_grad():
+        chunk = head.decode(hidden[0])
+    logits = pred[0, :, 6].detach().numpy()
+    np.testing.assert_array_equal(chunk[:, 6], np.where(logits > 0, 1.0, -1.0))
+    np.testing.assert_allclose(chunk[:, :6], pred[0, :, :6].detach().numpy() * 0.5 + 0.2, atol=1e-6)
+
+    m = tiny(binary_action_dims=[6])
+    m.save_pretrained(tmp_path / "ckpt")
+    loaded = IVLRModel.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.binary_action_dims == (6,) and loaded.action_head.binary.tolist() == [False] * 6 + [True]
+    o0, k1, o = rng_images(3, 4)
+    ctx = Context(INSTR, o0, ["grasp the bowl"], [k1], o, np.ones(8))
+    assert set(np.abs(loaded.decode_actions_uncached(ctx)[:, 6])) == {1.0}
+    with pytest.raises(ValueError, match="binary_action_dims=\\(7,\\) must be distinct entries"):
+        IVLRConfig(binary_action_dims=(7,))
+
+
 def _format2(state: dict) -> dict:
     """``state`` under format 2's names (before the action statistics moved into the action
     head and the token head's timestep MLP was named ``time_embedder``)."""

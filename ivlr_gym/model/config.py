@@ -122,6 +122,11 @@ class IVLRConfig:
     chunk_size: int = 8
     """K: actions decoded per [ACT] query; the policy re-decodes every K steps."""
     action_dim: int = 7
+    binary_action_dims: tuple[int, ...] = ()
+    """Action entries that are a two-way command (the harness's gripper is entry 6: −1 opens,
+    +1 closes): trained with a logistic loss on the target's sign instead of L1 and decoded to
+    exactly ±1. Under L1 a release whose timing the state barely shows is regressed to a value
+    between the two (StackCube: 0.8 → 0.2 within a chunk, a half-closed hand that never lets go)."""
     state_dim: int = 8
     state_rotation: str = "rot6d"
     """How the model reads the state's axis-angle (entries 3:6 of the harness state): ``rot6d``
@@ -156,6 +161,13 @@ class IVLRConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"IVLRConfig.variant={self.variant!r}; choose one of {VARIANTS}")
         self.observation_keys = tuple(self.observation_keys)
+        self.binary_action_dims = tuple(int(i) for i in self.binary_action_dims)
+        bad = [i for i in self.binary_action_dims if not 0 <= i < self.action_dim]
+        if bad or len(set(self.binary_action_dims)) != len(self.binary_action_dims):
+            raise ValueError(
+                f"IVLRConfig.binary_action_dims={self.binary_action_dims!r} must be distinct entries of "
+                f"the {self.action_dim}-dim action (the gripper is 6)"
+            )
         if not self.observation_keys or "image" not in self.observation_keys:
             raise ValueError(
                 f"IVLRConfig.observation_keys={self.observation_keys!r} must include 'image' "

@@ -161,7 +161,7 @@ class IVLRModel(GenerationMixin, nn.Module):
         if self.tied_lm_head:  # Qwen2.5-1.5B shares its input embedding with the LM head
             self.lm_head.weight = backbone.get_input_embeddings().weight
         self.flow_head = flow_head.from_config(config, d, self.token_dim, self.grid, channels)
-        self.action_head = ActionHead(d, config.chunk_size, config.action_dim)
+        self.action_head = ActionHead(d, config.chunk_size, config.action_dim, config.binary_action_dims)
         self.register_buffer("state_mean", torch.zeros(self.state_features_dim))
         self.register_buffer("state_std", torch.ones(self.state_features_dim))
         eoc, img, eot = tokenizer.convert_tokens_to_ids(list(TRACE_TOKENS))
