@@ -192,6 +192,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         ("--image-size", args.image_size, 8),
         ("--workers", args.workers, 1),
         ("--after-success", args.after_success, 0),
+        ("--action-noise", args.action_noise, 0.0),
     ):
         if value < low:
             raise ValueError(f"{flag} must be >= {low}, got {value}")
@@ -208,10 +209,13 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             args.env, args.out, inits=args.n, tasks=tasks, image_size=args.image_size,
             wrist=not args.no_wrist, workers=args.workers, render=not args.no_render,
             progress=not args.no_progress, init_states=args.libero_init, seed=args.seed,
+            action_noise=args.action_noise,
         )  # fmt: skip
         print(report.summary())
         print(report.table())
         return 0
+    if args.action_noise:
+        raise ValueError("--action-noise is a LIBERO option for now (measured there only); leave it out")
     from ivlr_gym.data.collect.collect import collect_maniskill
 
     report = collect_maniskill(
@@ -383,6 +387,11 @@ def _add_data_commands(sub: Any) -> None:
         help="LIBERO: start from the official init states 0..n-1, or from n new starts LIBERO's placement "
         "samplers draw from --seed (training demos that keep the official states held out)",
     )
+    co.add_argument(
+        "--action-noise", type=float, default=0.0, metavar="SIGMA",
+        help="LIBERO: execute the expert's action plus N(0, SIGMA^2) on its Δposition (held 8 steps; DART) "
+        "while the demo keeps the expert's action, so it shows recoveries (default 0)",
+    )  # fmt: skip
     co.set_defaults(fn=_cmd_collect)
 
     def build_args(p: argparse.ArgumentParser) -> None:

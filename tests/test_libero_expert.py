@@ -10,6 +10,8 @@ from scipy.spatial.transform import Rotation
 
 import ivlr_gym
 from ivlr_gym.data.collect.collect_libero import (
+    NOISE_HOLD,
+    ActionNoise,
     collect_libero,
     libero_demo_id,
     record_episode,
@@ -179,6 +181,40 @@ def test_recorded_demo_writes_reads_and_replays_to_success(tmp_path):
         np.testing.assert_array_equal(back.states, demo.states)
         assert back.metadata["task_id"] == 0 and back.env_id == "IVLR-LiberoLong-v0"
         assert replay_libero(back, env)
+    finally:
+        env.close()
+
+
+def test_action_noise_moves_only_the_position_held_per_chunk_and_repeats_from_its_seed():
+    action = np.array([0.1, -0.2, 0.95, 0.01, 0.02, 0.03, 1.0], np.float32)
+    noise, again = ActionNoise(0.5, seed=3), ActionNoise(0.5, seed=3)
+    out = np.stack([noise(action) for _ in range(3 * NOISE_HOLD)])
+    np.testing.assert_array_equal(out, np.stack([again(action) for _ in range(3 * NOISE_HOLD)]))
+    np.testing.assert_array_equal(out[:, 3:], np.repeat(action[None, 3:], len(out), 0))  # rotation, gripper
+    blocks = out[:, :3].reshape(3, NOISE_HOLD, 3)
+    assert (blocks == blocks[:, :1]).all() and not np.allclose(blocks[0, 0], blocks[1, 0])
+    assert np.abs(out[:, :3]).max() <= 1.0 and not np.allclose(out[:, :3], action[:3])
+    other = np.stack([ActionNoise(0.5, seed=4)(action) for _ in range(2)])
+    assert not np.allclose(other[:, :3], out[:2, :3])
+    with pytest.raises(ValueError, match="action noise must be >= 0"):
+        ActionNoise(-0.1, seed=0)
+
+
+@pytest.mark.libero
+def test_a_noisy_demo_keeps_the_experts_actions_and_replays_its_noise(tmp_path):
+    """With action noise the env executes perturbed actions and the expert corrects them: the
+    episode still succeeds, takes longer, its stored actions are the expert's, and replaying them
+    with the noise recomputed from the seed reaches the same success."""
+    env = gym.make("IVLR-LiberoLong-v0", image_size=32)
+    try:
+        clean, _ = record_episode(env, _bound_expert(env), 0, 0)
+        demo, ok = record_episode(env, _bound_expert(env), 0, 0, action_noise=0.2)
+        assert ok and demo.metadata["action_noise"] == 0.2 and clean.metadata["action_noise"] == 0.0
+        assert demo.num_steps > clean.num_steps
+        assert np.abs(demo.actions[:, 3:6]).max() <= 1.0 and set(np.unique(demo.actions[:, 6])) <= {-1.0, 1.0}
+        assert replay_libero(demo, env)
+        np.testing.assert_array_equal(demo.actions[0], clean.actions[0])  # the same first state ...
+        assert not np.array_equal(demo.actions[:NOISE_HOLD], clean.actions[:NOISE_HOLD])  # ... then another path
     finally:
         env.close()
 

@@ -102,6 +102,33 @@ def test_every_variant_gets_the_same_fitted_codec(demos, tmp_path):
     assert all(torch.equal(codecs[0][k], codecs[1][k]) for k in codecs[0])
 
 
+def test_init_may_switch_the_gripper_to_a_choice_but_nothing_else(demos, tmp_path):
+    """A fine-tune from ``model.init`` may turn the gripper into a two-way choice (same weights,
+    read as a logit); any other change of the model config is refused, naming the field."""
+    from ivlr_gym.training.loop import build_model
+
+    cfg = config(demos, tmp_path / "base")
+    episodes = load_episodes(cfg.data)
+    base = build_model(cfg, episodes, progress=False)[0]
+    base.save_pretrained(tmp_path / "base_model")
+    overrides = {"observation_keys": ["image", "wrist_image"], "max_stages": 4}
+    switched = config(
+        demos,
+        tmp_path / "ft",
+        **{"model.init": str(tmp_path / "base_model"), "model.overrides": {**overrides, "binary_action_dims": [6]}},
+    )
+    model = build_model(switched, episodes, progress=False)[0]
+    assert model.config.binary_action_dims == (6,) and model.action_head.binary.tolist() == [False] * 6 + [True]
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), base.state_dict().values()))
+    other = config(
+        demos,
+        tmp_path / "bad",
+        **{"model.init": str(tmp_path / "base_model"), "model.overrides": {**overrides, "chunk_size": 4}},
+    )
+    with pytest.raises(CheckpointError, match="has another config.*chunk_size"):
+        build_model(other, episodes, progress=False)
+
+
 def test_resume_continues_the_same_run(demos, tmp_path):
     """Interrupted after step 3 (mid-epoch), then resumed."""
     run = dict(max_steps=6, save_every=4, batch_size=2)

@@ -24,11 +24,15 @@ class ActionHead(nn.Sequential):
         super().__init__(nn.Linear(hidden, 2 * hidden), nn.GELU(), nn.Linear(2 * hidden, chunk_size * action_dim))
         self.chunk_size = chunk_size
         self.action_dim = action_dim
-        binary = torch.zeros(action_dim, dtype=torch.bool)
-        binary[list(binary_dims)] = True
-        self.register_buffer("binary", binary, persistent=False)  # from the config, not the weights
+        self.register_buffer("binary", torch.zeros(action_dim, dtype=torch.bool), persistent=False)
+        self.set_binary(binary_dims)
         self.register_buffer("mean", torch.zeros(action_dim))
         self.register_buffer("std", torch.ones(action_dim))
+
+    def set_binary(self, dims: Sequence[int]) -> None:
+        """Which entries are two-way choices (from the config, not stored with the weights)."""
+        self.binary.zero_()
+        self.binary[list(dims)] = True
 
     def set_stats(self, mean: Sequence[float], std: Sequence[float]) -> None:
         """μ/σ of the training actions; targets are normalised and predictions de-normalised with them."""

@@ -62,6 +62,11 @@ class TrainResult:
 
 
 # ---- the model and its data ----------------------------------------------------------------
+RETRAINABLE_FIELDS = ("binary_action_dims",)
+"""Model fields a ``model.init`` run may change: they reinterpret the same weights (a gripper
+regressed with L1 becomes a logit), so a fine-tune can switch them."""
+
+
 def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     """A fresh model for ``cfg`` (tokenizer from the data, small codec fitted on its frames,
     normalisation statistics from its actions and states), or the one ``model.init`` names."""
@@ -73,11 +78,15 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     info: dict[str, Any] = {}
     if mc.init and not mc.init.startswith("backbone:"):
         model = IVLRModel.from_pretrained(mc.init)
-        if model.config.to_dict() != config.to_dict():
+        saved, wanted = model.config.to_dict(), config.to_dict()
+        fixed = [k for k in saved if k not in RETRAINABLE_FIELDS]
+        if [saved[k] for k in fixed] != [wanted.get(k) for k in fixed]:
             raise CheckpointError(
-                f"model.init {mc.init} has another config than model.preset/overrides: "
-                f"{_diff(model.config.to_dict(), config.to_dict())}"
+                f"model.init {mc.init} has another config than model.preset/overrides: {_diff(saved, wanted)}"
             )
+        if saved != wanted:  # the same weights, trained and decoded another way from here on
+            model.config = config
+            model.action_head.set_binary(config.binary_action_dims)
         return model, {"init": mc.init}
     if mc.init:
         model = IVLRModel.from_backbone(mc.init.split(":", 1)[1], config)

@@ -61,6 +61,40 @@ def _reset_options(demo: Demo) -> dict[str, Any]:
 
 
 # ---- acting ---------------------------------------------------------------------------------
+NOISE_HOLD = 8
+"""Steps one draw of the action noise lasts: a learned policy's error is a whole open-loop chunk
+(8 actions), not one step, and the OSC would smooth a per-step draw away."""
+
+
+class ActionNoise:
+    """DART-style perturbation of the *executed* action (Laskey et al., 2017): N(0, σ²) on the
+    Δposition entries, held for :data:`NOISE_HOLD` steps, clipped to [-1, 1]; rotation and gripper
+    untouched. The demo stores the expert's action at every state it reached, so it teaches how to
+    come back from the errors a cloned policy makes. The draws are a function of the episode's
+    seed alone, so :func:`replay_libero` can recompute what was executed."""
+
+    def __init__(self, sigma: float, seed: int) -> None:
+        if not sigma >= 0:
+            raise ValueError(f"action noise must be >= 0 (normalised Δposition units), got {sigma}")
+        self.sigma = float(sigma)
+        self._rng = np.random.default_rng([0x0DA27, int(seed)])
+        self._step = 0
+        self._draw = np.zeros(3)
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        if self._step % NOISE_HOLD == 0:
+            self._draw = self._rng.normal(0.0, self.sigma, 3)
+        self._step += 1
+        out = np.array(action, np.float32)
+        out[:3] = np.clip(out[:3] + self._draw, -1.0, 1.0)
+        return out
+
+
+def noise_seed(task_id: int, init: int, sampled_seed: int | None) -> int:
+    """The action noise's seed of one episode (its start's seed for sampled starts)."""
+    return episode_seed(0 if sampled_seed is None else sampled_seed, task_id, init)
+
+
 def privileged_step(env: Any) -> dict[str, Any]:
     """Per-step privileged state of a LIBERO harness env, as flat arrays (see the module doc)."""
     inner = env.unwrapped.backend.env
@@ -81,12 +115,20 @@ def privileged_step(env: Any) -> dict[str, Any]:
 
 
 def record_episode(
-    env: Any, expert: Any, task_id: int, init: int, live_images: bool = False, sampled_seed: int | None = None
+    env: Any,
+    expert: Any,
+    task_id: int,
+    init: int,
+    live_images: bool = False,
+    sampled_seed: int | None = None,
+    action_noise: float = 0.0,
 ) -> tuple[Demo, bool]:
     """Play the expert from init state ``init`` of ``task_id`` without cameras; the demo holds
     states, proprio, actions and privileged state, but no frames yet (:func:`render_states`).
     With ``sampled_seed`` (an env made with ``init_states="sampled"``) the start is the ``init``-th
     one LIBERO's placement samplers draw for that base seed instead of an official state.
+    With ``action_noise`` σ > 0 the env executes the expert's action plus :class:`ActionNoise`;
+    the demo's actions stay the expert's.
 
     ``live_images=True`` renders both cameras at every step instead and stores the frames — the
     straightforward way, kept as the baseline of ``ivlr-gym bench collect``."""
@@ -100,10 +142,11 @@ def record_episode(
     states, proprio, priv, actions = [sim.get_sim_state()], [obs["state"]], [privileged_step(env)], []
     frames: dict[str, list[np.ndarray]] = {"image": [obs["image"]], "wrist_image": [obs["wrist_image"]]}
     success = False
+    noise = ActionNoise(action_noise, noise_seed(task_id, init, sampled_seed)) if action_noise else None
     while True:
         base.request_images(live_images)
         action = np.asarray(expert.act(obs), np.float32)
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action if noise is None else noise(action))
         actions.append(action)
         states.append(sim.get_sim_state())
         proprio.append(obs["state"])
@@ -138,6 +181,7 @@ def record_episode(
             "collector": COLLECTOR,
             "goal_predicates": [list(g) for g in base.backend.env.parsed_problem["goal_state"]],
             "expert_log": list(getattr(expert, "log", [])),
+            "action_noise": float(action_noise),
         },
     )
     if live_images:
@@ -303,6 +347,7 @@ def collect_libero(
     expert: Any = None,
     init_states: str = "official",
     seed: int = 0,
+    action_noise: float = 0.0,
 ) -> LiberoCollectReport:
     """Roll the expert out from official init states (or sampled ones) and store the successful
     episodes.
@@ -320,6 +365,8 @@ def collect_libero(
             ``inits`` new starts per task that LIBERO's placement samplers draw from ``seed``
             (demos for training that keep the official states held out).
         seed: base seed of the sampled starts (ignored for official ones).
+        action_noise: σ of the DART-style noise on the executed Δposition (:class:`ActionNoise`;
+            0: the expert's actions are executed as they are). A file keeps one setting.
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
@@ -339,6 +386,12 @@ def collect_libero(
         first = read_demos(out_path, keys=["ee_states"], ids=sorted(present)[:1])[0]
         if first.env_id and first.env_id != env_id:
             raise DemoFormatError(f"{out_path} holds demos of {first.env_id!r}, not {env_id!r}; use another --out")
+        had = float(first.metadata.get("action_noise", 0.0))
+        if had != float(action_noise):
+            raise DemoFormatError(
+                f"{out_path} holds demos collected with action noise {had}, not {action_noise}; "
+                f"use another --out (or --action-noise {had} to add to it)"
+            )
     env = gym.make(env_id, image_size=image_size, init_states=init_states)
     base = env.unwrapped
     sampled_seed = int(seed) if init_states == "sampled" else None
@@ -366,7 +419,7 @@ def collect_libero(
     bar = tqdm(total=len(todo), disable=not progress, desc=f"collect {env_id}")
     try:
         for task_id, init in todo:
-            demo, ok = record_episode(env, expert, task_id, init, sampled_seed=sampled_seed)
+            demo, ok = record_episode(env, expert, task_id, init, sampled_seed=sampled_seed, action_noise=action_noise)
             report.attempts += 1
             report.steps += demo.num_steps
             stat = report.per_task.setdefault(int(task_id), [0, 0])
@@ -426,9 +479,14 @@ def replay_libero(demo: Demo, env: Any = None) -> bool:
         env.reset(**_reset_options(demo))
         base.restore_state(demo.states[0])
         success = False
-        for action in demo.actions:
+        sigma = float(demo.metadata.get("action_noise", 0.0))
+        seed = demo.metadata.get("episode_seed")
+        if sigma and seed is None:
+            seed = noise_seed(int(demo.metadata["task_id"]), int(demo.metadata.get("init_state", 0)), None)
+        noise = ActionNoise(sigma, int(seed)) if sigma else None
+        for action in demo.actions:  # what the env executed: the expert's action plus its noise
             base.request_images(False)
-            _, _, terminated, truncated, info = env.step(action)
+            _, _, terminated, truncated, info = env.step(action if noise is None else noise(action))
             success = bool(info.get("success", False))
             if terminated or truncated:
                 break
