@@ -235,7 +235,7 @@ def _cmd_traces_build(args: argparse.Namespace) -> int:
     report = build_traces(
         args.file, out_jsonl=args.out, captioner=args.captioner, min_interval=args.min_interval,
         camera=args.camera, view_transform=args.view_transform, vlm_path=args.vlm_path,
-        lerobot_mapping=_lerobot_mapping(args.lerobot_mapping),
+        lerobot_mapping=_lerobot_mapping(args.lerobot_mapping), max_stages=args.max_stages,
     )  # fmt: skip
     print(report.summary())
     return 0
@@ -408,6 +408,11 @@ def _add_data_commands(sub: Any) -> None:
         p.add_argument("--captioner", default=None, help="privileged (default) or vlm (needs --vlm-path)")
         p.add_argument("--vlm-path", default=None, help="local model folder of --captioner vlm (e.g. Qwen2.5-VL)")
         p.add_argument("--min-interval", type=int, default=None, help="UVD minimum stage length (frames)")
+        p.add_argument(
+            "--max-stages", type=int, default=None,
+            help="at most this many stages per demo (UVD's keypoint_num; the earliest merge), e.g. the model's "
+            "max_stages for demos collected with --action-noise",
+        )  # fmt: skip
         p.add_argument("--camera", default=None, help="obs key of the frames (default third-person)")
         p.add_argument("--view-transform", default="none", choices=["none", "hflip", "vflip", "rot180"])
         p.set_defaults(fn=_cmd_traces_build)

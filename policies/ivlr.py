@@ -28,13 +28,25 @@ class IVLRPolicy(ChunkedPolicy):
 
     uses_images = True
 
-    def __init__(self, model, temperature: float = 0.0, seed: int = 0, n_action_steps: int | None = None) -> None:
+    def __init__(
+        self,
+        model,
+        temperature: float = 0.0,
+        seed: int = 0,
+        n_action_steps: int | None = None,
+        temporal_ensemble: float | None = None,
+    ) -> None:
         """``n_action_steps``: actions executed from each decoded chunk of K before decoding
-        again (default K; fewer re-plans more often against the live observation)."""
+        again (default K; fewer re-plans more often against the live observation).
+        ``temporal_ensemble``: decode every step and execute the weighted mean of the live
+        chunks' predictions (ACT's m, e.g. 0.01; :class:`ChunkedPolicy`); excludes ``n_action_steps``."""
         k = model.config.chunk_size
         if n_action_steps is not None and not 1 <= n_action_steps <= k:
             raise ValueError(f"n_action_steps must be in [1, {k}] (the model's chunk size), got {n_action_steps}")
-        super().__init__(chunk_size=n_action_steps or k)
+        if n_action_steps is not None and temporal_ensemble is not None:
+            raise ValueError("temporal_ensemble decodes on every step: leave n_action_steps unset with it")
+        super().__init__(chunk_size=n_action_steps or k, temporal_ensemble=temporal_ensemble)
+        self._binary_dims = list(model.config.binary_action_dims)
         self.model = model.eval()
         if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or temperature < 0:
             raise ValueError(f"temperature must be a number >= 0 (0: greedy), got {temperature!r}")
@@ -86,6 +98,12 @@ class IVLRPolicy(ChunkedPolicy):
             ctx.cache = self.model.build_prefix(Context.from_trace(_instruction(obs), ctx.obs0, trace))
             ctx.trace_key = key
         return self.model.decode_actions(ctx.cache, obs, obs["state"])
+
+    def _ensembled_act(self, obs: dict[str, np.ndarray], slot: int) -> np.ndarray:
+        """A two-way output (``binary_action_dims``) stays ±1: the sign of the weighted mean."""
+        action = super()._ensembled_act(obs, slot)
+        action[self._binary_dims] = np.where(action[self._binary_dims] > 0, 1.0, -1.0)
+        return action
 
 
 @dataclass

@@ -121,6 +121,14 @@ def test_traces_jsonl_round_trip_and_cli(demo_file, tmp_path):
     ((demo, trace),) = load_traces(flipped, demo_file)
     k = trace.stages[0].keyframe_index
     np.testing.assert_array_equal(trace.stages[0].keyframe, demo.frames()[k][:, ::-1])
+    # a stage cap keeps the last boundaries (UVD's keypoint_num): the final stage is unchanged
+    capped = tmp_path / "capped.jsonl"
+    build_traces(demo_file, capped, max_stages=1)
+    for full_line, (_, trace) in zip(lines, load_traces(capped, demo_file)):
+        assert len(trace.stages) == 1
+        assert trace.stages[0].keyframe_index == full_line["stages"][-1]["keyframe_index"]
+    with pytest.raises(ValueError, match="max_stages"):
+        build_traces(demo_file, capped, max_stages=0)
     # CLI
     png = tmp_path / "board.png"
     assert cli_main(["traces", "build", str(demo_file), "--out", str(tmp_path / "t.jsonl")]) == 0

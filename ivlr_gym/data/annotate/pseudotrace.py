@@ -130,6 +130,7 @@ def build_traces(
     camera: str | None = None,
     view_transform: str = "none",
     ids: Sequence[str] | None = None,
+    max_stages: int | None = None,
     filter_config: FilterConfig | None = None,
     vlm_path: str | Path | None = None,
     lerobot_mapping: Any = None,
@@ -145,6 +146,9 @@ def build_traces(
             ``vlm_path`` is given).
         min_interval: UVD's minimum stage length in frames (default :data:`DEFAULT_MIN_INTERVAL`).
         uvd: full UVD settings (``min_interval`` overrides its field when given).
+        max_stages: at most this many stages per demo (UVD's ``keypoint_num``: the boundaries are
+            found from the goal backwards, so the earliest stages merge into the first), e.g. a
+            model's ``max_stages`` for demos with recoveries, whose traces run longer.
         camera: obs key of the frames to segment (default the third-person camera).
         view_transform: a :data:`VIEW_TRANSFORMS` entry applied before UVD and captioning.
         vlm_path: local model folder of the ``"vlm"`` captioner
@@ -164,6 +168,10 @@ def build_traces(
     cfg = uvd or UVDConfig(min_interval=DEFAULT_MIN_INTERVAL)
     if min_interval is not None:
         cfg = UVDConfig(**{**asdict(cfg), "min_interval": int(min_interval)})
+    if max_stages is not None:
+        if isinstance(max_stages, bool) or not isinstance(max_stages, int) or max_stages < 1:
+            raise ValueError(f"max_stages (--max-stages) must be an integer >= 1, got {max_stages!r}")
+        cfg = UVDConfig(**{**asdict(cfg), "max_boundaries": max_stages - 1})
     out = Path(out_jsonl) if out_jsonl is not None else default_traces_path(h5_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     report = TraceBuildReport(out_path=str(out))
