@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# LIBERO-Long task 0 with DART-style demos (issue 18): the shipped 1,800-step pair
+# (checkpoints/libero_long_task0/{full,no_trace}) fine-tuned 600 steps on 50 demos collected with
+# --action-noise 0.2 (seed 2: new sampled starts; the official init states stay held out), their
+# pseudo-traces capped at the tiny preset's 8 stages; the last checkpoints ship as
+# checkpoints/libero_long_task0_dart/{full,no_trace} and are evaluated on the 50 official init states,
+# executing 4 of each chunk's 8 actions (and all 8, as the earlier rows). Resumable; docs/results.md
+# says what it measured.
+#   bash scripts/libero_dart.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin}
+[ -x "$BIN/ivlr-gym" ] || bash scripts/setup.sh
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+DEMOS=demos/libero_noise/libero10_task0_64.hdf5
+OUT=runs/libero_dart
+SHIP=checkpoints/libero_long_task0_dart
+EPISODES=${EPISODES:-50}
+mkdir -p "$OUT"
+
+$BIN/ivlr-gym collect --env IVLR-LiberoLong-v0 -n 50 --tasks 0 --libero-init sampled --seed 2 --workers 1 \
+  --image-size 64 --action-noise 0.2 --out "$DEMOS" --no-progress
+[ -f "$(dirname "$DEMOS")/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS" --max-stages 8
+
+# full: the continuation recipe (peak lr 3e-4, 50 warm-up steps, self_keyframes from step 1 every 300)
+$BIN/ivlr-gym train --config configs/libero_long_task0_continue.yaml --set model.variant=full \
+  --set data.demos="$DEMOS" --set model.init=checkpoints/libero_long_task0/full --set max_steps=600 \
+  --set out_dir="$OUT/full" --seeds 0 --resume --no-progress > "$OUT.full.log" 2>&1
+# no_trace: the same optimiser settings (self_keyframes do not apply to it)
+$BIN/ivlr-gym train --config configs/libero_long_task0_tiny.yaml --set model.variant=no_trace \
+  --set data.demos="$DEMOS" --set model.init=checkpoints/libero_long_task0/no_trace --set max_steps=600 \
+  --set optim.lr=3e-4 --set optim.backbone_lr=3e-4 --set optim.action_lr=3e-4 --set optim.warmup_steps=50 \
+  --set out_dir="$OUT/no_trace" --seeds 0 --resume --no-progress > "$OUT.no_trace.log" 2>&1
+
+for variant in full no_trace; do
+  PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed0" "$SHIP/$variant"
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/$variant" --tasks 0 --episodes "$EPISODES" \
+    --policy-kwarg n_action_steps=4 --out "$OUT/eval_${variant}_n4" --no-progress
+done
+$BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$EPISODES" \
+  --out "$OUT/eval_full" --no-progress
