@@ -179,6 +179,22 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replicates(args: argparse.Namespace) -> int:
+    from ivlr_gym.experiments import folder_replicates, replicate_text
+
+    try:
+        seeds = None if args.seeds is None else [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        raise ValueError(f"--seeds takes comma-separated integers, e.g. 0,1,2; got {args.seeds!r}") from None
+    summary = folder_replicates(args.folders, seeds)
+    for seed, folder, k, n in zip(summary["seeds"], summary["folders"], summary["successes"], summary["episodes"]):
+        print(f"seed {seed}: {k}/{n} = {100 * k / n:.1f} %  ({folder})")
+    print(f"{summary['policy']}: {replicate_text(summary)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from ivlr_gym import bench
 
@@ -520,6 +536,18 @@ def build_parser() -> argparse.ArgumentParser:
     mg.add_argument("folders", nargs="+")
     mg.add_argument("--out", required=True)
     mg.set_defaults(fn=_cmd_merge)
+
+    rp = sub.add_parser(
+        "replicates",
+        help="one variant's training-seed evaluations as one number: each seed, mean, range, intervals",
+        description="Each FOLDER is one training seed's `ivlr-gym eval --out` of the same evaluation (env, "
+        "episodes, settings); prints every seed's rate, their mean [a bootstrap interval over seeds and "
+        "episodes together] and range, and the pooled episodes [Wilson].",
+    )
+    rp.add_argument("folders", nargs="+", metavar="FOLDER")
+    rp.add_argument("--seeds", default=None, help="the training seeds of the folders, in order, e.g. 0,1,2")
+    rp.add_argument("--json", default=None, help="also write the summary as JSON here")
+    rp.set_defaults(fn=_cmd_replicates)
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
     bn.add_argument("what", choices=["env", "model", "collect", "train", "latency", "lerobot", "eval", "render"])

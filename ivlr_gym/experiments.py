@@ -378,6 +378,60 @@ def replicate_text(summary: dict[str, Any]) -> str:
     )
 
 
+def folder_replicates(
+    folders: Sequence[str | Path], seeds: Sequence[int] | None = None, ignore: Sequence[str] = ("checkpoint",)
+) -> dict[str, Any]:
+    """:func:`replicate_summary` of evaluation folders, one per training seed (``ivlr-gym eval
+    --out`` of each seed's checkpoint), with the folder of each seed under ``folders``.
+
+    They must be one evaluation apart from ``ignore`` (the checkpoint, by default): the same env,
+    episodes, policy settings and trace source, and every folder the same finished episodes — a
+    seed with fewer episodes, or other ones, would weigh the mean unevenly, so it is refused
+    (rerun its ``eval``: it resumes).
+
+    Raises:
+        FileNotFoundError: a folder, its ``config.json`` or its ``episodes.jsonl`` is missing.
+        ValueError: fewer than two folders, a seed list of another length, identities that differ
+            beyond ``ignore``, or episode sets that differ.
+    """
+    from ivlr_gym.evaluation.results import EPISODES_FILE, identity_differences, read_records
+
+    paths = [Path(f) for f in folders]
+    if len(paths) < 2:
+        raise ValueError(f"replicates need two or more evaluation folders (one per training seed), got {len(paths)}")
+    if seeds is not None and len(seeds) != len(paths):
+        raise ValueError(f"{len(seeds)} seeds for {len(paths)} folders; give one seed per folder, in order")
+    identities, results = [], []
+    for path in paths:
+        for name in ("config.json", EPISODES_FILE):
+            if not (path / name).is_file():
+                raise FileNotFoundError(
+                    f"{path} has no {name}: not a finished `ivlr-gym eval --out` folder (a mistyped path?)"
+                )
+        try:
+            identity = json.loads((path / "config.json").read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path / 'config.json'} is not JSON ({exc})") from exc
+        identities.append({k: v for k, v in identity.items() if k not in ignore})
+        results.append(EvalResult(read_records(path), identity.get("policy", "policy")))
+    for path, identity in zip(paths[1:], identities[1:]):
+        diff = identity_differences(identities[0], identity)
+        if diff:
+            detail = "; ".join(f"{k}: {a!r} vs {b!r}" for k, (a, b) in diff.items())
+            raise ValueError(f"{path} and {paths[0]} are not replicates of one evaluation ({detail})")
+    keys = [sorted({r.key for r in res.records}) for res in results]
+    for path, k in zip(paths[1:], keys[1:]):
+        if k != keys[0]:
+            raise ValueError(
+                f"{path} has {len(k)} episodes and {paths[0]} {len(keys[0])}, or other ones: finish both "
+                "evaluations (`ivlr-gym eval` with the same --out resumes) so every seed counts the same episodes"
+            )
+    summary = replicate_summary(results, seeds)
+    summary["folders"] = [str(p) for p in paths]
+    summary["policy"] = results[0].policy_name
+    return summary
+
+
 def cells_summary(cells: Sequence[Cell]) -> dict[str, Any]:
     """:func:`summary_from_counts` of one replicate group's cells (one env and setting)."""
     counts = [c.task_counts or {"all": (c.successes, c.episodes)} for c in cells]

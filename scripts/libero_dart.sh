@@ -5,8 +5,10 @@
 # pseudo-traces capped at the tiny preset's 8 stages; the last checkpoints ship as
 # checkpoints/libero_long_task0_dart/{full,no_trace} and are evaluated on the 50 official init states,
 # executing 4 of each chunk's 8 actions (and all 8, as the earlier rows). Resumable; docs/results.md
-# says what it measured.
+# says what it measured. SEEDS=1,2 trains and evaluates (at 4 actions per decode) fine-tune seed
+# replicates beside the shipped seed 0, from the same base checkpoints, demos and codec.
 #   bash scripts/libero_dart.sh
+#   SEEDS=1,2 bash scripts/libero_dart.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -16,6 +18,7 @@ DEMOS=demos/libero_noise/libero10_task0_64.hdf5
 OUT=runs/libero_dart
 SHIP=checkpoints/libero_long_task0_dart
 EPISODES=${EPISODES:-50}
+SEEDS=${SEEDS:-0}
 mkdir -p "$OUT"
 
 $BIN/ivlr-gym collect --env IVLR-LiberoLong-v0 -n 50 --tasks 0 --libero-init sampled --seed 2 --workers 1 \
@@ -25,12 +28,23 @@ $BIN/ivlr-gym collect --env IVLR-LiberoLong-v0 -n 50 --tasks 0 --libero-init sam
 # full: the continuation recipe (peak lr 3e-4, 50 warm-up steps, self_keyframes from step 1 every 300)
 $BIN/ivlr-gym train --config configs/libero_long_task0_continue.yaml --set model.variant=full \
   --set data.demos="$DEMOS" --set model.init=checkpoints/libero_long_task0/full --set max_steps=600 \
-  --set out_dir="$OUT/full" --seeds 0 --resume --no-progress > "$OUT.full.log" 2>&1
+  --set out_dir="$OUT/full" --seeds "$SEEDS" --resume --no-progress > "$OUT.full.log" 2>&1
 # no_trace: the same optimiser settings (self_keyframes do not apply to it)
 $BIN/ivlr-gym train --config configs/libero_long_task0_tiny.yaml --set model.variant=no_trace \
   --set data.demos="$DEMOS" --set model.init=checkpoints/libero_long_task0/no_trace --set max_steps=600 \
   --set optim.lr=3e-4 --set optim.backbone_lr=3e-4 --set optim.action_lr=3e-4 --set optim.warmup_steps=50 \
-  --set out_dir="$OUT/no_trace" --seeds 0 --resume --no-progress > "$OUT.no_trace.log" 2>&1
+  --set out_dir="$OUT/no_trace" --seeds "$SEEDS" --resume --no-progress > "$OUT.no_trace.log" 2>&1
+
+if [ "$SEEDS" != 0 ]; then
+  for seed in ${SEEDS//,/ }; do
+    for variant in full no_trace; do
+      PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed$seed" "$OUT/ship/${variant}_seed$seed"
+      $BIN/ivlr-gym eval --policy ivlr --checkpoint "$OUT/ship/${variant}_seed$seed" --tasks 0 --episodes "$EPISODES" \
+        --policy-kwarg n_action_steps=4 --out "$OUT/eval_${variant}_seed${seed}_n4" --no-progress
+    done
+  done
+  exit 0
+fi
 
 for variant in full no_trace; do
   PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed0" "$SHIP/$variant"

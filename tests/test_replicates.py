@@ -141,6 +141,43 @@ def test_replicate_summary_on_known_numbers():
         ex.replicate_summary([_result(1, 2)] * 3, seeds=[0, 1])
 
 
+def _eval_folder(root: Path, name: str, successes: int, n: int, **identity) -> Path:
+    """An ``ivlr-gym eval --out`` folder as evaluate() writes it: config.json + episodes.jsonl."""
+    folder = root / name
+    folder.mkdir()
+    base = {"env_id": "E", "policy": "IVLR-full", "checkpoint": f"ckpt/{name}", "seed": 0, "stress": []}
+    (folder / "config.json").write_text(json.dumps({**base, **identity}))
+    (folder / "episodes.jsonl").write_text("".join(r.to_json() + "\n" for r in _result(successes, n).records))
+    return folder
+
+
+def test_replicates_of_eval_folders_and_what_they_refuse(tmp_path, capsys):
+    folders = [_eval_folder(tmp_path, f"s{i}", k, 10) for i, k in enumerate((2, 4, 6))]
+    summary = ex.folder_replicates(folders, seeds=[0, 1, 2])
+    assert summary == {**ex.replicate_summary([_result(2, 10), _result(4, 10), _result(6, 10)], [0, 1, 2]),
+                       "folders": [str(f) for f in folders], "policy": "IVLR-full"}  # fmt: skip
+
+    assert cli(["replicates", *map(str, folders), "--seeds", "0,1,2", "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr().out
+    assert "seed 1: 4/10 = 40.0 %" in out and "IVLR-full: 40.0 [" in out and "pooled 12/30" in out
+    assert json.loads((tmp_path / "r.json").read_text())["rates"] == [0.2, 0.4, 0.6]
+
+    other_settings = _eval_folder(tmp_path, "n4", 3, 10, policy_settings={"n_action_steps": 4})
+    with pytest.raises(ValueError, match="not replicates of one evaluation.*policy_settings"):
+        ex.folder_replicates([folders[0], other_settings])
+    fewer = _eval_folder(tmp_path, "short", 3, 8)
+    with pytest.raises(ValueError, match="8 episodes .* 10.*resumes"):
+        ex.folder_replicates([folders[0], fewer])
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        ex.folder_replicates([folders[0], tmp_path / "missing"])
+    with pytest.raises(ValueError, match="two or more"):
+        ex.folder_replicates([folders[0]])
+    with pytest.raises(ValueError, match="2 seeds for 3 folders"):
+        ex.folder_replicates(folders, seeds=[0, 1])
+    assert cli(["replicates", *map(str, folders), "--seeds", "a,b,c"]) == 1
+    assert "comma-separated integers" in capsys.readouterr().err
+
+
 def test_tables_show_a_replicate_group_as_one_row(tmp_path):
     def cell(row, k, n, setting="base", group=None, seed=None, variant="full"):
         lo, hi = wilson_interval(k, n)
