@@ -186,7 +186,7 @@ def _cmd_replicates(args: argparse.Namespace) -> int:
         seeds = None if args.seeds is None else [int(s) for s in args.seeds.split(",")]
     except ValueError:
         raise ValueError(f"--seeds takes comma-separated integers, e.g. 0,1,2; got {args.seeds!r}") from None
-    summary = folder_replicates(args.folders, seeds)
+    summary = folder_replicates(args.folders, seeds, args.episodes)
     for seed, folder, k, n in zip(summary["seeds"], summary["folders"], summary["successes"], summary["episodes"]):
         print(f"seed {seed}: {k}/{n} = {100 * k / n:.1f} %  ({folder})")
     print(f"{summary['policy']}: {replicate_text(summary)}")
@@ -546,6 +546,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("folders", nargs="+", metavar="FOLDER")
     rp.add_argument("--seeds", default=None, help="the training seeds of the folders, in order, e.g. 0,1,2")
+    rp.add_argument(
+        "--episodes", type=int, default=None, help="count only each task's first N episodes (0 … N-1) of every folder"
+    )
     rp.add_argument("--json", default=None, help="also write the summary as JSON here")
     rp.set_defaults(fn=_cmd_replicates)
 

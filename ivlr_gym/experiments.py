@@ -379,7 +379,10 @@ def replicate_text(summary: dict[str, Any]) -> str:
 
 
 def folder_replicates(
-    folders: Sequence[str | Path], seeds: Sequence[int] | None = None, ignore: Sequence[str] = ("checkpoint",)
+    folders: Sequence[str | Path],
+    seeds: Sequence[int] | None = None,
+    episodes: int | None = None,
+    ignore: Sequence[str] = ("checkpoint",),
 ) -> dict[str, Any]:
     """:func:`replicate_summary` of evaluation folders, one per training seed (``ivlr-gym eval
     --out`` of each seed's checkpoint), with the folder of each seed under ``folders``.
@@ -387,7 +390,9 @@ def folder_replicates(
     They must be one evaluation apart from ``ignore`` (the checkpoint, by default): the same env,
     episodes, policy settings and trace source, and every folder the same finished episodes — a
     seed with fewer episodes, or other ones, would weigh the mean unevenly, so it is refused
-    (rerun its ``eval``: it resumes).
+    (rerun its ``eval``: it resumes). ``episodes=N`` counts only each task's episodes 0 … N−1
+    (the common part of a longer and a shorter evaluation: an episode's outcome does not depend
+    on how many follow it).
 
     Raises:
         FileNotFoundError: a folder, its ``config.json`` or its ``episodes.jsonl`` is missing.
@@ -401,6 +406,8 @@ def folder_replicates(
         raise ValueError(f"replicates need two or more evaluation folders (one per training seed), got {len(paths)}")
     if seeds is not None and len(seeds) != len(paths):
         raise ValueError(f"{len(seeds)} seeds for {len(paths)} folders; give one seed per folder, in order")
+    if episodes is not None and episodes < 1:
+        raise ValueError(f"episodes must be >= 1 (each task's episodes 0 … N−1 count), got {episodes}")
     identities, results = [], []
     for path in paths:
         for name in ("config.json", EPISODES_FILE):
@@ -413,7 +420,8 @@ def folder_replicates(
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path / 'config.json'} is not JSON ({exc})") from exc
         identities.append({k: v for k, v in identity.items() if k not in ignore})
-        results.append(EvalResult(read_records(path), identity.get("policy", "policy")))
+        records = [r for r in read_records(path) if episodes is None or r.episode < episodes]
+        results.append(EvalResult(records, identity.get("policy", "policy")))
     for path, identity in zip(paths[1:], identities[1:]):
         diff = identity_differences(identities[0], identity)
         if diff:
@@ -424,10 +432,12 @@ def folder_replicates(
         if k != keys[0]:
             raise ValueError(
                 f"{path} has {len(k)} episodes and {paths[0]} {len(keys[0])}, or other ones: finish both "
-                "evaluations (`ivlr-gym eval` with the same --out resumes) so every seed counts the same episodes"
+                "evaluations (`ivlr-gym eval` with the same --out resumes) so every seed counts the same episodes, "
+                "or count only the first N of each (--episodes N)"
             )
     summary = replicate_summary(results, seeds)
     summary["folders"] = [str(p) for p in paths]
+    summary["first_episodes"] = episodes
     summary["policy"] = results[0].policy_name
     return summary
 

@@ -155,7 +155,7 @@ def test_replicates_of_eval_folders_and_what_they_refuse(tmp_path, capsys):
     folders = [_eval_folder(tmp_path, f"s{i}", k, 10) for i, k in enumerate((2, 4, 6))]
     summary = ex.folder_replicates(folders, seeds=[0, 1, 2])
     assert summary == {**ex.replicate_summary([_result(2, 10), _result(4, 10), _result(6, 10)], [0, 1, 2]),
-                       "folders": [str(f) for f in folders], "policy": "IVLR-full"}  # fmt: skip
+                       "folders": [str(f) for f in folders], "policy": "IVLR-full", "first_episodes": None}  # fmt: skip
 
     assert cli(["replicates", *map(str, folders), "--seeds", "0,1,2", "--json", str(tmp_path / "r.json")]) == 0
     out = capsys.readouterr().out
@@ -168,6 +168,9 @@ def test_replicates_of_eval_folders_and_what_they_refuse(tmp_path, capsys):
     fewer = _eval_folder(tmp_path, "short", 3, 8)
     with pytest.raises(ValueError, match="8 episodes .* 10.*resumes"):
         ex.folder_replicates([folders[0], fewer])
+    assert ex.folder_replicates([folders[0], fewer], episodes=8)["successes"] == [2, 3]  # the first 8 of each
+    with pytest.raises(ValueError, match="episodes must be >= 1"):
+        ex.folder_replicates(folders, episodes=0)
     with pytest.raises(FileNotFoundError, match="no config.json"):
         ex.folder_replicates([folders[0], tmp_path / "missing"])
     with pytest.raises(ValueError, match="two or more"):
