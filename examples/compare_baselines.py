@@ -18,7 +18,7 @@ Training-seed replicates (``ivlr-gym train --seeds 0,1,2`` writes ``<out_dir>/se
 replicate folder given as ``--checkpoint`` is expanded into its seeds, and ``.../seed<N>`` runs
 of one folder given one by one join into one row group. The tables show such a group as one
 row — every seed's rate, their mean and range, a bootstrap interval over seeds and episodes and
-the Wilson interval of the pooled episodes (``ivlr_gym.experiments.replicate_summary``);
+the Wilson interval of the pooled episodes (``ivlr_gym.evaluation.replicates.replicate_summary``);
 ``results.json`` holds each seed's cells and one ``kind: replicate`` entry per group and cell.
 """
 

@@ -180,7 +180,7 @@ def _cmd_merge(args: argparse.Namespace) -> int:
 
 
 def _cmd_replicates(args: argparse.Namespace) -> int:
-    from ivlr_gym.experiments import folder_replicates, replicate_text
+    from ivlr_gym.evaluation.replicates import folder_replicates, replicate_text
 
     try:
         seeds = None if args.seeds is None else [int(s) for s in args.seeds.split(",")]

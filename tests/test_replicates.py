@@ -12,6 +12,7 @@ import torch
 from ivlr_gym import experiments as ex
 from ivlr_gym.cli import main as cli
 from ivlr_gym.data.io.demo import Demo, write_demos
+from ivlr_gym.evaluation import replicates as rep
 from ivlr_gym.evaluation.results import EpisodeRecord, EvalResult, wilson_interval
 from ivlr_gym.model.ivlr import IVLRModel
 from ivlr_gym.model.persistence import CheckpointError
@@ -114,7 +115,7 @@ def _result(successes: int, n: int, task: int = 0) -> EvalResult:
 
 
 def test_replicate_summary_on_known_numbers():
-    few = ex.replicate_summary([_result(2, 10), _result(4, 10), _result(6, 10)], seeds=[0, 1, 2])
+    few = rep.replicate_summary([_result(2, 10), _result(4, 10), _result(6, 10)], seeds=[0, 1, 2])
     assert few["rates"] == [0.2, 0.4, 0.6] and few["seeds"] == [0, 1, 2]
     assert few["mean"] == pytest.approx(0.4) and (few["min"], few["max"]) == (0.2, 0.6)
     lo, hi = few["interval"]
@@ -123,22 +124,22 @@ def test_replicate_summary_on_known_numbers():
     assert (pooled["successes"], pooled["episodes"]) == (12, 30)
     assert (pooled["low"], pooled["high"]) == pytest.approx(wilson_interval(12, 30))
 
-    many = ex.replicate_summary([_result(20, 100), _result(40, 100), _result(60, 100)])
+    many = rep.replicate_summary([_result(20, 100), _result(40, 100), _result(60, 100)])
     assert many["mean"] == pytest.approx(0.4)
     assert many["interval"][0] < 0.4 < many["interval"][1]
     assert many["interval"][1] - many["interval"][0] < hi - lo  # more episodes: narrower
     # seeds that agree still leave the episodes' noise (a runs-only bootstrap would give width 0)
-    same = ex.replicate_summary([_result(4, 10)] * 3)
+    same = rep.replicate_summary([_result(4, 10)] * 3)
     assert same["interval"][0] < 0.4 < same["interval"][1]
-    assert ex.replicate_summary([_result(4, 10)] * 3) == same  # seeded: reproducible
-    never = ex.replicate_summary([_result(0, 10)] * 3)  # 0/n seeds: the interval still has room above 0
+    assert rep.replicate_summary([_result(4, 10)] * 3) == same  # seeded: reproducible
+    never = rep.replicate_summary([_result(0, 10)] * 3)  # 0/n seeds: the interval still has room above 0
     assert never["interval"][0] == 0.0 and 0.05 < never["interval"][1] < 0.2  # Wilson, 0/30 pooled: 11 %
 
     # tasks are strata: a seed's rate is the mean of its task rates
     two_tasks = [EvalResult(_result(1, 4, 0).records + _result(3, 4, 1).records)] * 2
-    assert ex.replicate_summary(two_tasks)["rates"] == [0.5, 0.5]
+    assert rep.replicate_summary(two_tasks)["rates"] == [0.5, 0.5]
     with pytest.raises(ValueError, match="2 seeds for 3"):
-        ex.replicate_summary([_result(1, 2)] * 3, seeds=[0, 1])
+        rep.replicate_summary([_result(1, 2)] * 3, seeds=[0, 1])
 
 
 def _eval_folder(root: Path, name: str, successes: int, n: int, **identity) -> Path:
@@ -153,8 +154,8 @@ def _eval_folder(root: Path, name: str, successes: int, n: int, **identity) -> P
 
 def test_replicates_of_eval_folders_and_what_they_refuse(tmp_path, capsys):
     folders = [_eval_folder(tmp_path, f"s{i}", k, 10) for i, k in enumerate((2, 4, 6))]
-    summary = ex.folder_replicates(folders, seeds=[0, 1, 2])
-    assert summary == {**ex.replicate_summary([_result(2, 10), _result(4, 10), _result(6, 10)], [0, 1, 2]),
+    summary = rep.folder_replicates(folders, seeds=[0, 1, 2])
+    assert summary == {**rep.replicate_summary([_result(2, 10), _result(4, 10), _result(6, 10)], [0, 1, 2]),
                        "folders": [str(f) for f in folders], "policy": "IVLR-full", "first_episodes": None}  # fmt: skip
 
     assert cli(["replicates", *map(str, folders), "--seeds", "0,1,2", "--json", str(tmp_path / "r.json")]) == 0
@@ -164,19 +165,19 @@ def test_replicates_of_eval_folders_and_what_they_refuse(tmp_path, capsys):
 
     other_settings = _eval_folder(tmp_path, "n4", 3, 10, policy_settings={"n_action_steps": 4})
     with pytest.raises(ValueError, match="not replicates of one evaluation.*policy_settings"):
-        ex.folder_replicates([folders[0], other_settings])
+        rep.folder_replicates([folders[0], other_settings])
     fewer = _eval_folder(tmp_path, "short", 3, 8)
     with pytest.raises(ValueError, match="8 episodes .* 10.*resumes"):
-        ex.folder_replicates([folders[0], fewer])
-    assert ex.folder_replicates([folders[0], fewer], episodes=8)["successes"] == [2, 3]  # the first 8 of each
+        rep.folder_replicates([folders[0], fewer])
+    assert rep.folder_replicates([folders[0], fewer], episodes=8)["successes"] == [2, 3]  # the first 8 of each
     with pytest.raises(ValueError, match="episodes must be >= 1"):
-        ex.folder_replicates(folders, episodes=0)
+        rep.folder_replicates(folders, episodes=0)
     with pytest.raises(FileNotFoundError, match="no config.json"):
-        ex.folder_replicates([folders[0], tmp_path / "missing"])
+        rep.folder_replicates([folders[0], tmp_path / "missing"])
     with pytest.raises(ValueError, match="two or more"):
-        ex.folder_replicates([folders[0]])
+        rep.folder_replicates([folders[0]])
     with pytest.raises(ValueError, match="2 seeds for 3 folders"):
-        ex.folder_replicates(folders, seeds=[0, 1])
+        rep.folder_replicates(folders, seeds=[0, 1])
     assert cli(["replicates", *map(str, folders), "--seeds", "a,b,c"]) == 1
     assert "comma-separated integers" in capsys.readouterr().err
 
