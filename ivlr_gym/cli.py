@@ -181,11 +181,9 @@ def _cmd_merge(args: argparse.Namespace) -> int:
 
 def _cmd_replicates(args: argparse.Namespace) -> int:
     from ivlr_gym.evaluation.replicates import folder_replicates, replicate_text
+    from ivlr_gym.training.replicates import parse_seeds
 
-    try:
-        seeds = None if args.seeds is None else [int(s) for s in args.seeds.split(",")]
-    except ValueError:
-        raise ValueError(f"--seeds takes comma-separated integers, e.g. 0,1,2; got {args.seeds!r}") from None
+    seeds = None if args.seeds is None else parse_seeds(args.seeds)
     summary = folder_replicates(args.folders, seeds, args.episodes)
     for seed, folder, k, n in zip(summary["seeds"], summary["folders"], summary["successes"], summary["episodes"]):
         print(f"seed {seed}: {k}/{n} = {100 * k / n:.1f} %  ({folder})")
@@ -545,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
         "episodes together] and range, and the pooled episodes [Wilson].",
     )
     rp.add_argument("folders", nargs="+", metavar="FOLDER")
-    rp.add_argument("--seeds", default=None, help="the training seeds of the folders, in order, e.g. 0,1,2")
+    rp.add_argument("--seeds", default=None, help="the training seeds of the folders, in order, e.g. 0,1,2 or 0-2")
     rp.add_argument(
         "--episodes", type=int, default=None, help="count only each task's first N episodes (0 … N-1) of every folder"
     )

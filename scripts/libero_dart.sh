@@ -5,8 +5,8 @@
 # pseudo-traces capped at the tiny preset's 8 stages; the last checkpoints ship as
 # checkpoints/libero_long_task0_dart/{full,no_trace} and are evaluated on the 50 official init states,
 # executing 4 of each chunk's 8 actions (and all 8, as the earlier rows). Resumable; docs/results.md
-# says what it measured. SEEDS=1,2 trains and evaluates (at 4 actions per decode) fine-tune seed
-# replicates beside the shipped seed 0, from the same base checkpoints, demos and codec.
+# says what it measured. SEEDS=1,2 (a comma list) trains and evaluates (at 4 actions per decode)
+# fine-tune seed replicates beside the shipped seed 0, from the same base checkpoints, demos and codec.
 #   bash scripts/libero_dart.sh
 #   SEEDS=1,2 bash scripts/libero_dart.sh
 set -euo pipefail
@@ -35,21 +35,18 @@ $BIN/ivlr-gym train --config configs/libero_long_task0_tiny.yaml --set model.var
   --set optim.lr=3e-4 --set optim.backbone_lr=3e-4 --set optim.action_lr=3e-4 --set optim.warmup_steps=50 \
   --set out_dir="$OUT/no_trace" --seeds "$SEEDS" --resume --no-progress > "$OUT.no_trace.log" 2>&1
 
-if [ "$SEEDS" != 0 ]; then
-  for seed in ${SEEDS//,/ }; do
-    for variant in full no_trace; do
-      PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed$seed" "$OUT/ship/${variant}_seed$seed"
-      $BIN/ivlr-gym eval --policy ivlr --checkpoint "$OUT/ship/${variant}_seed$seed" --tasks 0 --episodes "$EPISODES" \
-        --policy-kwarg n_action_steps=4 --out "$OUT/eval_${variant}_seed${seed}_n4" --no-progress
-    done
-  done
-  exit 0
-fi
-
-for variant in full no_trace; do
-  PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed0" "$SHIP/$variant"
-  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/$variant" --tasks 0 --episodes "$EPISODES" \
-    --policy-kwarg n_action_steps=4 --out "$OUT/eval_${variant}_n4" --no-progress
+# Seed 0 ships as $SHIP/<variant> (its evaluations: eval_<variant>_n4); other seeds stay under $OUT/ship.
+ship_and_eval() {  # variant seed
+  local variant=$1 seed=$2 dest="$OUT/ship/$1_seed$2" out="$OUT/eval_$1_seed$2_n4"
+  if [ "$seed" = 0 ]; then dest="$SHIP/$variant" out="$OUT/eval_${variant}_n4"; fi
+  PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed$seed" "$dest"
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$dest" --tasks 0 --episodes "$EPISODES" \
+    --policy-kwarg n_action_steps=4 --out "$out" --no-progress
+}
+for seed in ${SEEDS//,/ }; do
+  for variant in full no_trace; do ship_and_eval "$variant" "$seed"; done
 done
-$BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$EPISODES" \
-  --out "$OUT/eval_full" --no-progress
+case ",$SEEDS," in
+  *,0,*) $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$EPISODES" \
+    --out "$OUT/eval_full" --no-progress ;;
+esac

@@ -5,7 +5,6 @@ per seed (:func:`folder_replicates`, ``ivlr-gym replicates``)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -13,7 +12,9 @@ from ivlr_gym.evaluation.results import (
     EPISODES_FILE,
     EpisodeRecord,
     EvalResult,
+    differences_text,
     identity_differences,
+    read_identity,
     read_records,
     wilson_interval,
 )
@@ -166,18 +167,14 @@ def folder_replicates(
                 raise FileNotFoundError(
                     f"{path} has no {name}: not a finished `ivlr-gym eval --out` folder (a mistyped path?)"
                 )
-        try:
-            identity = json.loads((path / "config.json").read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path / 'config.json'} is not JSON ({exc})") from exc
+        identity = read_identity(path, "summarise replicate")
         identities.append({k: v for k, v in identity.items() if k not in ignore})
         records = [r for r in read_records(path) if episodes is None or r.episode < episodes]
         results.append(EvalResult(records, identity.get("policy", "policy")))
     for path, identity in zip(paths[1:], identities[1:]):
         diff = identity_differences(identities[0], identity)
         if diff:
-            detail = "; ".join(f"{k}: {a!r} vs {b!r}" for k, (a, b) in diff.items())
-            raise ValueError(f"{path} and {paths[0]} are not replicates of one evaluation ({detail})")
+            raise ValueError(f"{path} and {paths[0]} are not replicates of one evaluation ({differences_text(diff)})")
     keys = [sorted({r.key for r in res.records}) for res in results]
     for path, k in zip(paths[1:], keys[1:]):
         if k != keys[0]:

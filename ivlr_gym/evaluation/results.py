@@ -285,17 +285,23 @@ def identity_differences(a: dict[str, Any], b: dict[str, Any]) -> dict[str, tupl
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 
-def _identity(folder: Path, role: str) -> dict[str, Any]:
+def differences_text(diff: dict[str, tuple[Any, Any]]) -> str:
+    """:func:`identity_differences` as ``"field: a's vs b's; …"`` for an error message."""
+    return "; ".join(f"{k}: {a!r} vs {b!r}" for k, (a, b) in diff.items())
+
+
+def read_identity(folder: Path, action: str) -> dict[str, Any]:
+    """A result folder's ``config.json``; errors say ``cannot <action> <folder>: …``."""
     path = folder / "config.json"
     if not path.is_file():
         raise ValueError(
-            f"cannot merge {role} {folder}: it has no config.json (the evaluation identity written by "
+            f"cannot {action} {folder}: it has no config.json (the evaluation identity written by "
             "evaluate() or merge), so what its episodes are cannot be checked"
         )
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"cannot merge {role} {folder}: {path} is not JSON ({exc})") from exc
+        raise ValueError(f"cannot {action} {folder}: {path} is not JSON ({exc})") from exc
 
 
 def _check_same_evaluation(folders: list[Path]) -> dict[str, Any]:
@@ -308,13 +314,14 @@ def _check_same_evaluation(folders: list[Path]) -> dict[str, Any]:
             raise FileNotFoundError(
                 f"cannot merge {folder}: it has no {EPISODES_FILE} (no episode of that shard finished?)"
             )
-    configs = [(f, _identity(f, "shard")) for f in folders]
+    configs = [(f, read_identity(f, "merge shard")) for f in folders]
     first, ref = configs[0]
     for folder, cfg in configs[1:]:
         diff = identity_differences(ref, cfg)
         if diff:
-            detail = "; ".join(f"{k}: {a!r} vs {b!r}" for k, (a, b) in diff.items())
-            raise ValueError(f"cannot merge {folder} into {first}: they are different evaluations ({detail})")
+            raise ValueError(
+                f"cannot merge {folder} into {first}: they are different evaluations ({differences_text(diff)})"
+            )
     return ref
 
 
@@ -339,7 +346,7 @@ def merge_results(folders: Iterable[str | os.PathLike], out: str | os.PathLike |
         if out.exists() and not out.is_dir():
             raise ValueError(f"cannot merge into {out}: it is a file, not a folder")
         if (out / EPISODES_FILE).is_file() or (out / "config.json").is_file():
-            diff = identity_differences(_identity(out, "into"), identity)
+            diff = identity_differences(read_identity(out, "merge into"), identity)
             if diff:
                 detail = "; ".join(f"{k}: {b!r} vs {a!r}" for k, (a, b) in diff.items())
                 raise ValueError(f"cannot merge into {out}: it holds another evaluation ({detail})")

@@ -24,9 +24,8 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
-from ivlr_gym.training.config import TrainConfig
-
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # annotations only: parse_seeds and the folder helpers stay free of torch
+    from ivlr_gym.training.config import TrainConfig
     from ivlr_gym.training.loop import TrainResult
 
 SEED_DIR = re.compile(r"^seed(\d+)$")
