@@ -7,8 +7,15 @@
 # executing 4 of each chunk's 8 actions (and all 8, as the earlier rows). Resumable; docs/results.md
 # says what it measured. SEEDS=1,2 (a comma list) trains and evaluates (at 4 actions per decode)
 # fine-tune seed replicates beside the shipped seed 0, from the same base checkpoints, demos and codec.
+# N_STEPS=2 executes 2 actions per decode instead (folders end in _n2). STARTS=sampled evaluates
+# on 30 sampled starts of eval seed 7 (neither a demo's start nor an official state; folders under
+# $OUT/sampled) instead of the official states: the validation set that chose N_STEPS, and a second
+# held-out set for the seeds.
 #   bash scripts/libero_dart.sh
 #   SEEDS=1,2 bash scripts/libero_dart.sh
+#   STARTS=sampled N_STEPS=2 bash scripts/libero_dart.sh    # the validation of N_STEPS=2 (seed 0)
+#   STARTS=sampled SEEDS=0,1,2 bash scripts/libero_dart.sh
+#   ORACLE_EPISODES=30 bash scripts/libero_dart.sh    # + seed 0's full on the expert's trace, states 0-29
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -19,7 +26,15 @@ OUT=runs/libero_dart
 SHIP=checkpoints/libero_long_task0_dart
 EPISODES=${EPISODES:-50}
 SEEDS=${SEEDS:-0}
-mkdir -p "$OUT"
+N_STEPS=${N_STEPS:-4}
+STARTS=${STARTS:-official}
+EVAL=(--tasks 0 --episodes "$EPISODES") EVAL_OUT=$OUT
+case $STARTS in
+  official) ;;
+  sampled) EVAL=(--tasks 0 --episodes 30 --seed 7 --env-kwarg init_states=sampled) EVAL_OUT=$OUT/sampled ;;
+  *) echo "STARTS=$STARTS: use official or sampled" >&2; exit 2 ;;
+esac
+mkdir -p "$EVAL_OUT"
 
 $BIN/ivlr-gym collect --env IVLR-LiberoLong-v0 -n 50 --tasks 0 --libero-init sampled --seed 2 --workers 1 \
   --image-size 64 --action-noise 0.2 --out "$DEMOS" --no-progress
@@ -35,18 +50,24 @@ $BIN/ivlr-gym train --config configs/libero_long_task0_tiny.yaml --set model.var
   --set optim.lr=3e-4 --set optim.backbone_lr=3e-4 --set optim.action_lr=3e-4 --set optim.warmup_steps=50 \
   --set out_dir="$OUT/no_trace" --seeds "$SEEDS" --resume --no-progress > "$OUT.no_trace.log" 2>&1
 
-# Seed 0 ships as $SHIP/<variant> (its evaluations: eval_<variant>_n4); other seeds stay under $OUT/ship.
+# Seed 0 ships as $SHIP/<variant> (its evaluations: eval_<variant>_n$N_STEPS); other seeds stay under $OUT/ship.
 ship_and_eval() {  # variant seed
-  local variant=$1 seed=$2 dest="$OUT/ship/$1_seed$2" out="$OUT/eval_$1_seed$2_n4"
-  if [ "$seed" = 0 ]; then dest="$SHIP/$variant" out="$OUT/eval_${variant}_n4"; fi
+  local variant=$1 seed=$2 dest="$OUT/ship/$1_seed$2" out="$EVAL_OUT/eval_$1_seed$2_n$N_STEPS"
+  if [ "$seed" = 0 ]; then dest="$SHIP/$variant" out="$EVAL_OUT/eval_${variant}_n$N_STEPS"; fi
   PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed$seed" "$dest"
-  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$dest" --tasks 0 --episodes "$EPISODES" \
-    --policy-kwarg n_action_steps=4 --out "$out" --no-progress
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$dest" "${EVAL[@]}" \
+    --policy-kwarg n_action_steps=$N_STEPS --out "$out" --no-progress
 }
 for seed in ${SEEDS//,/ }; do
   for variant in full no_trace; do ship_and_eval "$variant" "$seed"; done
 done
-case ",$SEEDS," in
-  *,0,*) $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$EPISODES" \
-    --out "$OUT/eval_full" --no-progress ;;
-esac
+# the shipped full policy at all 8 actions per decode (the earlier rows)
+if [[ ",$SEEDS," == *,0,* && $N_STEPS == 4 && $STARTS == official ]]; then
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$EPISODES" \
+    --out "$OUT/eval_full" --no-progress
+fi
+# the oracle-trace row: the shipped full policy acting on the expert's pseudo-trace of each episode
+if [[ ${ORACLE_EPISODES:-0} -gt 0 && $STARTS == official ]]; then
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$ORACLE_EPISODES" \
+    --policy-kwarg n_action_steps=$N_STEPS --trace oracle --out "$OUT/eval_full_n${N_STEPS}_oracle" --no-progress
+fi
