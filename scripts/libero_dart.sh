@@ -13,7 +13,7 @@
 # held-out set for the seeds.
 #   bash scripts/libero_dart.sh
 #   SEEDS=1,2 bash scripts/libero_dart.sh
-#   STARTS=sampled N_STEPS=2 bash scripts/libero_dart.sh    # the validation of N_STEPS=2 (seed 0)
+#   STARTS=sampled N_STEPS=2 bash scripts/libero_dart.sh    # the validation of N_STEPS=2 (its full row)
 #   STARTS=sampled SEEDS=0,1,2 bash scripts/libero_dart.sh
 #   ORACLE_EPISODES=30 bash scripts/libero_dart.sh    # + seed 0's full on the expert's trace, states 0-29
 set -euo pipefail
