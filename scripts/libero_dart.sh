@@ -5,7 +5,7 @@
 # pseudo-traces capped at the tiny preset's 8 stages; the last checkpoints ship as
 # checkpoints/libero_long_task0_dart/{full,no_trace} and are evaluated on the 50 official init states,
 # executing 4 of each chunk's 8 actions (and all 8, as the earlier rows). Resumable; docs/results.md
-# says what it measured. SEEDS=1,2 (a comma list) trains and evaluates (at 4 actions per decode)
+# says what it measured. SEEDS=1,2 (a comma list) trains and evaluates
 # fine-tune seed replicates beside the shipped seed 0, from the same base checkpoints, demos and codec.
 # N_STEPS=2 executes 2 actions per decode instead (folders end in _n2). STARTS=sampled evaluates
 # on 30 sampled starts of eval seed 7 (neither a demo's start nor an official state; folders under
@@ -15,7 +15,7 @@
 #   SEEDS=1,2 bash scripts/libero_dart.sh
 #   STARTS=sampled N_STEPS=2 bash scripts/libero_dart.sh    # the validation of N_STEPS=2 (its full row)
 #   STARTS=sampled SEEDS=0,1,2 bash scripts/libero_dart.sh
-#   ORACLE_EPISODES=30 bash scripts/libero_dart.sh    # + seed 0's full on the expert's trace, states 0-29
+#   ORACLE_EPISODES=50 bash scripts/libero_dart.sh    # + seed 0's full on the expert's trace, states 0-49
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -28,10 +28,10 @@ EPISODES=${EPISODES:-50}
 SEEDS=${SEEDS:-0}
 N_STEPS=${N_STEPS:-4}
 STARTS=${STARTS:-official}
-EVAL=(--tasks 0 --episodes "$EPISODES") EVAL_OUT=$OUT
+EVAL=(--episodes "$EPISODES") EVAL_OUT=$OUT
 case $STARTS in
   official) ;;
-  sampled) EVAL=(--tasks 0 --episodes 30 --seed 7 --env-kwarg init_states=sampled) EVAL_OUT=$OUT/sampled ;;
+  sampled) EVAL=(--episodes 30 --seed 7 --env-kwarg init_states=sampled) EVAL_OUT=$OUT/sampled ;;
   *) echo "STARTS=$STARTS: use official or sampled" >&2; exit 2 ;;
 esac
 mkdir -p "$EVAL_OUT"
@@ -55,7 +55,7 @@ ship_and_eval() {  # variant seed
   local variant=$1 seed=$2 dest="$OUT/ship/$1_seed$2" out="$EVAL_OUT/eval_$1_seed$2_n$N_STEPS"
   if [ "$seed" = 0 ]; then dest="$SHIP/$variant" out="$EVAL_OUT/eval_${variant}_n$N_STEPS"; fi
   PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$variant/seed$seed" "$dest"
-  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$dest" "${EVAL[@]}" \
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$dest" --tasks 0 "${EVAL[@]}" \
     --policy-kwarg n_action_steps=$N_STEPS --out "$out" --no-progress
 }
 for seed in ${SEEDS//,/ }; do
