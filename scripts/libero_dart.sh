@@ -16,14 +16,23 @@
 #   STARTS=sampled N_STEPS=2 bash scripts/libero_dart.sh    # the validation of N_STEPS=2 (its full row)
 #   STARTS=sampled SEEDS=0,1,2 bash scripts/libero_dart.sh
 #   ORACLE_EPISODES=50 bash scripts/libero_dart.sh    # + seed 0's full on the expert's trace, states 0-49
+# N_DEMOS=100 is the second DART round: 100 demos of seed 2 (the first 50 and 50 more), fine-tuned
+# 600 steps from the first round's shipped pair (checkpoints/libero_long_task0_dart, not the
+# 1,800-step base); its runs go to runs/libero_dart100, its seed 0 to checkpoints/libero_long_task0_dart100.
+#   N_DEMOS=100 STARTS=sampled bash scripts/libero_dart.sh    # its validation on the 30 sampled starts
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
 [ -x "$BIN/ivlr-gym" ] || bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
-DEMOS=demos/libero_noise/libero10_task0_64.hdf5
-OUT=runs/libero_dart
-SHIP=checkpoints/libero_long_task0_dart
+N_DEMOS=${N_DEMOS:-50}
+case $N_DEMOS in
+  50) DEMOS=demos/libero_noise/libero10_task0_64.hdf5 OUT=runs/libero_dart
+      INIT=checkpoints/libero_long_task0 SHIP=checkpoints/libero_long_task0_dart ;;
+  100) DEMOS=demos/libero_dart100/libero10_task0_64.hdf5 OUT=runs/libero_dart100
+       INIT=checkpoints/libero_long_task0_dart SHIP=checkpoints/libero_long_task0_dart100 ;;
+  *) echo "N_DEMOS=$N_DEMOS: use 50 (the first DART round) or 100 (the second)" >&2; exit 2 ;;
+esac
 EPISODES=${EPISODES:-50}
 SEEDS=${SEEDS:-0}
 N_STEPS=${N_STEPS:-4}
@@ -36,17 +45,17 @@ case $STARTS in
 esac
 mkdir -p "$EVAL_OUT"
 
-$BIN/ivlr-gym collect --env IVLR-LiberoLong-v0 -n 50 --tasks 0 --libero-init sampled --seed 2 --workers 1 \
+$BIN/ivlr-gym collect --env IVLR-LiberoLong-v0 -n "$N_DEMOS" --tasks 0 --libero-init sampled --seed 2 --workers 1 \
   --image-size 64 --action-noise 0.2 --out "$DEMOS" --no-progress
 [ -f "$(dirname "$DEMOS")/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS" --max-stages 8
 
 # full: the continuation recipe (peak lr 3e-4, 50 warm-up steps, self_keyframes from step 1 every 300)
 $BIN/ivlr-gym train --config configs/libero_long_task0_continue.yaml --set model.variant=full \
-  --set data.demos="$DEMOS" --set model.init=checkpoints/libero_long_task0/full --set max_steps=600 \
+  --set data.demos="$DEMOS" --set model.init="$INIT/full" --set max_steps=600 \
   --set out_dir="$OUT/full" --seeds "$SEEDS" --resume --no-progress > "$OUT.full.log" 2>&1
 # no_trace: the same optimiser settings (self_keyframes do not apply to it)
 $BIN/ivlr-gym train --config configs/libero_long_task0_tiny.yaml --set model.variant=no_trace \
-  --set data.demos="$DEMOS" --set model.init=checkpoints/libero_long_task0/no_trace --set max_steps=600 \
+  --set data.demos="$DEMOS" --set model.init="$INIT/no_trace" --set max_steps=600 \
   --set optim.lr=3e-4 --set optim.backbone_lr=3e-4 --set optim.action_lr=3e-4 --set optim.warmup_steps=50 \
   --set out_dir="$OUT/no_trace" --seeds "$SEEDS" --resume --no-progress > "$OUT.no_trace.log" 2>&1
 
@@ -62,7 +71,7 @@ for seed in ${SEEDS//,/ }; do
   for variant in full no_trace; do ship_and_eval "$variant" "$seed"; done
 done
 # the shipped full policy at all 8 actions per decode (the earlier rows)
-if [[ ",$SEEDS," == *,0,* && $N_STEPS == 4 && $STARTS == official ]]; then
+if [[ ",$SEEDS," == *,0,* && $N_STEPS == 4 && $STARTS == official && $N_DEMOS == 50 ]]; then
   $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$EPISODES" \
     --out "$OUT/eval_full" --no-progress
 fi
