@@ -16,22 +16,28 @@
 #   STARTS=sampled N_STEPS=2 bash scripts/libero_dart.sh    # the validation of N_STEPS=2 (its full row)
 #   STARTS=sampled SEEDS=0,1,2 bash scripts/libero_dart.sh
 #   ORACLE_EPISODES=50 bash scripts/libero_dart.sh    # + seed 0's full on the expert's trace, states 0-49
-# N_DEMOS=100 is the second DART round: 100 demos of seed 2 (the first 50 and 50 more), fine-tuned
-# 600 steps from the first round's shipped pair (checkpoints/libero_long_task0_dart, not the
-# 1,800-step base); its runs go to runs/libero_dart100, its seed 0 to checkpoints/libero_long_task0_dart100.
-#   N_DEMOS=100 STARTS=sampled bash scripts/libero_dart.sh    # its validation on the 30 sampled starts
+# ROUND=2 is the second DART round: 600 more steps from the first round's pair
+# (checkpoints/libero_long_task0_dart) on N_DEMOS of seed 2's DART demos: 100 (the first 50 and
+# 50 more; the default) or 50 (the same demos: the control for the extra steps). Its runs go to
+# runs/libero_dart_r2_d<N>, its seed 0 to checkpoints/libero_long_task0_dart_r2_d<N>.
+#   ROUND=2 STARTS=sampled bash scripts/libero_dart.sh    # its validation on the 30 sampled starts
+#   ROUND=2 N_DEMOS=50 STARTS=sampled bash scripts/libero_dart.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
 [ -x "$BIN/ivlr-gym" ] || bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
-N_DEMOS=${N_DEMOS:-50}
-case $N_DEMOS in
-  50) DEMOS=demos/libero_noise/libero10_task0_64.hdf5 OUT=runs/libero_dart
-      INIT=checkpoints/libero_long_task0 SHIP=checkpoints/libero_long_task0_dart ;;
-  100) DEMOS=demos/libero_dart100/libero10_task0_64.hdf5 OUT=runs/libero_dart100
-       INIT=checkpoints/libero_long_task0_dart SHIP=checkpoints/libero_long_task0_dart100 ;;
-  *) echo "N_DEMOS=$N_DEMOS: use 50 (the first DART round) or 100 (the second)" >&2; exit 2 ;;
+ROUND=${ROUND:-1}
+case $ROUND in
+  1) N_DEMOS=${N_DEMOS:-50} OUT=runs/libero_dart INIT=checkpoints/libero_long_task0 SHIP=checkpoints/libero_long_task0_dart ;;
+  2) N_DEMOS=${N_DEMOS:-100} OUT=runs/libero_dart_r2_d$N_DEMOS INIT=checkpoints/libero_long_task0_dart
+     SHIP=checkpoints/libero_long_task0_dart_r2_d$N_DEMOS ;;
+  *) echo "ROUND=$ROUND: use 1 (the first DART round) or 2 (the second)" >&2; exit 2 ;;
+esac
+case $ROUND/$N_DEMOS in
+  */50) DEMOS=demos/libero_noise/libero10_task0_64.hdf5 ;;
+  2/100) DEMOS=demos/libero_dart100/libero10_task0_64.hdf5 ;;
+  *) echo "N_DEMOS=$N_DEMOS: the first round has 50 demos, the second 50 or 100" >&2; exit 2 ;;
 esac
 EPISODES=${EPISODES:-50}
 SEEDS=${SEEDS:-0}
@@ -71,7 +77,7 @@ for seed in ${SEEDS//,/ }; do
   for variant in full no_trace; do ship_and_eval "$variant" "$seed"; done
 done
 # the shipped full policy at all 8 actions per decode (the earlier rows)
-if [[ ",$SEEDS," == *,0,* && $N_STEPS == 4 && $STARTS == official && $N_DEMOS == 50 ]]; then
+if [[ ",$SEEDS," == *,0,* && $N_STEPS == 4 && $STARTS == official && $ROUND == 1 ]]; then
   $BIN/ivlr-gym eval --policy ivlr --checkpoint "$SHIP/full" --tasks 0 --episodes "$EPISODES" \
     --out "$OUT/eval_full" --no-progress
 fi
