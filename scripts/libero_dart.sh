@@ -19,7 +19,7 @@
 # ROUND=2 is the second DART round: 600 more steps from the first round's pair
 # (checkpoints/libero_long_task0_dart) on N_DEMOS of seed 2's DART demos: 100 (the first 50 and
 # 50 more; the default) or 50 (the same demos: the control for the extra steps). Its runs go to
-# runs/libero_dart_r2_d<N>, its seed 0 to checkpoints/libero_long_task0_dart_r2_d<N>.
+# runs/libero_dart_r2_d<N>; seed 0 of the 100-demo run ships as checkpoints/libero_long_task0_dart2.
 #   ROUND=2 STARTS=sampled bash scripts/libero_dart.sh    # its validation on the 30 sampled starts
 #   ROUND=2 N_DEMOS=50 STARTS=sampled bash scripts/libero_dart.sh
 set -euo pipefail
@@ -31,7 +31,8 @@ ROUND=${ROUND:-1}
 case $ROUND in
   1) N_DEMOS=${N_DEMOS:-50} OUT=runs/libero_dart INIT=checkpoints/libero_long_task0 SHIP=checkpoints/libero_long_task0_dart ;;
   2) N_DEMOS=${N_DEMOS:-100} OUT=runs/libero_dart_r2_d$N_DEMOS INIT=checkpoints/libero_long_task0_dart
-     SHIP=checkpoints/libero_long_task0_dart_r2_d$N_DEMOS ;;
+     SHIP=checkpoints/libero_long_task0_dart2
+     [ "$N_DEMOS" = 100 ] || SHIP=$OUT/ship/seed0 ;;
   *) echo "ROUND=$ROUND: use 1 (the first DART round) or 2 (the second)" >&2; exit 2 ;;
 esac
 case $ROUND/$N_DEMOS in
