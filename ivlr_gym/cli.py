@@ -283,6 +283,14 @@ def _cmd_convert_lerobot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert_merge(args: argparse.Namespace) -> int:
+    from ivlr_gym.data.io.demo import demo_ids, merge_demos
+
+    written = merge_demos(args.demos, args.out)
+    print(f"{len(written)} demos written, {len(demo_ids(args.out))} in {args.out}")
+    return 0
+
+
 def _cmd_convert_showo2(args: argparse.Namespace) -> int:
     from ivlr_gym.model.ivlr import IVLRModel
 
@@ -456,7 +464,7 @@ def _add_data_commands(sub: Any) -> None:
     sc.add_argument("--no-progress", action="store_true")
     sc.set_defaults(fn=_cmd_traces_score)
 
-    cv = sub.add_parser("convert", help="convert demos to another format")
+    cv = sub.add_parser("convert", help="convert demos to another format, or merge demo files")
     cvs = cv.add_subparsers(dest="convert_command", required=True)
     lr = cvs.add_parser("lerobot", help="demo .hdf5 (LIBERO/ManiSkill layout) → LeRobotDataset v3.0 folder")
     lr.add_argument("demos", help="demo .hdf5 (or a LeRobotDataset folder, re-written as v3.0)")
@@ -471,6 +479,12 @@ def _add_data_commands(sub: Any) -> None:
     lr.add_argument("--robot-type", default=None, help="info.json robot_type (e.g. panda)")
     lr.add_argument("--overwrite", action="store_true")
     lr.set_defaults(fn=_cmd_convert_lerobot)
+    mg = cvs.add_parser(
+        "merge", help="several demo files (e.g. collections of two --seed values) → one LIBERO-layout .hdf5"
+    )
+    mg.add_argument("demos", nargs="+", help="the demo files (two or more, one env)")
+    mg.add_argument("--out", required=True, help="output .hdf5 (resumed if it exists)")
+    mg.set_defaults(fn=_cmd_convert_merge)
     so = cvs.add_parser("showo2", help="released Show-o2 1.5B checkpoint → IVLR save_pretrained folder")
     so.add_argument("checkpoint", help="Show-o2 folder (config.json + pytorch_model.bin or safetensors)")
     so.add_argument("out", help="output folder (IVLRModel.from_pretrained reads it)")

@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, merge_demos, read_demos, write_demos
 from ivlr_gym.data.io.formats import FORMATS, format_of
 
 INSTRUCTION = "put both the alphabet soup and the tomato sauce in the basket"
@@ -170,6 +170,47 @@ def test_append_is_resumable(tmp_path):
     assert write_demos(path, [make_demo(0)]) == []
     assert write_demos(path, [make_demo(7)], append=False) == ["demo_7"]
     assert demo_ids(path) == ["demo_7"]
+
+
+def test_merge_prefixes_shared_ids_keeps_arrays_and_resumes(tmp_path):
+    a, b = tmp_path / "seed1.hdf5", tmp_path / "seed3.hdf5"
+    write_demos(a, [make_demo(i) for i in range(2)])
+    other = [make_demo(i + 10) for i in range(3)]
+    for k, demo in enumerate(other):
+        demo.demo_id = f"demo_{k}"  # the same ids as the first file, other episodes
+    write_demos(b, other)
+    out = tmp_path / "merged.hdf5"
+    ids = ["seed1.demo_0", "seed1.demo_1", "seed3.demo_0", "seed3.demo_1", "seed3.demo_2"]
+    assert merge_demos([a, b], out) == ids and demo_ids(out) == ids
+    back = read_demos(out, ids=["seed3.demo_1"])[0]
+    assert back.metadata["merged_from"] == str(b) and back.metadata["seed"] == 11
+    back.demo_id = "demo_1"
+    del back.metadata["merged_from"]
+    assert_same(other[1], back)
+    assert merge_demos([a, b], out) == []  # a re-run resumes: nothing twice
+    assert demo_ids(out) == ids
+    disjoint = tmp_path / "more.hdf5"
+    write_demos(disjoint, [make_demo(5)])
+    assert merge_demos([a, disjoint], tmp_path / "m2.hdf5") == ["demo_0", "demo_1", "demo_5"]  # no clash: ids kept
+
+
+def test_merge_refuses_mixed_envs_and_self(tmp_path):
+    a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
+    write_demos(a, [make_demo(0)])
+    pick = make_demo(1)
+    pick.env_id = "IVLR-ManiSkill-StackCube-v0"
+    write_demos(b, [pick])
+    with pytest.raises(DemoFormatError, match="different envs"):
+        merge_demos([a, b], tmp_path / "out.hdf5")
+    assert not (tmp_path / "out.hdf5").exists()  # refused before anything was written
+    with pytest.raises(DemoFormatError, match="one of the inputs"):
+        merge_demos([a, b], a)
+    with pytest.raises(DemoFormatError, match="at least two"):
+        merge_demos([a], tmp_path / "out.hdf5")
+    sub = tmp_path / "sub"
+    write_demos(sub / "a.hdf5", [make_demo(0)])
+    with pytest.raises(DemoFormatError, match="rename the files"):
+        merge_demos([a, sub / "a.hdf5"], tmp_path / "out.hdf5")
 
 
 def test_non_robomimic_ids_get_demo_k_groups(tmp_path):

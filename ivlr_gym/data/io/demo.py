@@ -27,6 +27,7 @@ __all__ = [
     "data_identity",
     "demo_ids",
     "demo_obs_keys",
+    "merge_demos",
     "read_demos",
     "write_demos",
 ]
@@ -85,3 +86,55 @@ def data_identity(path: str | Path) -> dict[str, Any]:
     """What makes a demo source's contents what they are, for caches keyed on it."""
     path = Path(path)
     return format_of(path).identity(path)
+
+
+def merge_demos(inputs: Sequence[str | Path], out: str | Path, chunk: int = 16) -> list[str]:
+    """Write the demos of several files into one LIBERO-layout file ``out``; return the ids written.
+
+    Why: collections run in parallel (e.g. ``ivlr-gym collect`` with two ``--seed`` values on two
+    cores) give one file each, and training reads one file. Where an id occurs in more than one
+    input (``demo_0`` of every seed), every id becomes ``<file stem>.<id>`` (``seed3.demo_0``),
+    so an id still says which collection it came from; each demo's metadata keeps its own
+    ``episode_seed`` and gains ``merged_from``. ``out`` may exist from an interrupted merge: the
+    ids already in it are skipped (:func:`write_demos`), so re-running resumes.
+
+    Raises:
+        DemoFormatError: fewer than two inputs, ``out`` among them, two inputs with one stem
+            where ids must be prefixed, or inputs of different envs.
+    """
+    paths = [Path(p) for p in inputs]
+    out = Path(out)
+    if len(paths) < 2:
+        raise DemoFormatError(f"merge needs at least two demo files, got {len(paths)}: {[str(p) for p in paths]}")
+    if out.exists() and any(p.resolve() == out.resolve() for p in paths):
+        raise DemoFormatError(f"{out} is one of the inputs; write the merge to a new file")
+    ids = {p: demo_ids(p) for p in paths}
+    seen: dict[str, Path] = {}
+    clash = False
+    for p, names in ids.items():
+        for name in names:
+            clash = clash or (name in seen and seen[name] != p)
+            seen.setdefault(name, p)
+    stems = [p.stem for p in paths]
+    if clash and len(set(stems)) < len(stems):
+        raise DemoFormatError(
+            f"the inputs share demo ids and file stems {stems}, so prefixed ids would collide; "
+            "rename the files (e.g. seed1.hdf5, seed3.hdf5)"
+        )
+    envs = {p: read_demos(p, ids=names[:1])[0].env_id for p, names in ids.items() if names}
+    if len(set(envs.values())) > 1:  # checked before anything is written
+        raise DemoFormatError(
+            "the inputs hold demos of different envs: "
+            + ", ".join(f"{p}: {env!r}" for p, env in envs.items())
+            + "; merge demos of one env"
+        )
+    written: list[str] = []
+    for p, names in ids.items():
+        for start in range(0, len(names), chunk):  # a few demos in memory at a time
+            demos = read_demos(p, ids=names[start : start + chunk])
+            for demo in demos:
+                demo.metadata["merged_from"] = str(p)
+                if clash:
+                    demo.demo_id = f"{p.stem}.{demo.demo_id}"
+            written += write_demos(out, demos)
+    return written

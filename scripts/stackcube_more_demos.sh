@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# StackCube on four times the demos (issue 18): at 100 demos both variants memorise the training
+# scenes and never grasp from a held-out start (docs/results.md). This collects N_PER_SEED expert
+# demos with `--after-success 10` for each of seeds 1 and 3 (two collections, one per core),
+# merges them, builds their pseudo-traces, fine-tunes the shipped 800-step pair
+# (checkpoints/stackcube/{full,no_trace}) with configs/stackcube_continue.yaml on them, and
+# evaluates the last checkpoints on EPISODES held-out ManiSkill seed-0 episodes (never a demo's),
+# the full one also on the expert's trace of the first ORACLE_EPISODES (the oracle row, with the
+# expert's own success). Resumable at every step.
+#   bash scripts/stackcube_more_demos.sh
+#   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin}
+[ -x "$BIN/ivlr-gym" ] || bash scripts/setup.sh
+export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS=1
+N_PER_SEED=${N_PER_SEED:-200}
+EPISODES=${EPISODES:-20}
+ORACLE_EPISODES=${ORACLE_EPISODES:-10}
+SEEDS=${SEEDS:-0}
+DIR=demos/stackcube_as10
+DEMOS=$DIR/stackcube_64.hdf5
+OUT=runs/stackcube_more
+INIT=checkpoints/stackcube
+mkdir -p "$OUT" "$DIR"
+
+pids=()
+for s in 1 3; do
+  $BIN/ivlr-gym collect --env IVLR-ManiSkill-StackCube-v0 -n "$N_PER_SEED" --seed $s --after-success 10 \
+    --image-size 64 --out "$DIR/seed$s.hdf5" --no-progress > "$OUT.collect_seed$s.log" 2>&1 &
+  pids+=($!)
+done
+for pid in "${pids[@]}"; do wait "$pid"; done
+$BIN/ivlr-gym convert merge "$DIR/seed1.hdf5" "$DIR/seed3.hdf5" --out "$DEMOS"
+[ -f "$DIR/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS"
+
+train() {  # variant seed
+  $BIN/ivlr-gym train --config configs/stackcube_continue.yaml --set model.variant="$1" \
+    --set data.demos="$DEMOS" --set model.init="$INIT/$1" --set out_dir="$OUT/$1" --seeds "$2" \
+    --resume --no-progress >> "$OUT.$1.seed$2.log" 2>&1
+}
+evaluate() {  # variant seed: ship the last checkpoint under $OUT/ship, evaluate it held out
+  local dest="$OUT/ship/$1_seed$2"
+  PYTHON=$BIN/python bash scripts/ship_checkpoint.sh "$OUT/$1/seed$2" "$dest"
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$dest" --episodes "$EPISODES" --seed 0 \
+    --out "$OUT/eval_$1_seed$2" --no-progress > "$OUT.eval_$1_seed$2.log" 2>&1
+}
+for seed in ${SEEDS//,/ }; do
+  # full builds the latent cache of the merged file; no_trace starts once it exists (same codec)
+  train full "$seed" &
+  first=$!
+  until compgen -G "$OUT/full/seed$seed/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
+  (train no_trace "$seed" && evaluate no_trace "$seed") &
+  second=$!
+  wait $first
+  evaluate full "$seed"
+  wait $second
+done
+if [[ ",$SEEDS," == *,0,* && $ORACLE_EPISODES -gt 0 ]]; then
+  $BIN/ivlr-gym eval --policy ivlr --checkpoint "$OUT/ship/full_seed0" --trace oracle --episodes "$ORACLE_EPISODES" \
+    --seed 0 --out "$OUT/eval_full_seed0_oracle" --no-progress > "$OUT.eval_full_seed0_oracle.log" 2>&1
+fi
