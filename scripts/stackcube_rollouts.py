@@ -1,9 +1,8 @@
 """StackCube closed loop on the episodes a policy was trained on, or on held-out ones, recording
-grasp, "cube A on cube B", success and the closest the gripper came to cube A (``reach_cm``: a
-policy that aims at the cube misses by a few cm, one that replays a training path by more) per
-episode; ``--release-oracle`` opens the gripper
-whenever cube A sits on cube B, so a policy that carries the cube there but never lets go is
-told apart from one that never gets there (docs/results.md, StackCube at 3,000 steps).
+grasp, "cube A on cube B", success and the closest the gripper came to cube A (``reach_cm``: the
+expert gets within 0.3 cm, random actions 18 cm) per episode. ``--release-oracle`` opens the
+gripper whenever cube A sits on cube B, so a policy that carries the cube there but never lets
+go is told apart from one that never gets there (docs/results.md, StackCube at 3,000 steps).
 
     python scripts/stackcube_rollouts.py runs/stackcube_long/no_trace/seed0 --base-seed 1 -n 10
     python scripts/stackcube_rollouts.py checkpoints/stackcube/full --base-seed 0 -n 20 --release-oracle
