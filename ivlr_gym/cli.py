@@ -263,14 +263,12 @@ def _lerobot_mapping(spec: str | None) -> Any:
 
 
 def _cmd_convert_lerobot(args: argparse.Namespace) -> int:
-    from ivlr_gym.data.io.demo import demo_ids, read_demos
+    from ivlr_gym.data.io.demo import iter_demos
     from ivlr_gym.data.io.lerobot import read_info, write_lerobot
     from ivlr_gym.data.io.video import VideoEncoding
 
-    ids = demo_ids(args.demos)
-    chunks = (ids[i : i + 16] for i in range(0, len(ids), 16))  # a few demos in memory at a time
     root = write_lerobot(
-        args.out, (d for chunk in chunks for d in read_demos(args.demos, ids=chunk)), fps=args.fps,
+        args.out, iter_demos(args.demos), fps=args.fps,
         video=not args.images, encoding=VideoEncoding(codec=args.codec), robot_type=args.robot_type,
         overwrite=args.overwrite,
     )  # fmt: skip

@@ -38,7 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     register_envs()
-    if args.checkpoint in ("expert", "random"):
+    reference = args.checkpoint in ("expert", "random")
+    if reference:
         policy, hook = (ManiSkillExpert() if args.checkpoint == "expert" else RandomPolicy()), {}
     else:
         policy = IVLRPolicy.from_pretrained(args.checkpoint)
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
             obs, _ = env.reset(seed=seed)
             if isinstance(policy, ManiSkillExpert):
                 policy.bind(env)
-            policy.reset(seed=seed if args.checkpoint in ("expert", "random") else 0)
+            policy.reset(seed=seed if reference else 0)
             seen = dict.fromkeys(totals, False)
             closest = np.inf
             for _ in range(env.unwrapped.max_episode_steps):

@@ -13,7 +13,7 @@ LeRobotDataset folders (:mod:`ivlr_gym.data.io.lerobot`).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 from ivlr_gym.data.io.demo_record import IMAGE_PREFERENCE, RESERVED_METADATA, Demo, DemoFormatError
 from ivlr_gym.data.io.formats import format_of
@@ -27,6 +27,7 @@ __all__ = [
     "data_identity",
     "demo_ids",
     "demo_obs_keys",
+    "iter_demos",
     "merge_demos",
     "read_demos",
     "write_demos",
@@ -70,6 +71,14 @@ def read_demos(
     return demos
 
 
+def iter_demos(path: str | Path, chunk: int = 16) -> Iterator[Demo]:
+    """Every demo of ``path`` in file order, read ``chunk`` at a time: a few demos in memory at
+    once, for conversions of files larger than memory."""
+    ids = demo_ids(path)
+    for start in range(0, len(ids), chunk):
+        yield from read_demos(path, ids=ids[start : start + chunk])
+
+
 def demo_ids(path: str | Path) -> list[str]:
     """The demo ids in ``path`` (file order, or a LeRobotDataset's) without loading any array."""
     path = Path(path)
@@ -109,12 +118,8 @@ def merge_demos(inputs: Sequence[str | Path], out: str | Path, chunk: int = 16) 
     if out.exists() and any(p.resolve() == out.resolve() for p in paths):
         raise DemoFormatError(f"{out} is one of the inputs; write the merge to a new file")
     ids = {p: demo_ids(p) for p in paths}
-    seen: dict[str, Path] = {}
-    clash = False
-    for p, names in ids.items():
-        for name in names:
-            clash = clash or (name in seen and seen[name] != p)
-            seen.setdefault(name, p)
+    every = [name for names in ids.values() for name in names]
+    clash = len(set(every)) < len(every)  # ids are unique within a file
     stems = [p.stem for p in paths]
     if clash and len(set(stems)) < len(stems):
         raise DemoFormatError(
@@ -128,13 +133,12 @@ def merge_demos(inputs: Sequence[str | Path], out: str | Path, chunk: int = 16) 
             + ", ".join(f"{p}: {env!r}" for p, env in envs.items())
             + "; merge demos of one env"
         )
-    written: list[str] = []
-    for p, names in ids.items():
-        for start in range(0, len(names), chunk):  # a few demos in memory at a time
-            demos = read_demos(p, ids=names[start : start + chunk])
-            for demo in demos:
-                demo.metadata["merged_from"] = str(p)
-                if clash:
-                    demo.demo_id = f"{p.stem}.{demo.demo_id}"
-            written += write_demos(out, demos)
-    return written
+
+    def relabelled(p: Path) -> Iterator[Demo]:
+        for demo in iter_demos(p, chunk):
+            demo.metadata["merged_from"] = str(p)
+            if clash:
+                demo.demo_id = f"{p.stem}.{demo.demo_id}"
+            yield demo
+
+    return [name for p in paths for name in write_demos(out, relabelled(p))]
