@@ -122,7 +122,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     for path, flag, folder in ((args.json, "--json", False), (args.out, "--out", True)):
         if path:
             check_output(path, flag, folder)  # before the work, not after it
-    policies = [load_policy(args.policy, ckpt, kwargs) for ckpt in (args.checkpoint or [None])]
+    spec = args.policy or ("ivlr" if args.checkpoint else DEFAULT_POLICY)
+    policies = [load_policy(spec, ckpt, kwargs) for ckpt in (args.checkpoint or [None])]
     hint = _env_hint(policies)
     env_id = args.env or (hint or {}).get("id") or DEFAULT_ENV
     env_kwargs = {
@@ -512,7 +513,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--env", default=None,
         help=f"env id (default: the one the checkpoint was trained for, else {DEFAULT_ENV})",
     )  # fmt: skip
-    ev.add_argument("--policy", default=DEFAULT_POLICY, help=f"{sorted(POLICIES)} or module:Class")
+    ev.add_argument(
+        "--policy", default=None,
+        help=f"{sorted(POLICIES)} or module:Class (default: ivlr with --checkpoint, else {DEFAULT_POLICY})",
+    )  # fmt: skip
     ev.add_argument(
         "--checkpoint", action="append", default=None,
         help="policy folder for from_pretrained (e.g. --policy ivlr); repeat it to compare checkpoints",

@@ -35,11 +35,15 @@ class IVLRPolicy(ChunkedPolicy):
         seed: int = 0,
         n_action_steps: int | None = None,
         temporal_ensemble: float | None = None,
+        flow_steps: int | None = None,
+        keyframe_noise: float = 1.0,
     ) -> None:
         """``n_action_steps``: actions executed from each decoded chunk of K before decoding
         again (default K; fewer re-plans more often against the live observation).
         ``temporal_ensemble``: decode every step and execute the weighted mean of the live
-        chunks' predictions (ACT's m, e.g. 0.01; :class:`ChunkedPolicy`); excludes ``n_action_steps``."""
+        chunks' predictions (ACT's m, e.g. 0.01; :class:`ChunkedPolicy`); excludes ``n_action_steps``.
+        ``flow_steps`` / ``keyframe_noise``: the keyframe sampler's ODE steps (default: the
+        model config's) and the scale of its starting noise (``IVLRModel.generate_trace``)."""
         k = model.config.chunk_size
         if n_action_steps is not None and not 1 <= n_action_steps <= k:
             raise ValueError(f"n_action_steps must be in [1, {k}] (the model's chunk size), got {n_action_steps}")
@@ -51,6 +55,16 @@ class IVLRPolicy(ChunkedPolicy):
         if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or temperature < 0:
             raise ValueError(f"temperature must be a number >= 0 (0: greedy), got {temperature!r}")
         self.temperature = temperature
+        if flow_steps is not None and (
+            isinstance(flow_steps, bool) or not isinstance(flow_steps, int) or flow_steps < 1
+        ):
+            raise ValueError(f"flow_steps must be an integer >= 1 (or unset: the model's), got {flow_steps!r}")
+        if isinstance(keyframe_noise, bool) or not isinstance(keyframe_noise, (int, float)) or not keyframe_noise >= 0:
+            raise ValueError(
+                f"keyframe_noise must be a number >= 0 (1: the learnt distribution), got {keyframe_noise!r}"
+            )
+        self.flow_steps = flow_steps
+        self.keyframe_noise = keyframe_noise
         self.seed = seed
         self.n_action_steps = n_action_steps
         """As given (None: the chunk size); with ``temperature`` and ``seed`` part of the evaluation identity."""
@@ -83,7 +97,12 @@ class IVLRPolicy(ChunkedPolicy):
     def generate_trace(self, obs: dict[str, np.ndarray]) -> Trace:
         instruction = _instruction(obs)
         trace, _ = self.model.generate_trace(
-            instruction, obs["image"], temperature=self.temperature, generator=self._generator
+            instruction,
+            obs["image"],
+            temperature=self.temperature,
+            generator=self._generator,
+            flow_steps=self.flow_steps,
+            keyframe_noise=self.keyframe_noise,
         )
         return trace
 

@@ -548,5 +548,8 @@ def test_ivlr_policy_kwargs_are_part_of_the_identity():
     from policies.ivlr import IVLRPolicy
 
     assert policy_settings(IVLRPolicy.from_pretrained(SHIPPED / "no_trace")) == {}
-    tuned = IVLRPolicy.from_pretrained(SHIPPED / "no_trace", n_action_steps=4, temperature=0.5)
-    assert policy_settings(tuned) == {"n_action_steps": 4, "temperature": 0.5}
+    tuned = IVLRPolicy.from_pretrained(SHIPPED / "no_trace", n_action_steps=4, temperature=0.5, keyframe_noise=0.5)
+    assert policy_settings(tuned) == {"n_action_steps": 4, "temperature": 0.5, "keyframe_noise": 0.5}
+    for bad in ({"keyframe_noise": -0.1}, {"keyframe_noise": float("nan")}, {"flow_steps": 0}, {"flow_steps": 2.5}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            IVLRPolicy.from_pretrained(SHIPPED / "no_trace", **bad)

@@ -200,6 +200,26 @@ def test_generate_trace_returns_valid_trace():
     assert len(tiny("no_trace").generate_trace(INSTR, rng_images(1)[0])[0]) == 0
 
 
+def test_keyframe_noise_zero_makes_the_keyframes_deterministic_and_flow_steps_count():
+    m, o0 = tiny(), rng_images(1)[0]
+
+    def keyframes(seed, **kw):
+        trace, _ = m.generate_trace(INSTR, o0, generator=torch.Generator().manual_seed(seed), max_stages=1, **kw)
+        return trace.stages[0].keyframe
+
+    assert not np.array_equal(keyframes(0), keyframes(1))  # the learnt distribution: two draws differ
+    assert np.array_equal(keyframes(0, keyframe_noise=0.0), keyframes(1, keyframe_noise=0.0))
+    assert not np.array_equal(keyframes(0, keyframe_noise=0.5), keyframes(0))
+    calls = []
+    velocity = m.flow_head.velocity
+    m.flow_head.velocity = lambda *a, **k: calls.append(1) or velocity(*a, **k)
+    keyframes(0, flow_steps=5)
+    assert len(calls) == 5  # Euler: one velocity call per step (the config's 3 otherwise)
+    for bad in ({"flow_steps": 0}, {"keyframe_noise": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            keyframes(0, **bad)
+
+
 @pytest.mark.parametrize(
     "variant, change",
     [("text_only", "keyframes"), ("vision_only", "captions"), ("no_trace", "keyframes"), ("no_trace", "captions")],

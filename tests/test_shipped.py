@@ -43,10 +43,11 @@ def test_shipped_checkpoint_loads_and_acts(name, tmp_path):
 
 
 def test_cli_evaluates_both_shipped_checkpoints_side_by_side(tmp_path, capsys):
-    """What `bash scripts/run.sh` runs, on one episode each: the env comes from the checkpoint."""
+    """What `bash scripts/run.sh` runs, on one episode each: the env comes from the checkpoint,
+    and --checkpoint alone means --policy ivlr."""
     from ivlr_gym.cli import main
 
-    args = ["eval", "--policy", "ivlr", "--episodes", "1", "--no-progress", "--out", str(tmp_path)]
+    args = ["eval", "--episodes", "1", "--no-progress", "--out", str(tmp_path)]
     for folder in MAIN_JOB.values():
         args += ["--checkpoint", str(folder)]
     assert main(args) == 0

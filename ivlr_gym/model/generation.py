@@ -91,11 +91,20 @@ class GenerationMixin:
         temperature: float = 0.0,
         generator: torch.Generator | None = None,
         max_stages: int | None = None,
+        flow_steps: int | None = None,
+        keyframe_noise: float = 1.0,
     ) -> tuple["Trace", object]:
         """Alternate caption decoding and keyframe ODE sampling up to [EOT] or ``max_stages``.
 
+        ``flow_steps`` replaces the config's ODE step count; ``keyframe_noise`` scales the ODE's
+        starting noise (a temperature: 1 samples the learnt distribution, 0 its deterministic
+        image of the mean noise, between them closer to its mode).
         Returns ``(Trace, cache)``; the cache holds the whole prefix (instruction, o_0, trace).
         """
+        if flow_steps is not None and flow_steps < 1:
+            raise ValueError(f"flow_steps must be >= 1 (None: the config's {self.config.flow_steps}), got {flow_steps}")
+        if not keyframe_noise >= 0:
+            raise ValueError(f"keyframe_noise must be >= 0 (1: the learnt distribution), got {keyframe_noise}")
         from ivlr_gym.trace import Stage, Trace
 
         cfg, ids = self.config, self.special
@@ -127,7 +136,7 @@ class GenerationMixin:
             last = self._feed_token(cache, end)
             keyframe = None
             if cfg.uses_keyframes:
-                tokens = self._sample_keyframe(cache, generator)
+                tokens = self._sample_keyframe(cache, generator, flow_steps, keyframe_noise)
                 row = self.new_row(start=cache.get_seq_length())
                 row.shared_image(tokens)
                 last = self._run_row(row, cache)[-1]
@@ -170,7 +179,7 @@ class GenerationMixin:
         row.text([tok], predict=False)
         return self._run_row(row, cache)[-1]
 
-    def _sample_keyframe(self, cache, generator) -> torch.Tensor:
+    def _sample_keyframe(self, cache, generator, steps: int | None = None, noise: float = 1.0) -> torch.Tensor:
         """ODE from noise to a keyframe latent; each velocity call runs the noisy block in a
         private segment against the cached context and crops the cache back afterwards."""
         past = cache.get_seq_length()
@@ -183,9 +192,9 @@ class GenerationMixin:
             truncate_cache(cache, past)
             return v
 
-        x0 = torch.randn((1, self.n_img, self.token_dim), generator=generator).to(self.device, self.dtype)
+        x0 = noise * torch.randn((1, self.n_img, self.token_dim), generator=generator).to(self.device, self.dtype)
         cfg = self.config
-        return ode_sample(velocity, x0, steps=cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
+        return ode_sample(velocity, x0, steps=steps or cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
 
 
 class PrefixCache(DynamicCache):
