@@ -10,7 +10,7 @@ import pytest
 
 import ivlr_gym
 from ivlr_gym.evaluation import EpisodeRecord, EvalConfig, EvalResult
-from ivlr_gym.evaluation.fidelity import caption_words, score_trace
+from ivlr_gym.evaluation.fidelity import caption_words, episode_specificity, score_trace
 from ivlr_gym.trace import Stage, Trace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,6 +48,20 @@ def test_a_shuffled_or_shorter_trace_scores_worse():
     words = [len(caption_words(s.caption)) for s in t.stages]
     assert short.caption_accuracy == pytest.approx(words[0] / sum(words))  # missing stages count as wrong
     assert short.keyframes_compared == 1 and short.stages[2].psnr is None and short.keyframe_latent_mse is None
+
+
+def test_episode_specificity_tells_episode_keyframes_from_an_average_one():
+    oracles = [_trace(2, seed) for seed in range(4)]
+    exact = episode_specificity(oracles, oracles, encode=_flat)  # a planner that draws each episode
+    assert exact.own_latent_mse == 0.0 and math.isinf(exact.own_psnr)
+    assert exact.others_latent_mse == pytest.approx(exact.spread_latent_mse) and exact.spread_latent_mse > 0
+    mean_image = [np.mean([t.stages[i].keyframe for t in oracles], axis=0).astype(np.uint8) for i in range(2)]
+    average = [Trace([Stage(s.caption, mean_image[i]) for i, s in enumerate(t.stages)]) for t in oracles]
+    blind = episode_specificity(average, oracles, encode=_flat)  # the same keyframes for every episode
+    assert blind.own_latent_mse == pytest.approx(blind.others_latent_mse)  # exactly, for one shared image
+    assert blind.own_latent_mse > 0 and "Episode specificity over 4 episodes" in blind.sentence()
+    with pytest.raises(ValueError, match="two or more"):
+        episode_specificity(oracles[:1], oracles[:1])
 
 
 def test_fidelity_table_and_oracle_row_name():

@@ -128,6 +128,63 @@ def score_trace(generated: Trace, oracle: Trace, encode: ImageEncoder | None = N
     )
 
 
+@dataclass
+class EpisodeSpecificity:
+    """Whether generated keyframes depict *their* episode: the keyframe error of each episode's
+    generated trace against its own episode's oracle (``own``), against the other episodes'
+    oracles (``others``), and the oracles against each other (``spread``: how much the episodes'
+    keyframes differ at all). ``own`` well below ``others`` means the keyframes carry the
+    episode (where the target is); ``own`` ≈ ``others`` means one image would serve every
+    episode as well — what a planner that learnt only the average keyframe draws."""
+
+    episodes: int
+    own_latent_mse: float | None
+    others_latent_mse: float | None
+    spread_latent_mse: float | None
+    own_psnr: float | None
+    others_psnr: float | None
+    spread_psnr: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def sentence(self) -> str:
+        def cell(kind: str) -> str:
+            mse, db = getattr(self, f"{kind}_latent_mse"), getattr(self, f"{kind}_psnr")
+            return f"latent MSE {_fmt(mse, '.4f')}, {_fmt(db, '.2f')} dB"
+
+        return (
+            f"Episode specificity over {self.episodes} episodes — generated keyframes against their own "
+            f"episode's oracle: {cell('own')}; against the other episodes' oracles: {cell('others')}; "
+            f"the oracles against each other: {cell('spread')}."
+        )
+
+
+def episode_specificity(
+    generated: Sequence[Trace], oracles: Sequence[Trace], encode: ImageEncoder | None = None
+) -> EpisodeSpecificity:
+    """:class:`EpisodeSpecificity` of N episodes' generated traces and their N oracle traces
+    (same order), from :func:`score_trace` on every pair. Needs two or more episodes."""
+    n = len(oracles)
+    if len(generated) != n or n < 2:
+        raise ValueError(f"episode_specificity needs as many generated as oracle traces, two or more: "
+                         f"got {len(generated)} and {n}")  # fmt: skip
+
+    def errors(pairs: list[tuple[Trace, Trace]]) -> tuple[float | None, float | None]:
+        pixel, latent = [], []
+        for mine, ref in pairs:
+            f = score_trace(mine, ref, encode)
+            pixel += [e.pixel_mse for e in f.stages if e.pixel_mse is not None]
+            latent += [e.latent_mse for e in f.stages if e.latent_mse is not None]
+        return (psnr(float(np.mean(pixel))) if pixel else None), _mean(latent)
+
+    others = [(i, j) for i in range(n) for j in range(n) if i != j]
+    own_db, own_mse = errors([(generated[i], oracles[i]) for i in range(n)])
+    oth_db, oth_mse = errors([(generated[i], oracles[j]) for i, j in others])
+    spr_db, spr_mse = errors([(oracles[i], oracles[j]) for i, j in others])
+    return EpisodeSpecificity(n, own_mse, oth_mse, spr_mse, own_db, oth_db, spr_db)
+
+
 def policy_encoder(policy: Any) -> ImageEncoder | None:
     """The policy model's codec as an :data:`ImageEncoder` (``policy.model.encode_images``),
     or None when the policy has none (latent MSE is then omitted)."""

@@ -10,7 +10,7 @@ from typing import Any, Iterable
 
 import gymnasium as gym
 
-from ivlr_gym.evaluation.fidelity import fidelity_table
+from ivlr_gym.evaluation.fidelity import EpisodeSpecificity, episode_specificity, fidelity_table, policy_encoder
 from ivlr_gym.evaluation.oracle import check_oracle_support, release_oracle
 from ivlr_gym.evaluation.runner import episode_specs, policy_name, prepare_env
 from ivlr_gym.trace import find_trace_hook
@@ -36,11 +36,15 @@ class TraceScores:
     policy_name: str
     env_id: str
     scores: list[TraceScore] = field(default_factory=list)
+    specificity: EpisodeSpecificity | None = None
+    """Own-episode against other-episode keyframe error (two or more episodes with a self trace)."""
 
     def table(self) -> str:
         """Markdown: the means (the fidelity table), then one row per episode."""
         expert = sum(s.expert_success for s in self.scores) / len(self.scores) if self.scores else None
         lines = [fidelity_table([(self.policy_name, [s.fidelity for s in self.scores], expert)]), ""]
+        if self.specificity is not None:
+            lines += [self.specificity.sentence(), ""]
         lines += [
             "| Task | Episode | Seed | Self stages | Oracle stages | Caption acc. (%) | Keyframe PSNR (dB) "
             "| Latent MSE | Expert success |",
@@ -56,7 +60,9 @@ class TraceScores:
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"policy": self.policy_name, "env_id": self.env_id, "episodes": [asdict(s) for s in self.scores]}
+        spec = None if self.specificity is None else self.specificity.to_dict()
+        return {"policy": self.policy_name, "env_id": self.env_id, "specificity": spec,
+                "episodes": [asdict(s) for s in self.scores]}  # fmt: skip
 
 
 def _num(x: float | None, fmt: str) -> str:
@@ -75,7 +81,8 @@ def score_traces(
 ) -> TraceScores:
     """Score ``policy``'s generated traces against oracle traces on the evaluation episodes
     ``evaluate(..., episodes, seed, tasks)`` would play, without acting: reset (the policy
-    generates its trace from o_0), expert rollout, score.
+    generates its trace from o_0), expert rollout, score; then every self trace against the
+    other episodes' oracle traces (:func:`~ivlr_gym.evaluation.fidelity.episode_specificity`).
 
     Raises:
         ValueError: the suite has no scripted expert, or the policy generates no traces.
@@ -95,6 +102,7 @@ def score_traces(
         specs = episode_specs(env.unwrapped, episodes, tasks, seed)
         env = prepare_env(env, policy, (), "self+oracle")
         result = TraceScores(policy_name(policy), env_id)
+        pairs = []
         for spec in tqdm(specs, disable=not progress, desc=f"score {env_id}"):
             policy.reset(seed=spec.seed)
             _, info = env.reset(seed=spec.seed, options={"task_id": spec.task_id, "episode": spec.episode})
@@ -102,6 +110,11 @@ def score_traces(
                 TraceScore(spec.task_id, spec.episode, spec.seed, bool(info["oracle_expert_success"]),
                            info["trace_fidelity"], info.get("trace_seconds"), info.get("oracle_seconds"))
             )  # fmt: skip
+            if info.get("self_trace") is not None:
+                pairs.append((info["self_trace"], info["oracle_trace"]))
+        if len(pairs) >= 2:
+            mine, oracles = zip(*pairs)
+            result.specificity = episode_specificity(mine, oracles, policy_encoder(policy))
     finally:
         release_oracle(env)
         if own:
