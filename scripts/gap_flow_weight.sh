@@ -4,8 +4,8 @@
 # weight (0.1, the paper's Appendix B scale for fine-tuning a pretrained generator) what keeps a
 # from-scratch planner from learning them? Three variants for each seed of SEEDS, on the same 94
 # demos and codec, STEPS steps, the last checkpoint:
-#   full_selfkf        the shipped recipe (configs/pushcube_tiny.yaml), L_flow weighted 0.1
-#   full_selfkf_flow1  the same with loss.flow=1.0
+#   full_selfkf        the 600-step recipe's settings (configs/pushcube_tiny.yaml then), L_flow 0.1
+#   full_selfkf_flow1  the same with loss.flow=1.0 (what configs/pushcube_tiny.yaml became)
 #   no_trace           its no-trace twin (it has no flow loss: the weight does not touch it)
 # Every full checkpoint acts on its own trace on the 30 seed-0 episodes (scored against the
 # expert's) and on the expert's oracle trace on the first 20; no_trace on the 30. Resumable.
@@ -36,7 +36,7 @@ train() {  # variant folder, model variant, extra overrides...
     --set data.codec_seed=0 --seeds "$SEEDS" --resume --no-progress "$@" > "$OUT.$name.log" 2>&1
 }
 # Two lanes, one per core; the second starts once the first has fitted the codec and cached the latents.
-train full_selfkf full "${SELF_KF[@]}" &
+train full_selfkf full "${SELF_KF[@]}" --set loss.flow=0.1 &
 first=$!
 until compgen -G "$OUT/full_selfkf/seed*/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
 train full_selfkf_flow1 full "${SELF_KF[@]}" --set loss.flow=1.0
