@@ -148,3 +148,20 @@ def test_oracle_trace_is_the_experts_rollout_of_the_same_episode(tmp_path):
     if fid["keyframes_compared"]:
         assert fid["keyframe_latent_mse"] is not None and fid["keyframe_psnr"] > 0
     assert (out / rec.storyboard).is_file()
+
+
+@pytest.mark.maniskill
+def test_traces_score_reports_each_episode_and_the_episode_specificity(tmp_path):
+    """`ivlr-gym traces score` on two real episodes: one fidelity row per episode, then the
+    own-episode against other-episode keyframe error, also in the JSON."""
+    import json
+
+    from ivlr_gym.cli import main
+
+    out = tmp_path / "scores.json"
+    args = ["traces", "score", "--checkpoint", str(CKPT), "--env-kwarg", "image_size=64", "--episodes", "2"]
+    assert main([*args, "--no-progress", "--json", str(out)]) == 0
+    saved = json.loads(out.read_text())
+    assert [e["episode"] for e in saved["episodes"]] == [0, 1]
+    spec = saved["specificity"]
+    assert spec["episodes"] == 2 and spec["own_latent_mse"] > 0 and spec["spread_latent_mse"] > 0
