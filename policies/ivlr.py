@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ivlr_gym.contract import decode_text
+from ivlr_gym.model.generation import check_keyframe_sampling
 from ivlr_gym.model.sequence import Context
 from ivlr_gym.trace import OBS_KEYS, Trace
 from policies.base import ChunkedPolicy
@@ -55,14 +56,7 @@ class IVLRPolicy(ChunkedPolicy):
         if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or temperature < 0:
             raise ValueError(f"temperature must be a number >= 0 (0: greedy), got {temperature!r}")
         self.temperature = temperature
-        if flow_steps is not None and (
-            isinstance(flow_steps, bool) or not isinstance(flow_steps, int) or flow_steps < 1
-        ):
-            raise ValueError(f"flow_steps must be an integer >= 1 (or unset: the model's), got {flow_steps!r}")
-        if isinstance(keyframe_noise, bool) or not isinstance(keyframe_noise, (int, float)) or not keyframe_noise >= 0:
-            raise ValueError(
-                f"keyframe_noise must be a number >= 0 (1: the learnt distribution), got {keyframe_noise!r}"
-            )
+        check_keyframe_sampling(flow_steps, keyframe_noise)
         self.flow_steps = flow_steps
         self.keyframe_noise = keyframe_noise
         self.seed = seed

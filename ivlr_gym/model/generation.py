@@ -26,6 +26,15 @@ if TYPE_CHECKING:
     from ivlr_gym.trace import Trace
 
 
+def check_keyframe_sampling(flow_steps: int | None, keyframe_noise: float) -> None:
+    """Refuse keyframe-sampler settings ``generate_trace`` cannot honour (policies check them at
+    construction, before any episode runs)."""
+    if flow_steps is not None and (isinstance(flow_steps, bool) or not isinstance(flow_steps, int) or flow_steps < 1):
+        raise ValueError(f"flow_steps must be an integer >= 1 (or unset: the model's), got {flow_steps!r}")
+    if isinstance(keyframe_noise, bool) or not isinstance(keyframe_noise, (int, float)) or not keyframe_noise >= 0:
+        raise ValueError(f"keyframe_noise must be a number >= 0 (1: the learnt distribution), got {keyframe_noise!r}")
+
+
 class GenerationMixin:
     """Trace generation and cached decoding of :class:`~ivlr_gym.model.ivlr.IVLRModel`."""
 
@@ -101,10 +110,7 @@ class GenerationMixin:
         image of the mean noise, between them closer to its mode).
         Returns ``(Trace, cache)``; the cache holds the whole prefix (instruction, o_0, trace).
         """
-        if flow_steps is not None and flow_steps < 1:
-            raise ValueError(f"flow_steps must be >= 1 (None: the config's {self.config.flow_steps}), got {flow_steps}")
-        if not keyframe_noise >= 0:
-            raise ValueError(f"keyframe_noise must be >= 0 (1: the learnt distribution), got {keyframe_noise}")
+        check_keyframe_sampling(flow_steps, keyframe_noise)
         from ivlr_gym.trace import Stage, Trace
 
         cfg, ids = self.config, self.special
