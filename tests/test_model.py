@@ -220,6 +220,33 @@ def test_keyframe_noise_zero_makes_the_keyframes_deterministic_and_flow_steps_co
             keyframes(0, **bad)
 
 
+def test_keyframe_residual_draws_keyframes_as_offsets_from_o0(tmp_path):
+    """keyframe_residual: L_flow's target (and the noisy copy's clean end) is keyframe − o_0, and
+    a sampled keyframe is o_0 + the ODE's output. At initialisation the flow head's velocity is
+    zero, so the deterministic draw (no starting noise) is o_0 itself, against a blank latent."""
+    residual, whole = tiny(keyframe_residual=True), tiny()
+    o0, k1 = [whole.encode_images(x[None])[0] for x in rng_images(2, 3)]
+    x0, tau = sample_flow_noise(k1.shape, torch.Generator().manual_seed(2), None)
+    for m, target in ((residual, k1 - o0), (whole, k1)):
+        row = m.new_row()
+        row.prefix(m.tokens(INSTR), o0, [StageInput(m.tokens("grasp the bowl"), k1, (x0, tau))], predict=True)
+        batch = collate([row], m.token_dim)
+        torch.testing.assert_close(batch.flow_x1[0], target)
+        noisy_block = batch.images[batch.image[batch.noisy].reshape(-1, m.n_img)[:, 0] // m.n_img][0]
+        torch.testing.assert_close(noisy_block, tau * target + (1 - tau) * x0)
+
+    frame = rng_images(1, 3)[0]
+
+    def drawn(m):
+        trace, _ = m.generate_trace(INSTR, frame, max_stages=1, keyframe_noise=0.0)
+        return trace.stages[0].keyframe
+
+    assert np.array_equal(drawn(residual), residual.decode_tokens(o0[None])[0])
+    assert np.array_equal(drawn(whole), whole.decode_tokens(torch.zeros_like(o0)[None])[0])
+    again = IVLRModel.from_pretrained(residual.save_pretrained(tmp_path / "residual"))
+    assert again.config.keyframe_residual and again.layout.keyframe_residual
+
+
 @pytest.mark.parametrize(
     "variant, change",
     [("text_only", "keyframes"), ("vision_only", "captions"), ("no_trace", "keyframes"), ("no_trace", "captions")],

@@ -146,6 +146,12 @@ class IVLRConfig:
     embedding feeding the time tokens too."""
     sequence_head: dict[str, Any] = field(default_factory=dict)
     """``SequenceHeadConfig`` fields of the sequence head (defaults: Show-o2 1.5B's)."""
+    keyframe_residual: bool = False
+    """Whether the flow head draws each keyframe as an offset from o_0's latent (L_flow's target
+    is keyframe − o_0; a sample is o_0 + the ODE's output) instead of the whole image. A
+    keyframe differs from o_0 only where the arm and the objects moved, so the scene itself comes
+    from the observation; drawn whole, a from-scratch PushCube planner's keyframes fit any
+    episode as well as their own (``ivlr-gym traces score``'s episode specificity, issue 18)."""
     flow_hidden: int = 128
     flow_depth: int = 2
     flow_heads: int = 4

@@ -121,8 +121,10 @@ class GenerationMixin:
         if not cfg.uses_trace:
             self._run_row(row, cache)
             return Trace([], instruction=instruction, metadata={"variant": cfg.variant}), cache
-        row.shared_image(self.encode_images(np.asarray(obs0)[None])[0])
+        obs0_tokens = self.encode_images(np.asarray(obs0)[None])[0]
+        row.shared_image(obs0_tokens)
         last = self._run_row(row, cache)[-1]
+        origin = obs0_tokens if cfg.keyframe_residual else None
         stages: list[Stage] = []
         while len(stages) < max_stages:
             caption_ids: list[int] = []
@@ -142,7 +144,7 @@ class GenerationMixin:
             last = self._feed_token(cache, end)
             keyframe = None
             if cfg.uses_keyframes:
-                tokens = self._sample_keyframe(cache, generator, flow_steps, keyframe_noise)
+                tokens = self._sample_keyframe(cache, generator, flow_steps, keyframe_noise, origin)
                 row = self.new_row(start=cache.get_seq_length())
                 row.shared_image(tokens)
                 last = self._run_row(row, cache)[-1]
@@ -185,9 +187,12 @@ class GenerationMixin:
         row.text([tok], predict=False)
         return self._run_row(row, cache)[-1]
 
-    def _sample_keyframe(self, cache, generator, steps: int | None = None, noise: float = 1.0) -> torch.Tensor:
+    def _sample_keyframe(
+        self, cache, generator, steps: int | None = None, noise: float = 1.0, origin: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """ODE from noise to a keyframe latent; each velocity call runs the noisy block in a
-        private segment against the cached context and crops the cache back afterwards."""
+        private segment against the cached context and crops the cache back afterwards. With
+        ``origin`` (o_0's tokens, ``keyframe_residual``) the ODE draws the offset from it."""
         past = cache.get_seq_length()
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
@@ -200,7 +205,8 @@ class GenerationMixin:
 
         x0 = noise * torch.randn((1, self.n_img, self.token_dim), generator=generator).to(self.device, self.dtype)
         cfg = self.config
-        return ode_sample(velocity, x0, steps=steps or cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
+        x1 = ode_sample(velocity, x0, steps=steps or cfg.flow_steps, method=cfg.sampler, shift=cfg.time_shift)[0]
+        return x1 if origin is None else x1 + origin.to(x1)
 
 
 class PrefixCache(DynamicCache):

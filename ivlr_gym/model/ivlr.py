@@ -173,7 +173,9 @@ class IVLRModel(GenerationMixin, nn.Module):
             mask=tokenizer.convert_tokens_to_ids(MASK_TOKEN),
             pad=tokenizer.pad_token_id,
         )
-        self.layout = RowLayout(config.uses_trace, config.uses_captions, config.uses_keyframes, self.n_img)
+        self.layout = RowLayout(
+            config.uses_trace, config.uses_captions, config.uses_keyframes, self.n_img, config.keyframe_residual
+        )
         self.register_load_state_dict_pre_hook(_rename_legacy_keys)  # old checkpoints and training states
         self.env_hint: dict | None = None
         """``{"id": env id, "kwargs": make kwargs}`` of the env the model was trained for (saved

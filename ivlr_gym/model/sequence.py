@@ -111,6 +111,8 @@ class RowLayout:
     uses_captions: bool
     uses_keyframes: bool
     n_img: int
+    keyframe_residual: bool = False
+    """L_flow's target is each keyframe minus o_0 (``IVLRConfig.keyframe_residual``)."""
 
 
 class RowBuilder:
@@ -237,7 +239,8 @@ class RowBuilder:
             self.text(caption + [ids.img if has_kf else ids.eoc], predict)
             if has_kf:
                 if stage.noise is not None:
-                    self.noisy_image(stage.noise[0], stage.keyframe, stage.noise[1])
+                    target = _as_float(stage.keyframe) - _as_float(obs0) if lay.keyframe_residual else stage.keyframe
+                    self.noisy_image(stage.noise[0], target, stage.noise[1])
                 self.shared_image(stage.keyframe)
         self.text([ids.eot], predict)
 
