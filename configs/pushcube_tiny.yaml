@@ -6,6 +6,9 @@
 #     600 left the planner's keyframes half learnt: docs/results.md, issue 18);
 #   * L_flow weighted 1.0, not Appendix B's 0.1 (a scale for fine-tuning a pretrained image
 #     generator): a planner trained from scratch learns its keyframes about twice as fast;
+#   * keyframe_residual (beyond the paper, issue 18): the flow head draws each keyframe as an
+#     offset from o_0's latent, so the scene comes from the observation; drawn whole, the
+#     keyframes fitted any episode about as well as their own (docs/results.md);
 #   * self_keyframes (beyond the paper, issue 18): from step 250, half the action rows condition on
 #     the keyframes the model itself samples from each demo's o_0 (refreshed every 150 steps), so
 #     the decoder meets at training the sampled keyframes it acts on — docs/results.md for what
@@ -31,6 +34,7 @@ model:
   variant: full
   overrides:
     observation_keys: [image, wrist_image]
+    keyframe_residual: true
 optim:
   lr: 5.0e-4
   backbone_lr: 5.0e-4

@@ -41,7 +41,8 @@ train() {  # variant, out folder, extra overrides...
   local variant=$1 out=$2; shift 2
   $BIN/ivlr-gym train --config configs/pushcube_tiny.yaml --set data.demos="$DEMOS" \
     --set model.variant="$variant" --set out_dir="$out" --set max_steps="$STEPS" --set save_every=100 \
-    --set eval.env=null --set loss.flow=0.1 --seeds "$SEEDS" --resume --no-progress "$@"  # the 600-step recipe: L_flow 0.1
+    --set eval.env=null --set loss.flow=0.1 --set model.overrides.keyframe_residual=false \
+    --seeds "$SEEDS" --resume --no-progress "$@"  # the 600-step recipe: L_flow 0.1, keyframes drawn whole
 }
 # Two lanes, one per core. The first run fits the codec and caches the latents; the second lane
 # starts once they exist. Each switch trains after its lane's baseline.

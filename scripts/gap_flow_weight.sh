@@ -33,7 +33,8 @@ train() {  # variant folder, model variant, extra overrides...
   local name=$1 variant=$2; shift 2
   $BIN/ivlr-gym train --config configs/pushcube_tiny.yaml --set data.demos="$DEMOS" --set model.variant="$variant" \
     --set out_dir="$OUT/$name" --set max_steps="$STEPS" --set save_every=100 --set eval.env=null \
-    --set data.codec_seed=0 --seeds "$SEEDS" --resume --no-progress "$@" > "$OUT.$name.log" 2>&1
+    --set data.codec_seed=0 --set model.overrides.keyframe_residual=false --seeds "$SEEDS" --resume --no-progress "$@" \
+    > "$OUT.$name.log" 2>&1
 }
 # Two lanes, one per core; the second starts once the first has fitted the codec and cached the latents.
 train full_selfkf full "${SELF_KF[@]}" --set loss.flow=0.1 &
