@@ -10,7 +10,7 @@
 # episodes (scored against the expert's), the expert's trace on the first 20, and the episode
 # specificity of its traces on the first 10. Its baseline rows are gap_flow_weight.sh's
 # full_selfkf_flow1 and no_trace (same folders, same episodes). Resumable.
-#   bash scripts/gap_residual.sh                    # 3 seeds: ~80 min on two cores
+#   bash scripts/gap_residual.sh                    # 3 seeds: ~60-80 min on two cores
 #   SEEDS=0 STEPS=300 EPISODES=4 ORACLE_EPISODES=2 SCORE_EPISODES=2 bash scripts/gap_residual.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
