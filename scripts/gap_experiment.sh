@@ -15,10 +15,7 @@
 # apart, so a fresh run reproduces them within their intervals, not bit for bit.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
-export MUJOCO_GL="${MUJOCO_GL:-egl}"
-BIN=.venv/bin
-DEMOS=demos/pushcube/pushcube_64.hdf5
+source scripts/pushcube_gap_data.sh
 SEEDS=${SEEDS:-0,1,2}
 STEPS=${STEPS:-600}
 EPISODES=${EPISODES:-30}
@@ -34,9 +31,6 @@ NOISE=(--set augment.trace_noise_std=1.2)
 # action rows' keyframes gone instead of 15 %, the captions masked as before
 KFDROP=(--set augment.keyframe_mask_rate=0.8)
 
-$BIN/ivlr-gym collect --env IVLR-ManiSkill-PushCube-v0 -n 94 --seed 1 --image-size 64 --out "$DEMOS" --no-progress
-[ -f "$(dirname "$DEMOS")/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS"
-
 train() {  # variant, out folder, extra overrides...
   local variant=$1 out=$2; shift 2
   $BIN/ivlr-gym train --config configs/pushcube_tiny.yaml --set data.demos="$DEMOS" \
@@ -51,7 +45,7 @@ train() {  # variant, out folder, extra overrides...
   [ "$SWITCHES" = 0 ] || train full "$OUT/full_selfkf_noise" "${SELF_KF[@]}" "${NOISE[@]}" > "$OUT.full_selfkf_noise.log" 2>&1
 ) &
 first=$!
-until compgen -G "$OUT/full_selfkf/seed*/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
+wait_for_codec "$OUT/full_selfkf/seed*/setup.json" $first
 train no_trace "$OUT/no_trace" > "$OUT.no_trace.log" 2>&1
 [ "$SWITCHES" = 0 ] || train full "$OUT/full_selfkf_kfdrop" "${SELF_KF[@]}" "${KFDROP[@]}" > "$OUT.full_selfkf_kfdrop.log" 2>&1
 wait $first

@@ -13,10 +13,8 @@
 #   SEEDS=0 STEPS=300 EPISODES=4 ORACLE_EPISODES=2 bash scripts/gap_flow_weight.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
-export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
-BIN=.venv/bin
-DEMOS=demos/pushcube/pushcube_64.hdf5
+source scripts/pushcube_gap_data.sh
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 SEEDS=${SEEDS:-0,1,2}
 STEPS=${STEPS:-1000}
 EPISODES=${EPISODES:-30}
@@ -24,9 +22,6 @@ ORACLE_EPISODES=${ORACLE_EPISODES:-20}
 OUT=${OUT:-runs/gap1000}
 EVAL=${EVAL:-${OUT}_eval}
 mkdir -p "$OUT" "$EVAL"
-
-$BIN/ivlr-gym collect --env IVLR-ManiSkill-PushCube-v0 -n 94 --seed 1 --image-size 64 --out "$DEMOS" --no-progress
-[ -f "$(dirname "$DEMOS")/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS"
 
 SELF_KF=(--set self_keyframes.fraction=0.5 --set self_keyframes.start=250 --set self_keyframes.every=150)
 train() {  # variant folder, model variant, extra overrides...
@@ -39,7 +34,7 @@ train() {  # variant folder, model variant, extra overrides...
 # Two lanes, one per core; the second starts once the first has fitted the codec and cached the latents.
 train full_selfkf full "${SELF_KF[@]}" --set loss.flow=0.1 &
 first=$!
-until compgen -G "$OUT/full_selfkf/seed*/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
+wait_for_codec "$OUT/full_selfkf/seed*/setup.json" $first
 train full_selfkf_flow1 full "${SELF_KF[@]}" --set loss.flow=1.0
 wait $first
 train no_trace no_trace

@@ -14,10 +14,8 @@
 #   SEEDS=0 STEPS=300 EPISODES=4 ORACLE_EPISODES=2 SCORE_EPISODES=2 bash scripts/gap_residual.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
-export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
-BIN=.venv/bin
-DEMOS=demos/pushcube/pushcube_64.hdf5
+source scripts/pushcube_gap_data.sh
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 SEEDS=${SEEDS:-0,1,2}
 STEPS=${STEPS:-1000}
 EPISODES=${EPISODES:-30}
@@ -27,9 +25,6 @@ OUT=${OUT:-runs/gap1000}
 EVAL=${EVAL:-${OUT}_eval}
 NAME=full_residual
 mkdir -p "$OUT" "$EVAL"
-
-$BIN/ivlr-gym collect --env IVLR-ManiSkill-PushCube-v0 -n 94 --seed 1 --image-size 64 --out "$DEMOS" --no-progress
-[ -f "$(dirname "$DEMOS")/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS"
 
 one_seed() {  # train one seed, then its three cells (one core each)
   local s=$1 run="$OUT/$NAME/seed$1" cell="$EVAL/${NAME}_s$1"
@@ -50,7 +45,7 @@ IFS=, read -ra seeds <<< "$SEEDS"
 lane() { local i; for ((i = $1; i < ${#seeds[@]}; i += 2)); do one_seed "${seeds[i]}"; done; }
 lane 0 &
 first=$!
-until compgen -G "$OUT/$NAME/seed${seeds[0]}/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
+wait_for_codec "$OUT/$NAME/seed${seeds[0]}/setup.json" $first
 lane 1
 wait $first
 
