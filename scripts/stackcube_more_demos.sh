@@ -7,10 +7,13 @@
 # evaluates the last checkpoints on EPISODES held-out ManiSkill seed-0 episodes (never a demo's),
 # the full one also on the expert's trace of the first ORACLE_EPISODES (the oracle row, with the
 # expert's own success). Resumable at every step. ROUND=2 is 600 more steps of the same recipe (a
-# second warm restart) from the first round's seed-0 pair, into runs/stackcube_more_r2.
+# second warm restart) from the first round's seed-0 pair, into runs/stackcube_more_r2. ROUND=aux is
+# round 1 again with the auxiliary localisation loss (data.aux_targets: cubes A and B relative to
+# the hand, regressed from every action query), into runs/stackcube_aux.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh
+#   ROUND=aux bash scripts/stackcube_more_demos.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -22,10 +25,13 @@ ORACLE_EPISODES=${ORACLE_EPISODES:-10}
 SEEDS=${SEEDS:-0}
 DIR=demos/stackcube_as10
 DEMOS=$DIR/stackcube_64.hdf5
+EXTRA=()
 case ${ROUND:=1} in
   1) OUT=runs/stackcube_more INIT=checkpoints/stackcube/%s STEPS=1500 ;;
   2) OUT=runs/stackcube_more_r2 INIT=runs/stackcube_more/ship/%s_seed0 STEPS=600 ;;
-  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair) or 2 (600 more steps from round 1)" >&2; exit 2 ;;
+  aux) OUT=runs/stackcube_aux INIT=checkpoints/stackcube/%s STEPS=1500
+    EXTRA=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]') ;;
+  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1) or aux" >&2; exit 2 ;;
 esac
 mkdir -p "$OUT" "$DIR"
 
@@ -42,7 +48,7 @@ $BIN/ivlr-gym convert merge "$DIR/seed1.hdf5" "$DIR/seed3.hdf5" --out "$DEMOS"
 train() {  # variant seed
   $BIN/ivlr-gym train --config configs/stackcube_continue.yaml --set model.variant="$1" \
     --set data.demos="$DEMOS" --set model.init="$(printf "$INIT" "$1")" --set out_dir="$OUT/$1" --seeds "$2" \
-    --set max_steps=$STEPS \
+    --set max_steps=$STEPS "${EXTRA[@]}" \
     --resume --no-progress >> "$OUT.$1.seed$2.log" 2>&1
 }
 evaluate() {  # variant seed: ship the last checkpoint under $OUT/ship, evaluate it held out

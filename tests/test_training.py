@@ -129,6 +129,48 @@ def test_init_may_switch_the_gripper_to_a_choice_but_nothing_else(demos, tmp_pat
         build_model(other, episodes, progress=False)
 
 
+def test_aux_targets_are_object_offsets_from_the_hand_and_train_a_head_a_fine_tune_adds(demos, tmp_path):
+    """``data.aux_targets``: each query carries the named objects' positions minus the hand's at
+    its own step (normalised); a ``model.init`` fine-tune gains the head fresh, the other
+    weights as saved; the head's loss falls; a key the demos lack is named."""
+    from ivlr_gym.data.io.demo import read_demos
+    from ivlr_gym.training.loop import build_dataset, build_model
+
+    keys = ["objects/cubeA/pos", "objects/cubeB/pos"]
+    base_cfg = config(demos, tmp_path / "base")
+    base = build_model(base_cfg, load_episodes(base_cfg.data), progress=False)[0]
+    base.save_pretrained(tmp_path / "base_model")
+    cfg = config(demos, tmp_path / "aux", **{"data.aux_targets": keys, "model.init": str(tmp_path / "base_model")})
+    episodes = load_episodes(cfg.data)
+    model = build_model(cfg, episodes, progress=False)[0]
+    assert model.config.aux_dim == 6 and model.aux_head is not None and base.aux_head is None
+    saved = base.state_dict()
+    assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items() if not k.startswith("aux_head."))
+
+    data = build_dataset(cfg, model, episodes, progress=False)
+    demo = read_demos(demos, ids=[episodes[0].demo_id])[0]
+    plan = data.plan(0)
+    batch = data.collate([(data.row(plan), data.sample_id(plan))])
+    assert plan.episode == 0 and batch.aux_targets.shape == (len(plan.steps), 6)
+    for j, t in enumerate(plan.steps):
+        hand = demo.privileged["tcp_pos"][t]
+        want = np.concatenate([demo.privileged[k][t] - hand for k in keys])
+        np.testing.assert_allclose(batch.aux_targets[j].numpy() * data.aux_std + data.aux_mean, want, atol=1e-5)
+
+    model.eval()
+    with torch.no_grad():
+        before = float(model(batch)["aux"])
+    train(cfg, progress=False)
+    trained = IVLRModel.from_pretrained(ckpt.last_checkpoint(tmp_path / "aux") / ckpt.MODEL_DIR)
+    trained.eval()
+    with torch.no_grad():
+        after = float(trained(batch)["aux"])
+    assert trained.config.aux_dim == 6 and after < 0.7 * before, (before, after)
+    assert "aux" in metrics(tmp_path / "aux")[-1]
+    with pytest.raises(DataError, match=r"no privileged \['objects/cubeC/pos'\]"):
+        load_episodes(config(demos, tmp_path, **{"data.aux_targets": ["objects/cubeC/pos"]}).data)
+
+
 def test_resume_continues_the_same_run(demos, tmp_path):
     """Interrupted after step 3 (mid-epoch), then resumed."""
     run = dict(max_steps=6, save_every=4, batch_size=2)

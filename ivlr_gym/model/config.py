@@ -127,6 +127,11 @@ class IVLRConfig:
     +1 closes): trained with a logistic loss on the target's sign instead of L1 and decoded to
     exactly ±1. Under L1 a release whose timing the state barely shows is regressed to a value
     between the two (StackCube: 0.8 → 0.2 within a chunk, a half-closed hand that never lets go)."""
+    aux_dim: int = 0
+    """Width of the auxiliary head on each [ACT] hidden state (0: none). It regresses privileged
+    training targets (``DataConfig.aux_targets``: object positions relative to the hand), a loss
+    that makes the query localise what the action must reach; inference never reads it. Added
+    because StackCube policies on 400 demos reached 8 cm beside cube A from held-out starts."""
     state_dim: int = 8
     state_rotation: str = "rot6d"
     """How the model reads the state's axis-angle (entries 3:6 of the harness state): ``rot6d``
@@ -196,6 +201,8 @@ class IVLRConfig:
                 raise ValueError(f"IVLRConfig.{name} has unknown field(s) {unknown}; known: {sorted(known)}")
         if self.image_encoder_width < 0:
             raise ValueError(f"IVLRConfig.image_encoder_width must be >= 0, got {self.image_encoder_width}")
+        if self.aux_dim < 0:
+            raise ValueError(f"IVLRConfig.aux_dim must be >= 0, got {self.aux_dim}")
         for name in ("image_size", "patch_size", "max_caption_tokens", "max_stages", "chunk_size", "flow_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"IVLRConfig.{name} must be >= 1, got {getattr(self, name)}")

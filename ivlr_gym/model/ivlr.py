@@ -16,7 +16,8 @@ Losses (paper §3.5): ``L_text`` is next-token cross-entropy on the trace's toke
 keyframes (τ logit-normal, optionally time-shifted); ``L_action`` the L1 distance between the
 ``[ACT]`` head's chunk and the normalised target chunk (padding past the episode end excluded).
 Each loss is a mean over its own targets, so packing more queries behind one prefix does not
-change it.
+change it. A model with ``aux_dim`` adds ``L_aux``, the MSE of an auxiliary head on each
+``[ACT]`` hidden state against the query's normalised privileged targets (training only).
 """
 
 from __future__ import annotations
@@ -74,9 +75,12 @@ class LossWeights:
     text: float = 0.1
     flow: float = 0.1
     action: float = 1.0
+    aux: float = 1.0
+    """Of L_aux, the auxiliary regression of a model with ``aux_dim`` (absent otherwise)."""
 
     def total(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.text * losses["text"] + self.flow * losses["flow"] + self.action * losses["action"]
+        total = self.text * losses["text"] + self.flow * losses["flow"] + self.action * losses["action"]
+        return total + self.aux * losses["aux"] if "aux" in losses else total
 
 
 @dataclass
@@ -162,6 +166,7 @@ class IVLRModel(GenerationMixin, nn.Module):
             self.lm_head.weight = backbone.get_input_embeddings().weight
         self.flow_head = flow_head.from_config(config, d, self.token_dim, self.grid, channels)
         self.action_head = ActionHead(d, config.chunk_size, config.action_dim, config.binary_action_dims)
+        self.aux_head = nn.Linear(d, config.aux_dim) if config.aux_dim else None
         self.register_buffer("state_mean", torch.zeros(self.state_features_dim))
         self.register_buffer("state_std", torch.ones(self.state_features_dim))
         eoc, img, eot = tokenizer.convert_tokens_to_ids(list(TRACE_TOKENS))
@@ -201,7 +206,8 @@ class IVLRModel(GenerationMixin, nn.Module):
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by the paper's learning-rate groups: ``backbone`` (the
         transformer), ``action`` (state input, ``[ACT]`` query, action head) and ``other``
-        (image/time interfaces, LM and flow heads). A tied LM head counts as backbone."""
+        (image/time interfaces, LM and flow heads); the auxiliary head counts as action. A tied
+        LM head counts as backbone."""
         groups: dict[str, list[nn.Parameter]] = {"backbone": [], "action": [], "other": []}
         seen: set[int] = set()
         for name, param in self.named_parameters():
@@ -210,7 +216,7 @@ class IVLRModel(GenerationMixin, nn.Module):
             seen.add(id(param))
             if name.startswith("backbone."):
                 groups["backbone"].append(param)
-            elif name.startswith(("action_head.", "state_in.", "act_query")):
+            elif name.startswith(("action_head.", "aux_head.", "state_in.", "act_query")):
                 groups["action"].append(param)
             else:
                 groups["other"].append(param)
@@ -319,7 +325,7 @@ class IVLRModel(GenerationMixin, nn.Module):
         return out.last_hidden_state
 
     def forward(self, batch: PackedBatch) -> dict[str, torch.Tensor]:
-        """L_text, L_flow and L_action of a packed batch (see the module docstring)."""
+        """L_text, L_flow, L_action (and L_aux) of a packed batch (see the module docstring)."""
         batch = batch.to(self.device)
         hidden = self.run(self.embed(batch), batch)
         zero = hidden[:1, :1]  # heads without targets still join the graph (DDP needs every grad)
@@ -345,7 +351,19 @@ class IVLRModel(GenerationMixin, nn.Module):
             losses["action"] = self.action_head.loss(hidden[act], batch.actions, batch.action_pad)
         else:
             losses["action"] = self.action_head(zero).sum() * 0.0
+        if self.aux_head is not None:
+            if act.any() and batch.aux_targets is not None:
+                predicted = self.aux_head(hidden[act]).float()
+                losses["aux"] = nn.functional.mse_loss(predicted, batch.aux_targets.float())
+            else:
+                losses["aux"] = self.aux_head(zero).sum() * 0.0
         return losses
+
+    def add_aux_head(self, dim: int) -> None:
+        """A fresh auxiliary head of width ``dim`` (``IVLRConfig.aux_dim``) on a model that has
+        none, e.g. a ``model.init`` fine-tune that switches ``data.aux_targets`` on."""
+        self.config.aux_dim = int(dim)
+        self.aux_head = nn.Linear(self.hidden, dim).to(self.device, self.dtype) if dim else None
 
     # ---- the per-sample reference path ---------------------------------------------------
     def compute_losses(
@@ -493,7 +511,7 @@ def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> 
         "image_input": count(model.patch_in, model.image_encoder, model.patch_pos, model.image_embedder),
         "time_input": count(model.time_embedder),
         "flow_head": count(model.flow_head),
-        "action": count(model.state_in, model.act_query, model.action_head),
+        "action": count(model.state_in, model.act_query, model.action_head, model.aux_head),
         "codec": count(model.codec),
     }
     parts["total"] = sum(p.numel() for p in model.parameters())

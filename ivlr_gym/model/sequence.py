@@ -135,6 +135,8 @@ class RowBuilder:
         """(x0, x1, τ) of each noisy block, in position order."""
         self.actions: list[np.ndarray] = []
         self.action_pad: list[np.ndarray] = []
+        self.aux: list[np.ndarray] = []
+        """Each query's auxiliary targets (empty when the row has none)."""
         self.length = 0
         self.next_position = int(start)
         self._last_shared = -1
@@ -244,8 +246,9 @@ class RowBuilder:
                 self.shared_image(stage.keyframe)
         self.text([ids.eot], predict)
 
-    def query(self, obs_tokens: Sequence, state: np.ndarray) -> None:
-        """One action query (a private segment): a block per camera, the state, [ACT]."""
+    def query(self, obs_tokens: Sequence, state: np.ndarray, aux: np.ndarray | None = None) -> None:
+        """One action query (a private segment): a block per camera, the state, [ACT];
+        ``aux``: the query's auxiliary targets (``IVLRConfig.aux_dim``), if it has any."""
         self._segments += 1
         seg = self._segments
         base = self.next_position
@@ -255,6 +258,8 @@ class RowBuilder:
             self._image_block(tokens, 1.0, seg, positions)
             offset += 1 + self.layout.n_img
         self.states.append(np.asarray(state, dtype=np.float32))
+        if aux is not None:
+            self.aux.append(np.asarray(aux, dtype=np.float32))
         self._append(1, kind=KIND_STATE, segment=seg, position=base + offset)
         self._append(1, kind=KIND_ACT, segment=seg, position=base + offset + 1)
 
@@ -320,6 +325,8 @@ class PackedBatch:
     flow_x0: torch.Tensor | None = None
     flow_x1: torch.Tensor | None = None
     flow_tau: torch.Tensor | None = None
+    aux_targets: torch.Tensor | None = None
+    """(queries, aux_dim) auxiliary targets, in the order of the [ACT] positions."""
     sample_ids: list[str] = field(default_factory=list)
 
     @property
@@ -372,6 +379,9 @@ def collate(rows: Sequence[RowBuilder], token_dim: int, sample_ids: Sequence[str
     flows = [f for r in rows for f in r.flows]
     actions = [a for r in rows for a in r.actions]
     pads = [p for r in rows for p in r.action_pad]
+    aux = [a for r in rows for a in r.aux]
+    if aux and len(aux) != len(states):
+        raise ValueError(f"{len(aux)} of {len(states)} queries carry auxiliary targets; give every query some or none")
     return PackedBatch(
         **batch,
         images=torch.stack(images) if images else torch.zeros(0, n_img, token_dim),
@@ -381,6 +391,7 @@ def collate(rows: Sequence[RowBuilder], token_dim: int, sample_ids: Sequence[str
         flow_x0=torch.stack([_as_float(f[0]) for f in flows]) if flows else None,
         flow_x1=torch.stack([_as_float(f[1]) for f in flows]) if flows else None,
         flow_tau=torch.tensor([f[2] for f in flows], dtype=torch.float32) if flows else None,
+        aux_targets=torch.as_tensor(np.stack(aux)) if aux else None,
         sample_ids=list(sample_ids),
     )
 

@@ -51,6 +51,13 @@ class DataConfig:
     cube let go), only one action per demo opens the gripper. Measured there, this alone did not
     teach the release; demos collected with ``--after-success`` add the steps after it
     (docs/results.md)."""
+    aux_targets: list[str] = field(default_factory=list)
+    """Privileged per-step keys of the demos (``objects/cubeA/pos``) the auxiliary head regresses
+    from each action query, minus ``aux_origin``: supervision, at training time only, of where
+    the objects are (``IVLRConfig.aux_dim`` follows their width). Empty: no auxiliary loss."""
+    aux_origin: str | None = "tcp_pos"
+    """Privileged key subtracted from every ``aux_targets`` entry (the hand: targets become the
+    offsets the arm must travel); None: the targets as recorded."""
     lerobot_mapping: str | dict | None = None
     """For a LeRobotDataset ``demos`` folder: the name of a known feature mapping
     (:data:`ivlr_gym.data.io.lerobot.KNOWN_MAPPINGS`) or a dict of :class:`LeRobotMapping` fields;

@@ -79,6 +79,8 @@ class Episode:
     captions: list[str] = field(default_factory=list)
     keyframes: list[int | None] = field(default_factory=list)
     """Frame index of each stage's keyframe in the third-person camera (None: none)."""
+    aux: np.ndarray | None = None
+    """(L, D) float32 auxiliary targets per frame (``DataConfig.aux_targets``), None without."""
 
     @property
     def num_frames(self) -> int:
@@ -130,6 +132,7 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
             image_convention_of(demo),
             demo.env_id,
             int(size) if size is not None else None,
+            aux=aux_targets(demo, cfg) if cfg.aux_targets else None,
         )
         for rec in traces.get(demo.demo_id, {}).get("stages", []):
             k = rec.get("keyframe_index")
@@ -142,6 +145,39 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
             ep.keyframes.append(None if k is None else int(k))
         episodes.append(ep)
     return episodes
+
+
+def aux_targets(demo, cfg: DataConfig) -> np.ndarray:
+    """(L, D) ``cfg.aux_targets`` of one demo, each minus ``cfg.aux_origin``, side by side.
+
+    Raises:
+        DataError: a key the demo's privileged state lacks, or one of another width than the origin.
+    """
+    wanted = [*cfg.aux_targets, *([cfg.aux_origin] if cfg.aux_origin else [])]
+    missing = [k for k in wanted if k not in demo.privileged]
+    if missing:
+        raise DataError(
+            f"demo {demo.demo_id!r} has no privileged {missing} for data.aux_targets/aux_origin; it records "
+            f"{sorted(demo.privileged)[:20]} — collect with `ivlr-gym collect` or name keys it has"
+        )
+    origin = np.asarray(demo.privileged[cfg.aux_origin], dtype=np.float32) if cfg.aux_origin else 0.0
+    parts = []
+    for key in cfg.aux_targets:
+        value = np.asarray(demo.privileged[key], dtype=np.float32).reshape(len(demo.privileged[key]), -1)
+        if cfg.aux_origin and value.shape != np.shape(origin):
+            raise DataError(
+                f"demo {demo.demo_id!r}: privileged {key!r} has shape {value.shape}, aux_origin "
+                f"{cfg.aux_origin!r} {np.shape(origin)}; subtract an origin only from positions of its width"
+            )
+        parts.append(value - origin)
+    return np.concatenate(parts, axis=-1)
+
+
+def aux_stats(episodes: Sequence[Episode]) -> tuple[np.ndarray, np.ndarray]:
+    """μ/σ the auxiliary targets are normalised with; σ ≥ 1 mm, so an entry that is constant in
+    the data (a resting cube's height above the hand at one pose) stays near 0."""
+    mean, std = normalisation_stats([e.aux for e in episodes])
+    return mean, np.maximum(std, 1e-3)
 
 
 def _state_keys(path: Path, cfg: DataConfig) -> list[str]:
@@ -386,6 +422,14 @@ class RowDataset(torch.utils.data.Dataset):
         missing = [k for k in ("image", *self.obs_keys) if k not in latents]
         if missing:
             raise ValueError(f"RowDataset needs latent caches of {missing}")
+        self.aux_mean = self.aux_std = None
+        if mc.aux_dim:
+            if any(e.aux is None for e in self.episodes):
+                raise ValueError("the model has an auxiliary head (aux_dim); give the episodes data.aux_targets")
+            width = self.episodes[0].aux.shape[-1]
+            if width != mc.aux_dim:
+                raise ValueError(f"data.aux_targets are {width} wide, the model's aux_dim is {mc.aux_dim}")
+            self.aux_mean, self.aux_std = aux_stats(self.episodes)
         rows = [math.ceil(len(e.actions) / cfg.queries_per_row) for e in self.episodes]
         self.episode_of = np.repeat(np.arange(len(self.episodes)), rows)
 
@@ -458,7 +502,8 @@ class RowDataset(torch.utils.data.Dataset):
                     )
                     for f, seed in zip(frames, plan.shifts[j])
                 ]
-            row.query(frames, ep.states[t])
+            aux = None if self.aux_mean is None else (ep.aux[t] - self.aux_mean) / self.aux_std
+            row.query(frames, ep.states[t], aux)
             target, pad = pad_chunk(ep.actions[t : t + self.chunk], self.chunk)
             row.action_target(target, np.zeros_like(pad) if self.cfg.hold_last_action else pad)
         return row

@@ -74,10 +74,13 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     from ivlr_gym.model.tokenizer import build_word_tokenizer
 
     mc = cfg.model
-    config = preset(mc.preset, variant=mc.variant, **mc.overrides)
+    aux = {"aux_dim": episodes[0].aux.shape[-1]} if episodes and episodes[0].aux is not None else {}
+    config = preset(mc.preset, variant=mc.variant, **{**aux, **mc.overrides})
     info: dict[str, Any] = {}
     if mc.init and not mc.init.startswith("backbone:"):
         model = IVLRModel.from_pretrained(mc.init)
+        if not model.config.aux_dim and config.aux_dim:  # a head the fine-tune adds, trained from scratch
+            model.add_aux_head(config.aux_dim)
         saved, wanted = model.config.to_dict(), config.to_dict()
         fixed = [k for k in saved if k not in RETRAINABLE_FIELDS]
         if [saved[k] for k in fixed] != [wanted.get(k) for k in fixed]:
