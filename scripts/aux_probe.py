@@ -1,8 +1,9 @@
 """Where a model's auxiliary head puts the objects (issue 18): teacher-forced over every action
 query of a demo file, the distance in cm between the head's prediction of each ``aux_targets``
 position (relative to the hand) and the recorded one, de-normalised with the training file's
-statistics, beside a constant guess (the training mean). Run on the training demos and on
-held-out ones (collected from another seed): a head that is right on both localises the
+statistics, beside a constant guess (the training mean), over all queries, over the first 10
+steps (the arm still far away) and before cube A is first grasped (the reach). Run on the
+training demos and on held-out ones (collected from another seed): a head that is right on both localises the
 objects; one right on the training demos only recognises their scenes.
 
     python scripts/aux_probe.py runs/stackcube_aux/ship/full_seed0 \\
@@ -21,27 +22,31 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from ivlr_gym.data.io.demo import read_demos  # noqa: E402
 from ivlr_gym.model.ivlr import IVLRModel  # noqa: E402
 from ivlr_gym.model.sequence import KIND_ACT  # noqa: E402
 from ivlr_gym.training.augment import AugmentConfig  # noqa: E402
 from ivlr_gym.training.config import DataConfig  # noqa: E402
 from ivlr_gym.training.data import LatentCache, RowDataset, aux_stats, load_episodes  # noqa: E402
 
+GRASPED = "evaluate/is_cubeA_grasped"
 CLEAN = AugmentConfig(trace_noise=False, context_mask=False, obs_shift=0)
 
 
-def predictions(model: IVLRModel, data: RowDataset, batch_rows: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    """(queries, aux_dim) predicted and recorded targets, both de-normalised."""
-    pred, true = [], []
+def predictions(model: IVLRModel, data: RowDataset, batch_rows: int = 16) -> tuple[np.ndarray, np.ndarray, list]:
+    """(queries, aux_dim) predicted and recorded targets, both de-normalised, and each query's
+    (episode, step)."""
+    pred, true, where = [], [], []
     for start in range(0, len(data), batch_rows):
-        items = [data[i] for i in range(start, min(start + batch_rows, len(data)))]
-        batch = data.collate(items).to(model.device)
+        plans = [data.plan(i) for i in range(start, min(start + batch_rows, len(data)))]
+        where += [(plan.episode, t) for plan in plans for t in plan.steps]
+        batch = data.collate([(data.row(plan), data.sample_id(plan)) for plan in plans]).to(model.device)
         with torch.no_grad():
             hidden = model.run(model.embed(batch), batch)
             pred.append(model.aux_head(hidden[batch.kind == KIND_ACT]).float().numpy())
         true.append(batch.aux_targets.numpy())
     pred, true = np.concatenate(pred), np.concatenate(true)
-    return pred * data.aux_std + data.aux_mean, true * data.aux_std + data.aux_mean
+    return pred * data.aux_std + data.aux_mean, true * data.aux_std + data.aux_mean, where
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,20 +74,26 @@ def main(argv: list[str] | None = None) -> int:
         latents = {k: LatentCache.build(model, cfg, episodes, k, progress=False) for k in cams}
         data = RowDataset(model, episodes, latents, cfg, CLEAN)
         data.aux_mean, data.aux_std = mean, std
-        pred, true = predictions(model, data)
-        for j, key in enumerate(keys):
-            part = slice(3 * j, 3 * j + 3)
-            err = np.linalg.norm(pred[:, part] - true[:, part], axis=1) * 100
-            guess = np.linalg.norm(mean[part] - true[:, part], axis=1) * 100
-            rows.append(
-                {"probe": path, "target": key, "queries": len(err), "median_cm": float(np.median(err)),
-                 "mean_cm": float(err.mean()), "constant_guess_median_cm": float(np.median(guess))}
-            )  # fmt: skip
-    print("| probe | target | queries | head: median (mean) cm | training mean: median cm |")
-    print("|---|---|---|---|---|")
+        pred, true, where = predictions(model, data)
+        ids = [e.demo_id for e in episodes]
+        grasped = {d.demo_id: d.privileged[GRASPED] for d in read_demos(path, keys=["ee_states"], ids=ids)}
+        before = np.array([not grasped[ids[e]][: t + 1].any() for e, t in where])
+        early = np.array([t < 10 for _, t in where])
+        for phase, mask in (("all", np.ones_like(before)), ("first 10", early), ("before the grasp", before)):
+            for j, key in enumerate(keys):
+                part = slice(3 * j, 3 * j + 3)
+                err = np.linalg.norm(pred[mask, part] - true[mask, part], axis=1) * 100
+                guess = np.linalg.norm(mean[part] - true[mask, part], axis=1) * 100
+                rows.append(
+                    {"probe": path, "phase": phase, "target": key, "queries": len(err),
+                     "median_cm": float(np.median(err)), "mean_cm": float(err.mean()),
+                     "constant_guess_median_cm": float(np.median(guess))}
+                )  # fmt: skip
+    print("| probe | steps | target | queries | head: median (mean) cm | training mean: median cm |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['probe']} | {r['target']} | {r['queries']} | {r['median_cm']:.1f} ({r['mean_cm']:.1f}) "
-              f"| {r['constant_guess_median_cm']:.1f} |")  # fmt: skip
+        print(f"| {r['probe']} | {r['phase']} | {r['target']} | {r['queries']} | {r['median_cm']:.1f} "
+              f"({r['mean_cm']:.1f}) | {r['constant_guess_median_cm']:.1f} |")  # fmt: skip
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
     return 0
