@@ -9,7 +9,8 @@
 # expert's own success). Resumable at every step. ROUND=2 is 600 more steps of the same recipe (a
 # second warm restart) from the first round's seed-0 pair, into runs/stackcube_more_r2. ROUND=aux is
 # round 1 again with the auxiliary localisation loss (data.aux_targets: cubes A and B relative to
-# the hand, regressed from every action query), into runs/stackcube_aux.
+# the hand, regressed from every action query), into runs/stackcube_aux; ROUND=aux2 is 1,000 more
+# steps of it from that round's seed-0 pair, into runs/stackcube_aux_r2.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh
@@ -31,7 +32,10 @@ case ${ROUND:=1} in
   2) OUT=runs/stackcube_more_r2 INIT=runs/stackcube_more/ship/%s_seed0 STEPS=600 ;;
   aux) OUT=runs/stackcube_aux INIT=checkpoints/stackcube/%s STEPS=1500
     EXTRA=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]') ;;
-  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1) or aux" >&2; exit 2 ;;
+  aux2) OUT=runs/stackcube_aux_r2 INIT=runs/stackcube_aux/ship/%s_seed0 STEPS=1000
+    EXTRA=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]') ;;
+  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux or aux2" >&2
+    exit 2 ;;
 esac
 mkdir -p "$OUT" "$DIR"
 
