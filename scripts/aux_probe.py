@@ -3,8 +3,8 @@ query of a demo file, the distance in cm between the head's prediction of each `
 position (relative to the hand) and the recorded one, de-normalised with the training file's
 statistics, beside a constant guess (the training mean), over all queries, over the first 10
 steps (the arm still far away) and before cube A is first grasped (the reach). Run on the
-training demos and on held-out ones (collected from another seed): a head that is right on both localises the
-objects; one right on the training demos only recognises their scenes.
+training demos and on held-out ones (collected from another seed): a head that is right on both
+localises the objects; one right on the training demos only recognises their scenes.
 
     python scripts/aux_probe.py runs/stackcube_aux/ship/full_seed0 \\
         --train demos/stackcube_as10/stackcube_64.hdf5 --probe demos/stackcube_probe/seed0.hdf5
@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ivlr_gym.data.io.demo import read_demos  # noqa: E402
+from ivlr_gym.data.io.demo import demo_ids, read_demos  # noqa: E402
 from ivlr_gym.model.ivlr import IVLRModel  # noqa: E402
 from ivlr_gym.model.sequence import KIND_ACT  # noqa: E402
 from ivlr_gym.training.augment import AugmentConfig  # noqa: E402
@@ -68,20 +68,23 @@ def main(argv: list[str] | None = None) -> int:
     mean, std = aux_stats(load_episodes(DataConfig(demos=args.train, **aux), need_traces=False))
     rows = []
     for path in args.probe:
-        cfg = DataConfig(demos=path, **aux)
-        episodes = load_episodes(cfg, need_traces=model.config.uses_trace)[: args.demos]
+        ids = demo_ids(path)[: args.demos]
+        cfg = DataConfig(demos=path, demo_ids=ids, **aux)
+        episodes = load_episodes(cfg, need_traces=model.config.uses_trace)
         cams = dict.fromkeys(["image", *model.config.observation_keys])
         latents = {k: LatentCache.build(model, cfg, episodes, k, progress=False) for k in cams}
         data = RowDataset(model, episodes, latents, cfg, CLEAN)
         data.aux_mean, data.aux_std = mean, std
         pred, true, where = predictions(model, data)
-        ids = [e.demo_id for e in episodes]
-        grasped = {d.demo_id: d.privileged[GRASPED] for d in read_demos(path, keys=["ee_states"], ids=ids)}
+        demos = read_demos(path, keys=["ee_states"], ids=ids)  # the grasp flags, which episodes do not keep
+        grasped = {d.demo_id: d.privileged[GRASPED] for d in demos}
         before = np.array([not grasped[ids[e]][: t + 1].any() for e, t in where])
         early = np.array([t < 10 for _, t in where])
+        widths = [np.asarray(demos[0].privileged[k])[0].size for k in keys]  # each target's share of aux_dim
+        ends = np.cumsum(widths)
         for phase, mask in (("all", np.ones_like(before)), ("first 10", early), ("before the grasp", before)):
-            for j, key in enumerate(keys):
-                part = slice(3 * j, 3 * j + 3)
+            for key, end, width in zip(keys, ends, widths):
+                part = slice(end - width, end)
                 err = np.linalg.norm(pred[mask, part] - true[mask, part], axis=1) * 100
                 guess = np.linalg.norm(mean[part] - true[mask, part], axis=1) * 100
                 rows.append(

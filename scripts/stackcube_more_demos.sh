@@ -14,7 +14,7 @@
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh
-#   ROUND=aux bash scripts/stackcube_more_demos.sh
+#   ROUND=aux bash scripts/stackcube_more_demos.sh && ROUND=aux2 bash scripts/stackcube_more_demos.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -27,13 +27,12 @@ SEEDS=${SEEDS:-0}
 DIR=demos/stackcube_as10
 DEMOS=$DIR/stackcube_64.hdf5
 EXTRA=()
+AUX=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]')
 case ${ROUND:=1} in
   1) OUT=runs/stackcube_more INIT=checkpoints/stackcube/%s STEPS=1500 ;;
   2) OUT=runs/stackcube_more_r2 INIT=runs/stackcube_more/ship/%s_seed0 STEPS=600 ;;
-  aux) OUT=runs/stackcube_aux INIT=checkpoints/stackcube/%s STEPS=1500
-    EXTRA=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]') ;;
-  aux2) OUT=runs/stackcube_aux_r2 INIT=runs/stackcube_aux/ship/%s_seed0 STEPS=1000
-    EXTRA=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]') ;;
+  aux) OUT=runs/stackcube_aux INIT=checkpoints/stackcube/%s STEPS=1500 EXTRA=("${AUX[@]}") ;;
+  aux2) OUT=runs/stackcube_aux_r2 INIT=runs/stackcube_aux/ship/%s_seed0 STEPS=1000 EXTRA=("${AUX[@]}") ;;
   *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux or aux2" >&2
     exit 2 ;;
 esac
