@@ -10,11 +10,17 @@
 # second warm restart) from the first round's seed-0 pair, into runs/stackcube_more_r2. ROUND=aux is
 # round 1 again with the auxiliary localisation loss (data.aux_targets: cubes A and B relative to
 # the hand, regressed from every action query), into runs/stackcube_aux; ROUND=aux2 is 1,000 more
-# steps of it from that round's seed-0 pair, into runs/stackcube_aux_r2.
+# steps of it from that round's seed-0 pair, into runs/stackcube_aux_r2. ROUND=mask is 1,000 more
+# steps from the shipped aux pair (checkpoints/stackcube_aux) with the aux loss and heavy context
+# masking in full's action rows (every row masked, each keyframe dropped with probability 0.75, so
+# the decoder must read the live frames; a no-op for no_trace, which has no trace), into
+# runs/stackcube_mask; ROUND=aux3 is the same 1,000 steps without the masking (its control), into
+# runs/stackcube_aux3. VARIANTS picks which of full,no_trace a round trains.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh
 #   ROUND=aux bash scripts/stackcube_more_demos.sh && ROUND=aux2 bash scripts/stackcube_more_demos.sh
+#   ROUND=mask bash scripts/stackcube_more_demos.sh && ROUND=aux3 VARIANTS=full bash scripts/stackcube_more_demos.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -24,16 +30,20 @@ N_PER_SEED=${N_PER_SEED:-200}
 EPISODES=${EPISODES:-20}
 ORACLE_EPISODES=${ORACLE_EPISODES:-10}
 SEEDS=${SEEDS:-0}
+VARIANTS=${VARIANTS:-full,no_trace}
 DIR=demos/stackcube_as10
 DEMOS=$DIR/stackcube_64.hdf5
 EXTRA=()
 AUX=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]')
+MASK=(--set augment.mask_prob=1.0 --set augment.keyframe_mask_rate=0.75)
 case ${ROUND:=1} in
   1) OUT=runs/stackcube_more INIT=checkpoints/stackcube/%s STEPS=1500 ;;
   2) OUT=runs/stackcube_more_r2 INIT=runs/stackcube_more/ship/%s_seed0 STEPS=600 ;;
   aux) OUT=runs/stackcube_aux INIT=checkpoints/stackcube/%s STEPS=1500 EXTRA=("${AUX[@]}") ;;
   aux2) OUT=runs/stackcube_aux_r2 INIT=runs/stackcube_aux/ship/%s_seed0 STEPS=1000 EXTRA=("${AUX[@]}") ;;
-  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux or aux2" >&2
+  aux3) OUT=runs/stackcube_aux3 INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}") ;;
+  mask) OUT=runs/stackcube_mask INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}" "${MASK[@]}") ;;
+  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3 or mask" >&2
     exit 2 ;;
 esac
 mkdir -p "$OUT" "$DIR"
@@ -60,18 +70,26 @@ evaluate() {  # variant seed: ship the last checkpoint under $OUT/ship, evaluate
   $BIN/ivlr-gym eval --policy ivlr --checkpoint "$dest" --episodes "$EPISODES" --seed 0 \
     --out "$OUT/eval_$1_seed$2" --no-progress > "$OUT.eval_$1_seed$2.log" 2>&1
 }
+has() { [[ ",$VARIANTS," == *,$1,* ]]; }
 for seed in ${SEEDS//,/ }; do
-  # full builds the latent cache of the merged file; no_trace starts once it exists (same codec)
-  train full "$seed" &
-  first=$!
-  until compgen -G "$OUT/full/seed$seed/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
-  (train no_trace "$seed" && evaluate no_trace "$seed") &
-  second=$!
-  wait $first
-  evaluate full "$seed"
-  wait $second
+  lanes=()
+  if has full; then
+    # full builds the latent cache of the merged file; no_trace starts once it exists (same codec)
+    train full "$seed" &
+    first=$!
+    until compgen -G "$OUT/full/seed$seed/setup.json" > /dev/null || ! kill -0 $first 2>/dev/null; do sleep 10; done
+  fi
+  if has no_trace; then
+    (train no_trace "$seed" && evaluate no_trace "$seed") &
+    lanes+=($!)
+  fi
+  if has full; then
+    wait $first
+    evaluate full "$seed"
+  fi
+  for pid in "${lanes[@]}"; do wait "$pid"; done
 done
-if [[ ",$SEEDS," == *,0,* && $ORACLE_EPISODES -gt 0 ]]; then
+if has full && [[ ",$SEEDS," == *,0,* && $ORACLE_EPISODES -gt 0 ]]; then
   $BIN/ivlr-gym eval --policy ivlr --checkpoint "$OUT/ship/full_seed0" --trace oracle --episodes "$ORACLE_EPISODES" \
     --seed 0 --out "$OUT/eval_full_seed0_oracle" --no-progress > "$OUT.eval_full_seed0_oracle.log" 2>&1
 fi

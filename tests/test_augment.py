@@ -135,3 +135,34 @@ def test_chunks_past_the_demo_end_repeat_its_last_action_and_count_only_when_hel
     target, pad = row.actions[0], row.action_pad[0]
     np.testing.assert_array_equal(target[2:, 6], -1.0)  # the last action, repeated
     assert pad.tolist() == ([False] * 8 if hold else [False] * 3 + [True] * 5)
+
+
+def test_prefix_shift_moves_o0_and_the_keyframes_of_action_rows_only():
+    shifted = AugmentConfig(trace_noise=False, context_mask=False, obs_shift=1, prefix_shift=True)
+    plain = AugmentConfig(trace_noise=False, context_mask=False, obs_shift=1)
+    model, on = _dataset(shifted, reasoning=0.5)
+    _, off = _dataset(plain, reasoning=0.5)
+    clean = [on.latents["image"].frame("d0", k) for k in (10, 20, 30)]
+    obs0 = on.latents["image"].frame("d0", 0)
+    moved = kept = 0
+    for i in range(0, len(on), 7):
+        a, b = on.plan(i), off.plan(i)
+        assert (a.reasoning, a.steps, a.shifts) == (b.reasoning, b.steps, b.shifts)  # drawn after all else
+        assert b.obs0_shift is None and all(np.array_equal(s.keyframe, c) for s, c in zip(b.stages, clean))
+        if a.reasoning:  # the planner's condition and targets stay exact
+            assert a.obs0_shift is None
+            assert all(np.array_equal(s.keyframe, c) for s, c in zip(a.stages, clean))
+            continue
+        for s, c in zip(a.stages, clean):  # a shift of the clean keyframe, or (dy, dx) = 0
+            assert s.keyframe.shape == c.shape and np.isin(s.keyframe, c.astype(np.float32)).all()
+            moved += not np.array_equal(s.keyframe, c)
+            kept += 1
+        row, twin = on.row(a), off.row(b)  # images: o_0, the keyframes, then the live frames
+        expect = shift_latent_tokens(obs0, model.grid, model.config.patch_size, 1, np.random.default_rng(a.obs0_shift))
+        np.testing.assert_array_equal(row.images[0], expect)
+        np.testing.assert_array_equal(twin.images[0], obs0)
+        for x, y in zip(row.images[4:], twin.images[4:]):  # the live frames: the same shifts as without the switch
+            np.testing.assert_array_equal(x, y)
+        moved += not np.array_equal(row.images[0], obs0)
+        kept += 1
+    assert kept and moved / kept == pytest.approx(8 / 9, abs=0.1)  # 8 of the 9 (dy, dx) move an image

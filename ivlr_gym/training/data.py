@@ -381,6 +381,8 @@ class RowPlan:
     """Per query and camera, the seed of its random latent shift (None: no shift)."""
     self_keyframes: bool = False
     """Whether the row's keyframes are the model's own samples (the self-keyframe bank)."""
+    obs0_shift: int | None = None
+    """The seed of o_0's random latent shift (``augment.prefix_shift``; None: not shifted)."""
 
 
 class RowDataset(torch.utils.data.Dataset):
@@ -475,7 +477,18 @@ class RowDataset(torch.utils.data.Dataset):
         shifts = None
         if aug.obs_shift:  # one seed per query camera, so a query's frames are shifted the same way in any row
             shifts = rng.integers(0, 2**31, size=(len(steps), len(self.obs_keys))).tolist()
-        return RowPlan(episode, reasoning, stages, steps, shifts, sampled is not None)
+        obs0_shift = None
+        # drawn after everything else, so the rest of the row is the same with the switch off
+        if aug.obs_shift and aug.prefix_shift and lay.uses_trace and not reasoning:
+            obs0_shift = int(rng.integers(0, 2**31))
+            stages = [
+                s if s.keyframe is None else StageInput(s.caption_ids, self._shift(s.keyframe, rng), s.noise)
+                for s in stages
+            ]
+        return RowPlan(episode, reasoning, stages, steps, shifts, sampled is not None, obs0_shift)
+
+    def _shift(self, tokens: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return augment.shift_latent_tokens(tokens, self.grid, self.patch, self.aug.obs_shift, rng)
 
     def clean_keyframes(self) -> list[list[np.ndarray | None]]:
         """Each episode's clean keyframe tokens per stage (float32; None where it has none)."""
@@ -491,17 +504,14 @@ class RowDataset(torch.utils.data.Dataset):
         image = self.latents["image"]
         row = RowBuilder(self.special, self.layout)
         obs0 = image.frame(ep.demo_id, 0) if self.layout.uses_trace else None
+        if obs0 is not None and plan.obs0_shift is not None:
+            obs0 = self._shift(obs0, np.random.default_rng(plan.obs0_shift))
         row.prefix(self.instruction_ids[ep.instruction], obs0, plan.stages, predict=plan.reasoning)
         for j in range(len(plan.steps)) if queries is None else queries:
             t = plan.steps[j]
             frames = [self.latents[k].frame(ep.demo_id, t) for k in self.obs_keys]
             if plan.shifts is not None:
-                frames = [
-                    augment.shift_latent_tokens(
-                        f, self.grid, self.patch, self.aug.obs_shift, np.random.default_rng(seed)
-                    )
-                    for f, seed in zip(frames, plan.shifts[j])
-                ]
+                frames = [self._shift(f, np.random.default_rng(seed)) for f, seed in zip(frames, plan.shifts[j])]
             aux = None if self.aux_mean is None else (ep.aux[t] - self.aux_mean) / self.aux_std
             row.query(frames, ep.states[t], aux)
             target, pad = pad_chunk(ep.actions[t : t + self.chunk], self.chunk)
