@@ -7,7 +7,7 @@ import torch
 
 from ivlr_gym.model.config import preset
 from ivlr_gym.model.ivlr import IVLRModel
-from ivlr_gym.model.sequence import KIND_TEXT
+from ivlr_gym.model.sequence import KIND_ACT, KIND_TEXT
 from ivlr_gym.model.tokenizer import MASK_TOKEN, build_word_tokenizer
 from ivlr_gym.trace import Stage, Trace
 from ivlr_gym.training.augment import (
@@ -166,3 +166,19 @@ def test_prefix_shift_moves_o0_and_the_keyframes_of_action_rows_only():
         moved += not np.array_equal(row.images[0], obs0)
         kept += 1
     assert kept and moved / kept == pytest.approx(8 / 9, abs=0.1)  # 8 of the 9 (dy, dx) move an image
+
+
+@pytest.mark.parametrize("reasoning_actions", [True, False])
+def test_reasoning_rows_carry_action_queries_only_when_asked(reasoning_actions):
+    _, data = _dataset(AugmentConfig(), reasoning=0.5, reasoning_actions=reasoning_actions)
+    seen = {True: 0, False: 0}
+    for i in range(0, len(data), 5):
+        plan = data.plan(i)
+        row = data.row(plan)
+        acts = int((row.columns()["kind"] == KIND_ACT).sum())
+        expect = len(plan.steps) if reasoning_actions or not plan.reasoning else 0
+        assert acts == expect == len(row.actions) and plan.steps  # the plan still draws its steps
+        seen[plan.reasoning] += 1
+    assert seen[True] and seen[False]
+    batch = data.collate([data[i] for i in range(8)])
+    assert batch.actions is None or batch.actions.shape[0] == sum(len(data.row(data.plan(i)).actions) for i in range(8))

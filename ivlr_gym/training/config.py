@@ -42,6 +42,11 @@ class DataConfig:
     reasoning_fraction: float = 0.5
     """Fraction of rows whose trace is a reasoning target (L_text, L_flow); the others carry the
     augmented trace as context only."""
+    reasoning_actions: bool = True
+    """Reasoning rows carry action queries too. Those queries see the demo's clean keyframes —
+    no trace noise, masking, shift or self-keyframe sample reaches a reasoning row — so a trace
+    variant then learns half its actions from frames it never meets at inference. False: only
+    context rows carry action queries (half as many action samples per batch)."""
     demo_ids: list[str] | None = None
     """Train on these demos only (default: all)."""
     hold_last_action: bool = False

@@ -499,7 +499,8 @@ class RowDataset(torch.utils.data.Dataset):
         ]
 
     def row(self, plan: RowPlan, queries: Sequence[int] | None = None) -> RowBuilder:
-        """The row of ``plan`` with the plan's queries (or those of the given indices)."""
+        """The row of ``plan`` with the plan's queries (none in a reasoning row when
+        ``data.reasoning_actions`` is off), or those of the given indices."""
         ep = self.episodes[plan.episode]
         image = self.latents["image"]
         row = RowBuilder(self.special, self.layout)
@@ -507,7 +508,9 @@ class RowDataset(torch.utils.data.Dataset):
         if obs0 is not None and plan.obs0_shift is not None:
             obs0 = self._shift(obs0, np.random.default_rng(plan.obs0_shift))
         row.prefix(self.instruction_ids[ep.instruction], obs0, plan.stages, predict=plan.reasoning)
-        for j in range(len(plan.steps)) if queries is None else queries:
+        if queries is None:
+            queries = [] if plan.reasoning and not self.cfg.reasoning_actions else range(len(plan.steps))
+        for j in queries:
             t = plan.steps[j]
             frames = [self.latents[k].frame(ep.demo_id, t) for k in self.obs_keys]
             if plan.shifts is not None:
