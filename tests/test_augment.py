@@ -137,7 +137,7 @@ def test_chunks_past_the_demo_end_repeat_its_last_action_and_count_only_when_hel
     assert pad.tolist() == ([False] * 8 if hold else [False] * 3 + [True] * 5)
 
 
-def test_prefix_shift_moves_o0_and_the_keyframes_of_action_rows_only():
+def test_prefix_shift_moves_o0_and_the_keyframes_of_context_rows_only():
     shifted = AugmentConfig(trace_noise=False, context_mask=False, obs_shift=1, prefix_shift=True)
     plain = AugmentConfig(trace_noise=False, context_mask=False, obs_shift=1)
     model, on = _dataset(shifted, reasoning=0.5)

@@ -49,7 +49,7 @@ class AugmentConfig:
     (edges replicated; 0: off) — the random-crop augmentation of image BC, applied to cached
     latents. One cell of the tiny codec is 4 px of a 64 px frame."""
     prefix_shift: bool = False
-    """Also shift an action row's trace prefix — o_0 and each keyframe, each by its own draw of
+    """Also shift a context row's trace prefix — o_0 and each keyframe, each by its own draw of
     up to ``obs_shift`` cells. Off, the prefix holds a training scene's exact latents, which the
     shifted live frames do not: a route for a trace variant to recall its demos rather than read
     the scene. Reasoning rows (o_0 as the planner's condition, keyframes as its targets) are
