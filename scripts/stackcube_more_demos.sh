@@ -12,8 +12,8 @@
 # the hand, regressed from every action query), into runs/stackcube_aux; ROUND=aux2 is 1,000 more
 # steps of it from that round's seed-0 pair, into runs/stackcube_aux_r2. ROUND=mask is 1,000 more
 # steps from the shipped aux pair (checkpoints/stackcube_aux) with the aux loss and heavy context
-# masking in full's action rows (every row masked, each keyframe dropped with probability 0.75, so
-# the decoder must read the live frames; a no-op for no_trace, which has no trace), into
+# masking in full's context rows (every context row masked, each keyframe dropped with probability
+# 0.75; reasoning rows are never masked; a no-op for no_trace, which has no trace), into
 # runs/stackcube_mask; ROUND=aux3 is the same 1,000 steps without the masking (its control), into
 # runs/stackcube_aux3. VARIANTS picks which of full,no_trace a round trains.
 #   bash scripts/stackcube_more_demos.sh
