@@ -15,12 +15,16 @@
 # masking in full's context rows (every context row masked, each keyframe dropped with probability
 # 0.75; reasoning rows are never masked; a no-op for no_trace, which has no trace), into
 # runs/stackcube_mask; ROUND=aux3 is the same 1,000 steps without the masking (its control), into
-# runs/stackcube_aux3. VARIANTS picks which of full,no_trace a round trains.
+# runs/stackcube_aux3. ROUND=both is aux3 with augment.prefix_shift and data.reasoning_actions: false
+# (full's prefix shifted like the live frames, actions learnt from context rows only; both no-ops for
+# no_trace), into runs/stackcube_both; ROUND=both2 is 1,000 more steps of it from that round's seed-0
+# checkpoints, into runs/stackcube_both_r2. VARIANTS picks which of full,no_trace a round trains.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh
 #   ROUND=aux bash scripts/stackcube_more_demos.sh && ROUND=aux2 bash scripts/stackcube_more_demos.sh
 #   ROUND=mask bash scripts/stackcube_more_demos.sh && ROUND=aux3 VARIANTS=full bash scripts/stackcube_more_demos.sh
+#   ROUND=both VARIANTS=full SEEDS=0,1 bash scripts/stackcube_more_demos.sh && ROUND=both2 VARIANTS=full bash scripts/stackcube_more_demos.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -36,6 +40,7 @@ DEMOS=$DIR/stackcube_64.hdf5
 EXTRA=()
 AUX=(--set 'data.aux_targets=["objects/cubeA/pos","objects/cubeB/pos"]')
 MASK=(--set augment.mask_prob=1.0 --set augment.keyframe_mask_rate=0.75)
+NOROUTE=(--set augment.prefix_shift=true --set data.reasoning_actions=false)
 case ${ROUND:=1} in
   1) OUT=runs/stackcube_more INIT=checkpoints/stackcube/%s STEPS=1500 ;;
   2) OUT=runs/stackcube_more_r2 INIT=runs/stackcube_more/ship/%s_seed0 STEPS=600 ;;
@@ -43,7 +48,9 @@ case ${ROUND:=1} in
   aux2) OUT=runs/stackcube_aux_r2 INIT=runs/stackcube_aux/ship/%s_seed0 STEPS=1000 EXTRA=("${AUX[@]}") ;;
   aux3) OUT=runs/stackcube_aux3 INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}") ;;
   mask) OUT=runs/stackcube_mask INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}" "${MASK[@]}") ;;
-  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3 or mask" >&2
+  both) OUT=runs/stackcube_both INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}" "${NOROUTE[@]}") ;;
+  both2) OUT=runs/stackcube_both_r2 INIT=runs/stackcube_both/ship/%s_seed0 STEPS=1000 EXTRA=("${AUX[@]}" "${NOROUTE[@]}") ;;
+  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3, mask, both or both2" >&2
     exit 2 ;;
 esac
 mkdir -p "$OUT" "$DIR"
