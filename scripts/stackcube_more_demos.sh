@@ -7,24 +7,28 @@
 # evaluates the last checkpoints on EPISODES held-out ManiSkill seed-0 episodes (never a demo's),
 # the full one also on the expert's trace of the first ORACLE_EPISODES (the oracle row, with the
 # expert's own success). Resumable at every step. ROUND=2 is 600 more steps of the same recipe (a
-# second warm restart) from the first round's seed-0 pair, into runs/stackcube_more_r2. ROUND=aux is
+# second warm restart) from the first round's pair, into runs/stackcube_more_r2. ROUND=aux is
 # round 1 again with the auxiliary localisation loss (data.aux_targets: cubes A and B relative to
 # the hand, regressed from every action query), into runs/stackcube_aux; ROUND=aux2 is 1,000 more
-# steps of it from that round's seed-0 pair, into runs/stackcube_aux_r2. ROUND=mask is 1,000 more
+# steps of it from that round's pair, into runs/stackcube_aux_r2. ROUND=mask is 1,000 more
 # steps from the shipped aux pair (checkpoints/stackcube_aux) with the aux loss and heavy context
 # masking in full's context rows (every context row masked, each keyframe dropped with probability
 # 0.75; reasoning rows are never masked; a no-op for no_trace, which has no trace), into
 # runs/stackcube_mask; ROUND=aux3 is the same 1,000 steps without the masking (its control), into
 # runs/stackcube_aux3. ROUND=both is aux3 with augment.prefix_shift and data.reasoning_actions: false
 # (full's prefix shifted like the live frames, actions learnt from context rows only; both no-ops for
-# no_trace), into runs/stackcube_both; ROUND=both2 is 1,000 more steps of it from that round's seed-0
-# checkpoints, into runs/stackcube_both_r2. VARIANTS picks which of full,no_trace a round trains.
+# no_trace), into runs/stackcube_both; ROUND=both2 is 1,000 more steps of it from that round's
+# checkpoints, into runs/stackcube_both_r2. ROUND=rf is 1,000 more steps of both2's recipe from its checkpoints with
+# data.reasoning_fraction 0.1 (the planner is trained; nine rows in ten teach actions; a no-op for no_trace), into
+# runs/stackcube_rf. A chained round starts each fine-tune seed from the same seed of the round before (@SEED@ in
+# INIT). VARIANTS picks which of full,no_trace a round trains.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh
 #   ROUND=aux bash scripts/stackcube_more_demos.sh && ROUND=aux2 bash scripts/stackcube_more_demos.sh
 #   ROUND=mask bash scripts/stackcube_more_demos.sh && ROUND=aux3 VARIANTS=full bash scripts/stackcube_more_demos.sh
-#   ROUND=both VARIANTS=full SEEDS=0,1 bash scripts/stackcube_more_demos.sh && ROUND=both2 VARIANTS=full bash scripts/stackcube_more_demos.sh
+#   ROUND=both SEEDS=0,1 bash scripts/stackcube_more_demos.sh && ROUND=both2 SEEDS=0,1 bash scripts/stackcube_more_demos.sh
+#   ROUND=rf SEEDS=0,1 bash scripts/stackcube_more_demos.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -43,14 +47,16 @@ MASK=(--set augment.mask_prob=1.0 --set augment.keyframe_mask_rate=0.75)
 NOROUTE=(--set augment.prefix_shift=true --set data.reasoning_actions=false)
 case ${ROUND:=1} in
   1) OUT=runs/stackcube_more INIT=checkpoints/stackcube/%s STEPS=1500 ;;
-  2) OUT=runs/stackcube_more_r2 INIT=runs/stackcube_more/ship/%s_seed0 STEPS=600 ;;
+  2) OUT=runs/stackcube_more_r2 INIT=runs/stackcube_more/ship/%s_seed@SEED@ STEPS=600 ;;
   aux) OUT=runs/stackcube_aux INIT=checkpoints/stackcube/%s STEPS=1500 EXTRA=("${AUX[@]}") ;;
-  aux2) OUT=runs/stackcube_aux_r2 INIT=runs/stackcube_aux/ship/%s_seed0 STEPS=1000 EXTRA=("${AUX[@]}") ;;
+  aux2) OUT=runs/stackcube_aux_r2 INIT=runs/stackcube_aux/ship/%s_seed@SEED@ STEPS=1000 EXTRA=("${AUX[@]}") ;;
   aux3) OUT=runs/stackcube_aux3 INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}") ;;
   mask) OUT=runs/stackcube_mask INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}" "${MASK[@]}") ;;
   both) OUT=runs/stackcube_both INIT=checkpoints/stackcube_aux/%s STEPS=1000 EXTRA=("${AUX[@]}" "${NOROUTE[@]}") ;;
-  both2) OUT=runs/stackcube_both_r2 INIT=runs/stackcube_both/ship/%s_seed0 STEPS=1000 EXTRA=("${AUX[@]}" "${NOROUTE[@]}") ;;
-  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3, mask, both or both2" >&2
+  both2) OUT=runs/stackcube_both_r2 INIT=runs/stackcube_both/ship/%s_seed@SEED@ STEPS=1000 EXTRA=("${AUX[@]}" "${NOROUTE[@]}") ;;
+  rf) OUT=runs/stackcube_rf INIT=runs/stackcube_both_r2/ship/%s_seed@SEED@ STEPS=1000
+    EXTRA=("${AUX[@]}" "${NOROUTE[@]}" --set data.reasoning_fraction=0.1) ;;
+  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3, mask, both, both2 or rf" >&2
     exit 2 ;;
 esac
 mkdir -p "$OUT" "$DIR"
@@ -66,8 +72,10 @@ $BIN/ivlr-gym convert merge "$DIR/seed1.hdf5" "$DIR/seed3.hdf5" --out "$DEMOS"
 [ -f "$DIR/traces.jsonl" ] || $BIN/ivlr-gym traces build "$DEMOS"
 
 train() {  # variant seed
+  local init
+  init=$(printf "$INIT" "$1")
   $BIN/ivlr-gym train --config configs/stackcube_continue.yaml --set model.variant="$1" \
-    --set data.demos="$DEMOS" --set model.init="$(printf "$INIT" "$1")" --set out_dir="$OUT/$1" --seeds "$2" \
+    --set data.demos="$DEMOS" --set model.init="${init//@SEED@/$2}" --set out_dir="$OUT/$1" --seeds "$2" \
     --set max_steps=$STEPS "${EXTRA[@]}" \
     --resume --no-progress >> "$OUT.$1.seed$2.log" 2>&1
 }
