@@ -50,22 +50,23 @@ def attention_shares(checkpoint: str, rows: int, overrides: list[str], config: s
     if not torch.allclose(out.last_hidden_state, reference, atol=1e-4):
         raise SystemExit("the eager pass differs from the model's own: the attention weights would not be its own")
     act = batch.kind == KIND_ACT
-    row_of = act.nonzero()[:, 0]
-    prefix = ((batch.segment == SHARED) & batch.valid)[row_of].float()
-    live = ((batch.kind == KIND_IMAGE) & (batch.segment != SHARED)).float()  # the query's own (segmented)
+    row_of = act.nonzero()[:, 0]  # the row of each [ACT] position
+    shared = (batch.segment == SHARED) & batch.valid
+    prefix = shared[row_of].float()
+    live = ((batch.kind == KIND_IMAGE) & (batch.segment != SHARED))[row_of].float()  # only its own are visible
     layers = []
     for weights in out.attentions:  # (B, heads, L, L)
         w = weights.mean(1)[act]
         layers.append(
             {
                 "prefix": round(float((w * prefix).sum(-1).mean()), 3),
-                "live_frames": round(float((w * live[row_of]).sum(-1).mean()), 3),
+                "live_frames": round(float((w * live).sum(-1).mean()), 3),
             }
         )
     return {
         "checkpoint": checkpoint,
         "rows": len(picked),
-        "prefix_positions": round(float(((batch.segment == SHARED) & batch.valid).sum(1).float().mean()), 1),
+        "prefix_positions": round(float(shared.sum(1).float().mean()), 1),
         "layers": layers,
     }
 
