@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from ivlr_gym.model.ivlr import IVLRModel
-from ivlr_gym.model.sequence import KIND_ACT, KIND_IMAGE, SHARED, attention_allowed, attention_bias
+from ivlr_gym.model.sequence import KIND_ACT, KIND_IMAGE, SHARED, attention_bias
 from ivlr_gym.training.config import TrainConfig, apply_overrides
 from ivlr_gym.training.data import load_episodes
 from ivlr_gym.training.loop import build_dataset
@@ -40,7 +40,7 @@ def attention_shares(checkpoint: str, rows: int, overrides: list[str], config: s
         embeds = model.embed(batch)
         reference = model.run(embeds, batch)  # the model's own (sdpa) pass
         model.backbone.set_attn_implementation("eager")  # sdpa returns no attention weights
-        bias = attention_bias(attention_allowed(batch.segment, batch.block, batch.valid), embeds.dtype)
+        bias = attention_bias(model.attention_allowed(batch), embeds.dtype)
         out = model.backbone(
             inputs_embeds=embeds,
             attention_mask={"full_attention": bias},

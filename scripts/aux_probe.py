@@ -24,7 +24,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ivlr_gym.data.io.demo import demo_ids, read_demos  # noqa: E402
 from ivlr_gym.model.ivlr import IVLRModel  # noqa: E402
-from ivlr_gym.model.sequence import KIND_ACT  # noqa: E402
 from ivlr_gym.training.augment import AugmentConfig  # noqa: E402
 from ivlr_gym.training.config import DataConfig  # noqa: E402
 from ivlr_gym.training.data import LatentCache, RowDataset, aux_stats, load_episodes  # noqa: E402
@@ -43,7 +42,7 @@ def predictions(model: IVLRModel, data: RowDataset, batch_rows: int = 16) -> tup
         batch = data.collate([(data.row(plan), data.sample_id(plan)) for plan in plans]).to(model.device)
         with torch.no_grad():
             hidden = model.run(model.embed(batch), batch)
-            pred.append(model.aux_head(hidden[batch.kind == KIND_ACT]).float().numpy())
+            pred.append(model.aux_head(model.action_states(hidden, batch)).float().numpy())
         true.append(batch.aux_targets.numpy())
     pred, true = np.concatenate(pred), np.concatenate(true)
     return pred * data.aux_std + data.aux_mean, true * data.aux_std + data.aux_mean, where

@@ -20,8 +20,12 @@
 # no_trace), into runs/stackcube_both; ROUND=both2 is 1,000 more steps of it from that round's
 # checkpoints, into runs/stackcube_both_r2. ROUND=rf is 1,000 more steps of both2's recipe from its checkpoints with
 # data.reasoning_fraction 0.1 (the planner is trained; nine rows in ten teach actions; a no-op for no_trace), into
-# runs/stackcube_rf. A chained round starts each fine-tune seed from the same seed of the round before (@SEED@ in
-# INIT). VARIANTS picks which of full,no_trace a round trains.
+# runs/stackcube_rf. ROUND=gated starts both variants from the same seed's 5,500-step no_trace checkpoint
+# (runs/stackcube_rf/ship, the rf round's twin): full is warm-started as model.overrides.trace_read=gated (its
+# actions read the trace only through the zero-gated reader, so it starts acting exactly as the no_trace model), its
+# planner trained from there (self keyframes from step 500); no_trace runs the same 1,000 steps as its paired twin;
+# into runs/stackcube_gated. A chained round starts each fine-tune seed from the same seed of the round before
+# (@SEED@ in INIT). VARIANTS picks which of full,no_trace a round trains.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh
@@ -29,6 +33,7 @@
 #   ROUND=mask bash scripts/stackcube_more_demos.sh && ROUND=aux3 VARIANTS=full bash scripts/stackcube_more_demos.sh
 #   ROUND=both SEEDS=0,1 bash scripts/stackcube_more_demos.sh && ROUND=both2 SEEDS=0,1 bash scripts/stackcube_more_demos.sh
 #   ROUND=rf SEEDS=0,1 bash scripts/stackcube_more_demos.sh
+#   ROUND=gated SEEDS=0,1 EPISODES=50 bash scripts/stackcube_more_demos.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -56,7 +61,10 @@ case ${ROUND:=1} in
   both2) OUT=runs/stackcube_both_r2 INIT=runs/stackcube_both/ship/%s_seed@SEED@ STEPS=1000 EXTRA=("${AUX[@]}" "${NOROUTE[@]}") ;;
   rf) OUT=runs/stackcube_rf INIT=runs/stackcube_both_r2/ship/%s_seed@SEED@ STEPS=1000
     EXTRA=("${AUX[@]}" "${NOROUTE[@]}" --set data.reasoning_fraction=0.1) ;;
-  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3, mask, both, both2 or rf" >&2
+  gated) OUT=runs/stackcube_gated INIT=runs/stackcube_rf/ship/no_trace_seed@SEED@ STEPS=1000
+    EXTRA=("${AUX[@]}" --set augment.prefix_shift=true --set model.overrides.trace_read=gated
+      --set self_keyframes.start=500) ;;
+  *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3, mask, both, both2, rf or gated" >&2
     exit 2 ;;
 esac
 mkdir -p "$OUT" "$DIR"

@@ -157,6 +157,15 @@ class IVLRConfig:
     keyframe differs from o_0 only where the arm and the objects moved, so the scene itself comes
     from the observation; drawn whole, a from-scratch PushCube planner's keyframes fit any
     episode as well as their own (``ivlr-gym traces score``'s episode specificity, issue 18)."""
+    trace_read: str = "prefix"
+    """How action queries read the trace. ``prefix``: the backbone's attention over the whole
+    shared prefix (instruction, o_0, trace), the paper's layout; ``gated``: in the backbone they
+    see only the instruction (their position ids start after it, as in a no-trace row), and a
+    :class:`~ivlr_gym.model.trace_reader.GatedTraceReader` on each ``[ACT]`` hidden state
+    cross-attends to the trace's last-layer states through residual branches whose output
+    layers start at 0, so a model warm-started from its no-trace twin begins by acting exactly
+    as it does (Flamingo's gated cross-attention). Added because with the prefix a StackCube policy gave the ~105
+    trace positions 0.7 of its ``[ACT]`` attention and fell below its no-trace twin (issue 18)."""
     flow_hidden: int = 128
     flow_depth: int = 2
     flow_heads: int = 4
@@ -199,6 +208,8 @@ class IVLRConfig:
             unknown = sorted(set(getattr(self, name)) - known)
             if unknown:
                 raise ValueError(f"IVLRConfig.{name} has unknown field(s) {unknown}; known: {sorted(known)}")
+        if self.trace_read not in ("prefix", "gated"):
+            raise ValueError(f"IVLRConfig.trace_read={self.trace_read!r}; choose 'prefix' or 'gated'")
         if self.image_encoder_width < 0:
             raise ValueError(f"IVLRConfig.image_encoder_width must be >= 0, got {self.image_encoder_width}")
         if self.aux_dim < 0:
@@ -222,6 +233,11 @@ class IVLRConfig:
     @property
     def uses_trace(self) -> bool:
         return self.variant != "no_trace"
+
+    @property
+    def gated_trace(self) -> bool:
+        """Whether action queries read the trace through the gated reader (``trace_read``)."""
+        return self.uses_trace and self.trace_read == "gated"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -47,6 +47,8 @@ class GenerationMixin:
         """Hidden states (n, d) of one row's new positions after ``cache`` (appended to it, and
         to the flow head's cache it carries: that head must see every position)."""
         hidden, batch, past = self._forward_row(row, cache)
+        if isinstance(cache, PrefixCache) and self.trace_reader is not None:
+            cache.add_trace(hidden[0][batch.trace[0]], row.query_start)
         head_cache = getattr(cache, "head", None)
         if head_cache is not None:
             self.flow_head.extend_cache(hidden, batch, self.time_embedder, past, head_cache)
@@ -78,18 +80,25 @@ class GenerationMixin:
     def decode_actions(self, cache, obs: dict[str, np.ndarray] | np.ndarray, state: np.ndarray) -> np.ndarray:
         """P(a_t | o_t, I, z): run only o_t, state and [ACT] against the cached prefix → (K, 7)."""
         past = cache.get_seq_length()
-        row = self.new_row(start=past)
+        row = self.new_row(start=past, query_start=getattr(cache, "query_start", None))
         row.query(self.observation_tokens(Context("", obs=obs).obs), state)
         hidden = self._run_row(row, cache)
         truncate_cache(cache, past)
-        return self.action_head.decode(hidden[-1])
+        return self.action_head.decode(self._read_trace(hidden[-1], getattr(cache, "trace", None)))
 
     @torch.no_grad()
     def decode_actions_uncached(self, ctx: Context) -> np.ndarray:
         """The same prediction from the full context in one pass, for tests and benchmarks."""
         row = self.context_row(ctx)
         row.query(self.observation_tokens(ctx.obs), ctx.state)
-        return self.action_head.decode(self._run_row(row)[-1])
+        hidden, batch, _ = self._forward_row(row)
+        return self.action_head.decode(self._read_trace(hidden[0, -1], hidden[0][batch.trace[0]]))
+
+    def _read_trace(self, state: torch.Tensor, trace: torch.Tensor | None) -> torch.Tensor:
+        """One ``[ACT]`` state (d,) through the gated reader over the trace states (M, d)."""
+        if self.trace_reader is None:
+            return state
+        return self.trace_reader(state[None], trace[None])[0]
 
     # ---- the trace --------------------------------------------------------------------------
     @torch.no_grad()
@@ -122,6 +131,7 @@ class GenerationMixin:
             self._run_row(row, cache)
             return Trace([], instruction=instruction, metadata={"variant": cfg.variant}), cache
         obs0_tokens = self.encode_images(np.asarray(obs0)[None])[0]
+        row.begin_trace()
         row.shared_image(obs0_tokens)
         last = self._run_row(row, cache)[-1]
         origin = obs0_tokens if cfg.keyframe_residual else None
@@ -145,7 +155,7 @@ class GenerationMixin:
             keyframe = None
             if cfg.uses_keyframes:
                 tokens = self._sample_keyframe(cache, generator, flow_steps, keyframe_noise, origin)
-                row = self.new_row(start=cache.get_seq_length())
+                row = self.new_row(start=cache.get_seq_length(), in_trace=True)
                 row.shared_image(tokens)
                 last = self._run_row(row, cache)[-1]
                 keyframe = self.decode_tokens(tokens[None])[0]
@@ -183,7 +193,8 @@ class GenerationMixin:
         return int(torch.multinomial(probs, 1, generator=generator))
 
     def _feed_token(self, cache, tok: int) -> torch.Tensor:
-        row = self.new_row(start=cache.get_seq_length())
+        """One trace token into the cache; returns its hidden state."""
+        row = self.new_row(start=cache.get_seq_length(), in_trace=True)
         row.text([tok], predict=False)
         return self._run_row(row, cache)[-1]
 
@@ -211,11 +222,22 @@ class GenerationMixin:
 
 class PrefixCache(DynamicCache):
     """The backbone's KV cache, plus (``head``) the sequence flow head's while a trace is being
-    generated; cropping crops both, so a private ODE query leaves neither behind."""
+    generated; cropping crops both, so a private ODE query leaves neither behind. A gated
+    model's cache also keeps the trace's last-layer states (``trace``, what its reader reads)
+    and where the instruction ends (``query_start``)."""
 
     def __init__(self, config, head: DynamicCache | None = None) -> None:
         super().__init__(config=config)
         self.head = head
+        self.trace: torch.Tensor | None = None
+        self.query_start: int | None = None
+
+    def add_trace(self, states: torch.Tensor, query_start: int | None) -> None:
+        """Append a row's trace states (shared positions: a crop never removes them)."""
+        if query_start is not None:
+            self.query_start = query_start
+        if len(states):
+            self.trace = states if self.trace is None else torch.cat([self.trace, states])
 
     def crop(self, max_length: int) -> None:
         super().crop(max_length)

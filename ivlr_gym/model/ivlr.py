@@ -59,7 +59,8 @@ from ivlr_gym.model.sequence import (
     collate,
 )
 from ivlr_gym.model.showo2 import DualPathImageEmbedder, SequenceFlowHead
-from ivlr_gym.model.tokenizer import MASK_TOKEN, TRACE_TOKENS
+from ivlr_gym.model.tokenizer import MASK_TOKEN, TRACE_TOKENS, add_words
+from ivlr_gym.model.trace_reader import GatedTraceReader
 
 __all__ = ["CheckpointError", "FLOW_HEADS", "IVLRModel", "LossWeights", "TraceSample", "count_parameters_meta"]
 
@@ -167,6 +168,7 @@ class IVLRModel(GenerationMixin, nn.Module):
         self.flow_head = flow_head.from_config(config, d, self.token_dim, self.grid, channels)
         self.action_head = ActionHead(d, config.chunk_size, config.action_dim, config.binary_action_dims)
         self.aux_head = nn.Linear(d, config.aux_dim) if config.aux_dim else None
+        self.trace_reader = self._new_trace_reader() if config.gated_trace else None
         self.register_buffer("state_mean", torch.zeros(self.state_features_dim))
         self.register_buffer("state_std", torch.ones(self.state_features_dim))
         eoc, img, eot = tokenizer.convert_tokens_to_ids(list(TRACE_TOKENS))
@@ -178,15 +180,22 @@ class IVLRModel(GenerationMixin, nn.Module):
             mask=tokenizer.convert_tokens_to_ids(MASK_TOKEN),
             pad=tokenizer.pad_token_id,
         )
-        self.layout = RowLayout(
-            config.uses_trace, config.uses_captions, config.uses_keyframes, self.n_img, config.keyframe_residual
-        )
+        self.layout = self._row_layout()
         self.register_load_state_dict_pre_hook(_rename_legacy_keys)  # old checkpoints and training states
         self.env_hint: dict | None = None
         """``{"id": env id, "kwargs": make kwargs}`` of the env the model was trained for (saved
         with it), so an evaluation renders what training saw (e.g. 64 px frames)."""
 
     # ---- small pieces -------------------------------------------------------------------
+    def _row_layout(self) -> RowLayout:
+        c = self.config
+        flags = (c.uses_trace, c.uses_captions, c.uses_keyframes)
+        return RowLayout(*flags, self.n_img, c.keyframe_residual, c.gated_trace)
+
+    def _new_trace_reader(self) -> GatedTraceReader:
+        cfg = self.backbone.config
+        return GatedTraceReader(cfg.hidden_size, cfg.num_attention_heads)
+
     @property
     def hidden(self) -> int:
         return self.backbone.config.hidden_size
@@ -206,8 +215,8 @@ class IVLRModel(GenerationMixin, nn.Module):
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by the paper's learning-rate groups: ``backbone`` (the
         transformer), ``action`` (state input, ``[ACT]`` query, action head) and ``other``
-        (image/time interfaces, LM and flow heads); the auxiliary head counts as action. A tied
-        LM head counts as backbone."""
+        (image/time interfaces, LM and flow heads); the auxiliary head and the gated trace reader
+        count as action. A tied LM head counts as backbone."""
         groups: dict[str, list[nn.Parameter]] = {"backbone": [], "action": [], "other": []}
         seen: set[int] = set()
         for name, param in self.named_parameters():
@@ -216,7 +225,7 @@ class IVLRModel(GenerationMixin, nn.Module):
             seen.add(id(param))
             if name.startswith("backbone."):
                 groups["backbone"].append(param)
-            elif name.startswith(("action_head.", "aux_head.", "state_in.", "act_query")):
+            elif name.startswith(("action_head.", "aux_head.", "trace_reader.", "state_in.", "act_query")):
                 groups["action"].append(param)
             else:
                 groups["other"].append(param)
@@ -243,8 +252,9 @@ class IVLRModel(GenerationMixin, nn.Module):
         """Token ids of a caption or instruction, cut at ``max_caption_tokens``."""
         return self.tokenizer(text, add_special_tokens=False).input_ids[: self.config.max_caption_tokens]
 
-    def new_row(self, start: int = 0) -> RowBuilder:
-        return RowBuilder(self.special, self.layout, start=start)
+    def new_row(self, start: int = 0, **kwargs) -> RowBuilder:
+        """A row after ``start`` cached positions (``kwargs``: :class:`RowBuilder`'s)."""
+        return RowBuilder(self.special, self.layout, start=start, **kwargs)
 
     @torch.no_grad()
     def encode_images(self, images: np.ndarray) -> torch.Tensor:
@@ -311,10 +321,23 @@ class IVLRModel(GenerationMixin, nn.Module):
         h[act] = self.act_query.expand(int(act.sum()), -1).to(h.dtype)
         return h
 
+    def attention_allowed(self, batch: PackedBatch, cache=None) -> torch.Tensor:
+        """Boolean (B, n, past + n): whom each of the batch's positions may attend to after
+        ``cache`` (:func:`~ivlr_gym.model.sequence.attention_allowed`; in a gated layout the
+        action queries see none of the trace)."""
+        past = cache.get_seq_length() if cache is not None else 0
+        hide = None
+        if self.config.gated_trace:
+            start = getattr(cache, "query_start", None)
+            past_trace = None
+            if past and start is not None:
+                past_trace = (torch.arange(past, device=self.device) >= start)[None].expand(len(batch.kind), -1)
+            hide = (batch.reader, batch.trace, past_trace)
+        return attention_allowed(batch.segment, batch.block, batch.valid, past, hide)
+
     def run(self, embeds: torch.Tensor, batch: PackedBatch, cache=None) -> torch.Tensor:
         """Backbone over the batch's positions after ``cache`` (appended to in place)."""
-        past = cache.get_seq_length() if cache is not None else 0
-        allowed = attention_allowed(batch.segment, batch.block, batch.valid, past)
+        allowed = self.attention_allowed(batch, cache)
         out = self.backbone(
             inputs_embeds=embeds,
             attention_mask={"full_attention": allowed[:, None]},
@@ -323,6 +346,24 @@ class IVLRModel(GenerationMixin, nn.Module):
             use_cache=cache is not None,
         )
         return out.last_hidden_state
+
+    def action_states(self, hidden: torch.Tensor, batch: PackedBatch) -> torch.Tensor:
+        """(Q, d) the states the action (and auxiliary) heads read: each ``[ACT]`` position's,
+        through the gated reader over its own row's trace states when the layout is gated."""
+        act = batch.kind == KIND_ACT
+        states = hidden[act]
+        if self.trace_reader is None or not len(states):
+            return states
+        trace = batch.trace & batch.valid
+        rank = trace.long().cumsum(1) - 1
+        rows = torch.arange(len(trace), device=trace.device)[:, None].expand_as(trace)
+        width = max(int(trace.sum(1).max()), 1)
+        memory = hidden.new_zeros(len(trace), width, hidden.shape[-1])
+        pad = torch.ones(len(trace), width, dtype=torch.bool, device=trace.device)
+        memory[rows[trace], rank[trace]] = hidden[trace]
+        pad[rows[trace], rank[trace]] = False
+        row_of = rows[act]
+        return self.trace_reader(states, memory[row_of], pad[row_of])
 
     def forward(self, batch: PackedBatch) -> dict[str, torch.Tensor]:
         """L_text, L_flow, L_action (and L_aux) of a packed batch (see the module docstring)."""
@@ -347,13 +388,16 @@ class IVLRModel(GenerationMixin, nn.Module):
             losses["flow"] = sum(p.sum() for p in self.flow_head.parameters()) * 0.0
 
         act = batch.kind == KIND_ACT
+        states = self.action_states(hidden, batch) if act.any() else None
         if act.any() and batch.actions is not None:
-            losses["action"] = self.action_head.loss(hidden[act], batch.actions, batch.action_pad)
+            losses["action"] = self.action_head.loss(states, batch.actions, batch.action_pad)
         else:
             losses["action"] = self.action_head(zero).sum() * 0.0
+            if self.trace_reader is not None:  # DDP needs every grad
+                losses["action"] = losses["action"] + sum(p.sum() for p in self.trace_reader.parameters()) * 0.0
         if self.aux_head is not None:
             if act.any() and batch.aux_targets is not None:
-                predicted = self.aux_head(hidden[act]).float()
+                predicted = self.aux_head(states).float()
                 losses["aux"] = nn.functional.mse_loss(predicted, batch.aux_targets.float())
             else:
                 losses["aux"] = self.aux_head(zero).sum() * 0.0
@@ -364,6 +408,43 @@ class IVLRModel(GenerationMixin, nn.Module):
         none, e.g. a ``model.init`` fine-tune that switches ``data.aux_targets`` on."""
         self.config.aux_dim = int(dim)
         self.aux_head = nn.Linear(self.hidden, dim).to(self.device, self.dtype) if dim else None
+
+    def warm_start(self, variant: str, trace_read: str, texts: Sequence[str] = ()) -> list[str]:
+        """Turn this model into ``variant`` with ``trace_read`` for a fine-tune: a no-trace model
+        may become a trace variant (the planner's parts train from here on), and the trace reader
+        is added fresh (output layers at 0) or dropped. Words of ``texts`` (the captions) that a
+        word-level tokenizer lacks get new ids and embedding rows after the old ones. With a
+        gated reader the result acts exactly as before. Returns the words added."""
+        cfg = self.config
+        if variant != cfg.variant and cfg.uses_trace:
+            raise ValueError(
+                f"only a no_trace model can be warm-started as another variant; this one is {cfg.variant!r}"
+            )
+        cfg.variant, cfg.trace_read = variant, trace_read
+        IVLRConfig(**cfg.to_dict())  # validates the pair
+        self.layout = self._row_layout()
+        gated = cfg.gated_trace
+        if gated and self.trace_reader is None:
+            self.trace_reader = self._new_trace_reader().to(self.device, self.dtype)
+        elif not gated:
+            self.trace_reader = None
+        tokenizer, added = add_words(self.tokenizer, texts)
+        if added:
+            self.tokenizer = tokenizer
+            self._grow_vocabulary(len(tokenizer))
+        return added
+
+    def _grow_vocabulary(self, size: int) -> None:
+        """Embedding and LM-head rows for ``size`` ids; the old rows keep their weights."""
+        self.backbone.resize_token_embeddings(size)
+        old = self.lm_head
+        self.lm_head = nn.Linear(self.hidden, size, bias=False).to(old.weight)
+        if self.tied_lm_head:
+            self.lm_head.weight = self.backbone.get_input_embeddings().weight
+        else:
+            with torch.no_grad():
+                self.lm_head.weight[: old.out_features] = old.weight
+        self.__dict__.pop("_allowed_cache", None)
 
     # ---- the per-sample reference path ---------------------------------------------------
     def compute_losses(
@@ -511,7 +592,7 @@ def count_parameters_meta(config: IVLRConfig, vocab_size: int | None = None) -> 
         "image_input": count(model.patch_in, model.image_encoder, model.patch_pos, model.image_embedder),
         "time_input": count(model.time_embedder),
         "flow_head": count(model.flow_head),
-        "action": count(model.state_in, model.act_query, model.action_head, model.aux_head),
+        "action": count(model.state_in, model.act_query, model.action_head, model.aux_head, model.trace_reader),
         "codec": count(model.codec),
     }
     parts["total"] = sum(p.numel() for p in model.parameters())

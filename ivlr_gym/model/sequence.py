@@ -28,6 +28,11 @@ private segments exist:
 * each action query: it sees the whole prefix and itself and gets position ids that start where
   the prefix ends, exactly what a cached decode sees. Packing several queries behind one prefix
   therefore gives each of them the same hidden states as a sequence of its own.
+
+In a *gated* layout (``IVLRConfig.trace_read``) an action query sees only the instruction part
+of the prefix, and its position ids start right after the instruction, as in a no-trace row;
+the trace (o_0 to ``[EOT]``, the ``trace`` column) reaches it through the gated reader after
+the backbone.
 """
 
 from __future__ import annotations
@@ -113,6 +118,9 @@ class RowLayout:
     n_img: int
     keyframe_residual: bool = False
     """L_flow's target is each keyframe minus o_0 (``IVLRConfig.keyframe_residual``)."""
+    gated_trace: bool = False
+    """Action queries see only the instruction and start their position ids after it
+    (``IVLRConfig.trace_read == "gated"``); they read the trace through the gated reader."""
 
 
 class RowBuilder:
@@ -122,9 +130,13 @@ class RowBuilder:
     concatenates the lists of all rows.
     """
 
-    def __init__(self, ids: SpecialIds, layout: RowLayout, start: int = 0) -> None:
+    def __init__(
+        self, ids: SpecialIds, layout: RowLayout, start: int = 0, query_start: int | None = None, in_trace: bool = False
+    ) -> None:
         """``start``: position id of the first new position (the length of a cached prefix the
-        row continues; every cached position counts as shared)."""
+        row continues; every cached position counts as shared). ``query_start``: where the
+        cached instruction ends (the first position id of a gated layout's queries);
+        ``in_trace``: the row continues a trace, so its shared positions are trace positions."""
         self.ids = ids
         self.layout = layout
         self._cols: dict[str, list[np.ndarray | int | float | bool]] = {name: [] for name in _COLUMNS}
@@ -139,6 +151,9 @@ class RowBuilder:
         """Each query's auxiliary targets (empty when the row has none)."""
         self.length = 0
         self.next_position = int(start)
+        self.query_start = query_start
+        """Position id after the instruction, where a gated layout's queries start."""
+        self._in_trace = in_trace
         self._last_shared = -1
         self._blocks = 0
         self._segments = 0
@@ -149,6 +164,8 @@ class RowBuilder:
         """Append ``n`` positions; a scalar column value is kept as a scalar (spread over its
         ``n`` positions only in :meth:`columns`: rows are built per sample in the loader)."""
         start = self.length
+        if self._in_trace and cols.get("segment", SHARED) == SHARED:
+            cols["trace"] = True
         for name in _COLUMNS:
             value = cols.get(name, _DEFAULTS[name])
             if not isinstance(value, _SCALARS):
@@ -184,13 +201,13 @@ class RowBuilder:
         self._last_shared = start + len(ids) - 1
 
     def _image_block(
-        self, tokens, tau: float, segment: int, positions: np.ndarray, noisy: bool = False
+        self, tokens, tau: float, segment: int, positions: np.ndarray, noisy: bool = False, reader: bool = False
     ) -> tuple[int, int]:
         """Timestep token + one block; returns (start of the block tokens, image index)."""
         n = self.layout.n_img
         self.images.append(tokens)
         image_index = len(self.images) - 1
-        self._append(1, kind=KIND_TIME, tau=tau, segment=segment, position=positions[0])
+        self._append(1, kind=KIND_TIME, tau=tau, segment=segment, position=positions[0], reader=reader)
         start = self._append(
             n,
             kind=KIND_IMAGE,
@@ -201,6 +218,7 @@ class RowBuilder:
             block=self._blocks,
             position=positions[1:],
             noisy=int(noisy),
+            reader=reader,
         )
         self._blocks += 1
         return start, image_index
@@ -225,6 +243,12 @@ class RowBuilder:
         self.private_image(x_tau, tau, noisy=True)
         self.flows.append((x0, x1, float(tau)))
 
+    def begin_trace(self) -> None:
+        """The instruction ends here: shared positions from now on are the trace's (o_0
+        included), hidden from the queries of a gated layout."""
+        self.query_start = self.next_position
+        self._in_trace = True
+
     # ---- rows ------------------------------------------------------------------------------
     def prefix(self, instruction_ids: Sequence[int], obs0, stages: Sequence[StageInput], predict: bool) -> None:
         """Instruction, o_0 and the trace up to [EOT]; ``predict`` makes the trace a target."""
@@ -234,6 +258,7 @@ class RowBuilder:
             return
         if obs0 is None:
             raise ValueError("variants with a trace need o_0")
+        self.begin_trace()
         self.shared_image(obs0)
         for stage in stages:
             has_kf = lay.uses_keyframes and stage.keyframe is not None
@@ -245,23 +270,25 @@ class RowBuilder:
                     self.noisy_image(stage.noise[0], target, stage.noise[1])
                 self.shared_image(stage.keyframe)
         self.text([ids.eot], predict)
+        self._in_trace = False
 
     def query(self, obs_tokens: Sequence, state: np.ndarray, aux: np.ndarray | None = None) -> None:
         """One action query (a private segment): a block per camera, the state, [ACT];
         ``aux``: the query's auxiliary targets (``IVLRConfig.aux_dim``), if it has any."""
         self._segments += 1
         seg = self._segments
-        base = self.next_position
+        gated = self.layout.gated_trace and self.query_start is not None
+        base = self.query_start if gated else self.next_position
         offset = 0
         for tokens in obs_tokens:
             positions = np.arange(base + offset, base + offset + 1 + self.layout.n_img)
-            self._image_block(tokens, 1.0, seg, positions)
+            self._image_block(tokens, 1.0, seg, positions, reader=True)
             offset += 1 + self.layout.n_img
         self.states.append(np.asarray(state, dtype=np.float32))
         if aux is not None:
             self.aux.append(np.asarray(aux, dtype=np.float32))
-        self._append(1, kind=KIND_STATE, segment=seg, position=base + offset)
-        self._append(1, kind=KIND_ACT, segment=seg, position=base + offset + 1)
+        self._append(1, kind=KIND_STATE, segment=seg, position=base + offset, reader=True)
+        self._append(1, kind=KIND_ACT, segment=seg, position=base + offset + 1, reader=True)
 
     def action_target(self, actions: np.ndarray, pad: np.ndarray) -> None:
         """The (K, A) chunk the last query must predict; ``pad`` marks steps past the episode."""
@@ -286,14 +313,17 @@ class RowBuilder:
 
 
 _SCALARS = (int, float, bool, np.integer, np.floating, np.bool_)
-_COLUMNS = ("kind", "token", "image", "patch", "tau", "segment", "block", "position", "target", "noisy")
+_COLUMNS = (
+    "kind", "token", "image", "patch", "tau", "segment", "block", "position", "target", "noisy", "trace", "reader",
+)  # fmt: skip
 _DTYPES = {
     "kind": np.int64, "token": np.int64, "image": np.int64, "patch": np.int64, "tau": np.float32,
     "segment": np.int64, "block": np.int64, "position": np.int64, "target": np.int64, "noisy": np.bool_,
+    "trace": np.bool_, "reader": np.bool_,
 }  # fmt: skip
 _DEFAULTS = {
     "kind": KIND_PAD, "token": 0, "image": -1, "patch": 0, "tau": 1.0, "segment": SHARED, "block": -1,
-    "position": 0, "target": IGNORE, "noisy": False,
+    "position": 0, "target": IGNORE, "noisy": False, "trace": False, "reader": False,
 }  # fmt: skip
 
 
@@ -318,6 +348,10 @@ class PackedBatch:
     target: torch.Tensor
     noisy: torch.Tensor
     """True on the image tokens of noisy keyframe copies (the flow head's inputs)."""
+    trace: torch.Tensor
+    """True on the trace's shared positions (o_0 to ``[EOT]``): what a gated reader reads."""
+    reader: torch.Tensor
+    """True on the positions of action queries."""
     images: torch.Tensor
     states: torch.Tensor
     actions: torch.Tensor | None = None
@@ -401,11 +435,19 @@ def _as_float(x: np.ndarray | torch.Tensor) -> torch.Tensor:
     return x.float() if torch.is_tensor(x) else torch.from_numpy(np.asarray(x, dtype=np.float32))
 
 
-def attention_allowed(segment: torch.Tensor, block: torch.Tensor, valid: torch.Tensor, past: int = 0) -> torch.Tensor:
+def attention_allowed(
+    segment: torch.Tensor,
+    block: torch.Tensor,
+    valid: torch.Tensor,
+    past: int = 0,
+    hide_trace: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None,
+) -> torch.Tensor:
     """Boolean (B, n, past + n): who each new position may attend to (see the module docstring).
 
     ``past`` cached positions (a shared prefix) are visible to every new position. Padding
-    positions see only themselves, so no softmax row is empty.
+    positions see only themselves, so no softmax row is empty. ``hide_trace``: ``(reader,
+    trace, past_trace)`` of a gated layout — the positions of action queries (B, n) see none of
+    the trace positions, new (B, n) or cached (B, past).
     """
     b, n = segment.shape
     q = torch.arange(n, device=segment.device)[:, None]
@@ -413,9 +455,16 @@ def attention_allowed(segment: torch.Tensor, block: torch.Tensor, valid: torch.T
     seg_q, seg_k = segment[:, :, None], segment[:, None, :]
     same_block = (block[:, :, None] == block[:, None, :]) & (block[:, :, None] >= 0)
     allowed = ((seg_k == SHARED) | (seg_k == seg_q)) & ((k <= q)[None] | same_block) & valid[:, None, :]
+    reader = None
+    if hide_trace is not None:
+        reader, trace, past_trace = hide_trace
+        allowed = allowed & ~(reader[:, :, None] & trace[:, None, :])
     allowed = allowed | torch.eye(n, dtype=torch.bool, device=segment.device)[None]
     if past:
-        allowed = torch.cat([torch.ones(b, n, past, dtype=torch.bool, device=segment.device), allowed], dim=-1)
+        seen = torch.ones(b, n, past, dtype=torch.bool, device=segment.device)
+        if reader is not None and past_trace is not None:
+            seen = ~(reader[:, :, None] & past_trace[:, None, :])
+        allowed = torch.cat([seen, allowed], dim=-1)
     return allowed
 
 

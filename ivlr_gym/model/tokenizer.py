@@ -38,6 +38,35 @@ def build_word_tokenizer(texts: Iterable[str], min_frequency: int = 1):
     return fast
 
 
+def add_words(tok, texts: Iterable[str]):
+    """``(tokenizer, added)``: a word-level tokenizer that also knows the words of ``texts``
+    it lacked, each given an id after every existing one (old ids unchanged, so the embedding
+    rows a model learnt for them stay its own). Other tokenizers come back unchanged: a subword
+    vocabulary spells any word."""
+    import json
+
+    from tokenizers import Tokenizer
+    from transformers import PreTrainedTokenizerFast
+
+    backend = json.loads(tok.backend_tokenizer.to_str())
+    if backend["model"]["type"] != "WordLevel":
+        return tok, []
+    vocab = backend["model"]["vocab"]
+    words: list[str] = []
+    for text in texts:
+        normalized = tok.backend_tokenizer.normalizer.normalize_str(text)
+        for word, _ in tok.backend_tokenizer.pre_tokenizer.pre_tokenize_str(normalized):
+            if word not in vocab and word not in words:
+                words.append(word)
+    if not words:
+        return tok, []
+    next_id = max([*vocab.values(), *(t["id"] for t in backend["added_tokens"])]) + 1
+    vocab.update({w: next_id + i for i, w in enumerate(words)})
+    fast = PreTrainedTokenizerFast(tokenizer_object=Tokenizer.from_str(json.dumps(backend)), **SPECIAL_TOKENS)
+    fast.add_special_tokens({"additional_special_tokens": list(ADDED_TOKENS)})
+    return fast, words
+
+
 def load_tokenizer(path: str | os.PathLike):
     """A tokenizer saved with the checkpoint or a local HF model directory (e.g. Qwen2.5)."""
     from transformers import AutoTokenizer

@@ -81,6 +81,8 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
         model = IVLRModel.from_pretrained(mc.init)
         if not model.config.aux_dim and config.aux_dim:  # a head the fine-tune adds, trained from scratch
             model.add_aux_head(config.aux_dim)
+        if (model.config.variant, model.config.trace_read) != (config.variant, config.trace_read):
+            info["warm_start"] = warm_start(model, config, episodes, mc.init)
         saved, wanted = model.config.to_dict(), config.to_dict()
         fixed = [k for k in saved if k not in RETRAINABLE_FIELDS]
         if [saved[k] for k in fixed] != [wanted.get(k) for k in fixed]:
@@ -90,7 +92,7 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
         if saved != wanted:  # the same weights, trained and decoded another way from here on
             model.config = config
             model.action_head.set_binary(config.binary_action_dims)
-        return model, {"init": mc.init}
+        return model, {"init": mc.init, **info}
     if mc.init:
         model = IVLRModel.from_backbone(mc.init.split(":", 1)[1], config)
     else:
@@ -103,6 +105,18 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     model.set_state_stats(*normalisation_stats([model.state_features(e.states).numpy() for e in episodes]))
     model.env_hint = env_hint(cfg, episodes)
     return model, info
+
+
+def warm_start(model, config, episodes, init: str) -> dict[str, Any]:
+    """``model.init``'s model as the variant and trace reading ``config`` asks for (e.g. a
+    no_trace checkpoint as a gated full model: it starts acting as the checkpoint did)."""
+    before = {"variant": model.config.variant, "trace_read": model.config.trace_read}
+    texts = [e.instruction for e in episodes] + [c for e in episodes for c in e.captions]
+    try:
+        added = model.warm_start(config.variant, config.trace_read, texts)
+    except ValueError as exc:
+        raise CheckpointError(f"model.init {init}: {exc}") from exc
+    return {"from": before, "words_added": added}
 
 
 def env_hint(cfg: TrainConfig, episodes) -> dict[str, Any] | None:
@@ -284,6 +298,9 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
                     dt = time.perf_counter() - t_log
                     metrics.update({f"lr/{g['name']}": g["lr"] for g in optimizer.param_groups})
                     metrics["samples_per_s"] = samples_log / dt if dt > 0 else float("nan")
+                    reader = accelerator.unwrap_model(model).trace_reader
+                    if reader is not None:  # how far the gated reader lets the trace in
+                        metrics["reader/attention"], metrics["reader/ff"] = reader.output_norms
                     t_log, samples_log = time.perf_counter(), 0
                     accelerator.log({f"train/{k}": v for k, v in metrics.items()}, step=step)
                     history.append({"step": step, **metrics})
