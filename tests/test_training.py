@@ -129,6 +129,40 @@ def test_init_may_switch_the_gripper_to_a_choice_but_nothing_else(demos, tmp_pat
         build_model(other, episodes, progress=False)
 
 
+def test_a_no_trace_checkpoint_warm_starts_a_gated_full_fine_tune(demos, tmp_path):
+    """``model.init`` of a no_trace checkpoint with ``variant: full, trace_read: gated``: the old
+    weights as saved, every caption word known to the tokenizer, a fresh reader whose output
+    layers grow from 0 in training; a trace checkpoint cannot become another variant."""
+    from ivlr_gym.training.loop import build_model
+
+    overrides = {"observation_keys": ["image", "wrist_image"], "max_stages": 4}
+    base_cfg = config(demos, tmp_path / "base", **{"model.variant": "no_trace"})
+    episodes = load_episodes(base_cfg.data)
+    base = build_model(base_cfg, episodes, progress=False)[0]
+    base.save_pretrained(tmp_path / "no_trace")
+    gated = {"model.init": str(tmp_path / "no_trace"), "model.overrides": {**overrides, "trace_read": "gated"}}
+    cfg = config(demos, tmp_path / "gated", max_steps=4, **gated)
+    model, info = build_model(cfg, episodes, progress=False)
+    assert info["warm_start"]["from"] == {"variant": "no_trace", "trace_read": "prefix"}
+    assert model.config.gated_trace and model.trace_reader.output_norms == (0.0, 0.0)
+    unk = model.tokenizer.unk_token_id
+    assert all(unk not in model.tokens(c) for e in episodes for c in e.captions)
+    saved = base.state_dict()
+    for key, value in model.state_dict().items():
+        if key in saved:  # grown vocabularies keep their old rows
+            old = saved[key]
+            assert torch.equal(value[: old.shape[0]] if old.dim() else value, old), key
+    train(cfg, progress=False)
+    assert metrics(tmp_path / "gated")[-1]["reader/attention"] > 0
+    base_cfg.model.variant = "full"
+    build_model(base_cfg, episodes, progress=False)[0].save_pretrained(tmp_path / "full")
+    other = config(
+        demos, tmp_path / "bad", **{**gated, "model.init": str(tmp_path / "full"), "model.variant": "text_only"}
+    )
+    with pytest.raises(CheckpointError, match="only a no_trace model"):
+        build_model(other, episodes, progress=False)
+
+
 def test_aux_targets_are_object_offsets_from_the_hand_and_train_a_head_a_fine_tune_adds(demos, tmp_path):
     """``data.aux_targets``: each query carries the named objects' positions minus the hand's at
     its own step (normalised); a ``model.init`` fine-tune gains the head fresh, the other
