@@ -164,8 +164,9 @@ class IVLRConfig:
     :class:`~ivlr_gym.model.trace_reader.GatedTraceReader` on each ``[ACT]`` hidden state
     cross-attends to the trace's last-layer states through residual branches whose output
     layers start at 0, so a model warm-started from its no-trace twin begins by acting exactly
-    as it does (Flamingo's gated cross-attention). Added because with the prefix a StackCube policy gave the ~105
-    trace positions 0.7 of its ``[ACT]`` attention and fell below its no-trace twin (issue 18)."""
+    as it does (Flamingo's gated cross-attention). Added because with the prefix a StackCube
+    policy gave the ~105 trace positions 0.7 of its ``[ACT]`` attention and fell below its
+    no-trace twin (issue 18)."""
     flow_hidden: int = 128
     flow_depth: int = 2
     flow_heads: int = 4

@@ -420,8 +420,8 @@ class IVLRModel(GenerationMixin, nn.Module):
             raise ValueError(
                 f"only a no_trace model can be warm-started as another variant; this one is {cfg.variant!r}"
             )
+        IVLRConfig(**{**cfg.to_dict(), "variant": variant, "trace_read": trace_read})  # validates before changing
         cfg.variant, cfg.trace_read = variant, trace_read
-        IVLRConfig(**cfg.to_dict())  # validates the pair
         self.layout = self._row_layout()
         gated = cfg.gated_trace
         if gated and self.trace_reader is None:

@@ -25,7 +25,6 @@ ADDED_TOKENS = (*TRACE_TOKENS, MASK_TOKEN)
 def build_word_tokenizer(texts: Iterable[str], min_frequency: int = 1):
     """A lower-cased word-level tokenizer over ``texts`` (instructions and captions)."""
     from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, trainers
-    from transformers import PreTrainedTokenizerFast
 
     tok = Tokenizer(models.WordLevel(unk_token=SPECIAL_TOKENS["unk_token"]))
     tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
@@ -33,6 +32,13 @@ def build_word_tokenizer(texts: Iterable[str], min_frequency: int = 1):
     specials = list(SPECIAL_TOKENS.values()) + list(ADDED_TOKENS)
     trainer = trainers.WordLevelTrainer(special_tokens=specials, min_frequency=min_frequency)
     tok.train_from_iterator(list(texts), trainer=trainer)
+    return _as_fast(tok)
+
+
+def _as_fast(tok):
+    """A ``tokenizers.Tokenizer`` as the checkpoints' ``PreTrainedTokenizerFast``, with IVLR's tokens."""
+    from transformers import PreTrainedTokenizerFast
+
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, **SPECIAL_TOKENS)
     fast.add_special_tokens({"additional_special_tokens": list(ADDED_TOKENS)})
     return fast
@@ -46,7 +52,6 @@ def add_words(tok, texts: Iterable[str]):
     import json
 
     from tokenizers import Tokenizer
-    from transformers import PreTrainedTokenizerFast
 
     backend = json.loads(tok.backend_tokenizer.to_str())
     if backend["model"]["type"] != "WordLevel":
@@ -62,9 +67,7 @@ def add_words(tok, texts: Iterable[str]):
         return tok, []
     next_id = max([*vocab.values(), *(t["id"] for t in backend["added_tokens"])]) + 1
     vocab.update({w: next_id + i for i, w in enumerate(words)})
-    fast = PreTrainedTokenizerFast(tokenizer_object=Tokenizer.from_str(json.dumps(backend)), **SPECIAL_TOKENS)
-    fast.add_special_tokens({"additional_special_tokens": list(ADDED_TOKENS)})
-    return fast, words
+    return _as_fast(Tokenizer.from_str(json.dumps(backend))), words
 
 
 def load_tokenizer(path: str | os.PathLike):

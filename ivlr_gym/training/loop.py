@@ -96,9 +96,8 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     if mc.init:
         model = IVLRModel.from_backbone(mc.init.split(":", 1)[1], config)
     else:
-        texts = [e.instruction for e in episodes] + [c for e in episodes for c in e.captions]
         torch.manual_seed(cfg.seed)
-        model = IVLRModel(config, build_word_tokenizer(texts))
+        model = IVLRModel(config, build_word_tokenizer(vocabulary_texts(episodes)))
     codec_seed = cfg.seed if cfg.data.codec_seed is None else cfg.data.codec_seed
     info["codec"] = fit_codec(model, cfg.data, episodes, codec_seed, progress)
     model.action_head.set_stats(*normalisation_stats([e.actions for e in episodes]))
@@ -107,13 +106,17 @@ def build_model(cfg: TrainConfig, episodes, progress: bool = True):
     return model, info
 
 
+def vocabulary_texts(episodes) -> list[str]:
+    """What a word-level tokenizer must spell: the demos' instructions and captions."""
+    return [e.instruction for e in episodes] + [c for e in episodes for c in e.captions]
+
+
 def warm_start(model, config, episodes, init: str) -> dict[str, Any]:
     """``model.init``'s model as the variant and trace reading ``config`` asks for (e.g. a
     no_trace checkpoint as a gated full model: it starts acting as the checkpoint did)."""
     before = {"variant": model.config.variant, "trace_read": model.config.trace_read}
-    texts = [e.instruction for e in episodes] + [c for e in episodes for c in e.captions]
     try:
-        added = model.warm_start(config.variant, config.trace_read, texts)
+        added = model.warm_start(config.variant, config.trace_read, vocabulary_texts(episodes))
     except ValueError as exc:
         raise CheckpointError(f"model.init {init}: {exc}") from exc
     return {"from": before, "words_added": added}
