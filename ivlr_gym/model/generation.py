@@ -98,7 +98,7 @@ class GenerationMixin:
         """One ``[ACT]`` state (d,) through the gated reader over the trace states (M, d)."""
         if self.trace_reader is None:
             return state
-        return self.trace_reader(state[None], trace[None])[0]
+        return self.trace_reader(state[None, None], trace[None])[0, 0]
 
     # ---- the trace --------------------------------------------------------------------------
     @torch.no_grad()

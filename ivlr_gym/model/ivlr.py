@@ -354,16 +354,15 @@ class IVLRModel(GenerationMixin, nn.Module):
         states = hidden[act]
         if self.trace_reader is None or not len(states):
             return states
-        trace = batch.trace & batch.valid
-        rank = trace.long().cumsum(1) - 1
-        rows = torch.arange(len(trace), device=trace.device)[:, None].expand_as(trace)
-        width = max(int(trace.sum(1).max()), 1)
-        memory = hidden.new_zeros(len(trace), width, hidden.shape[-1])
-        pad = torch.ones(len(trace), width, dtype=torch.bool, device=trace.device)
-        memory[rows[trace], rank[trace]] = hidden[trace]
-        pad[rows[trace], rank[trace]] = False
-        row_of = rows[act]
-        return self.trace_reader(states, memory[row_of], pad[row_of])
+        # rows that hold an [ACT] position, each padded to the longest trace and query run: the
+        # reader attends per row, so no query carries its own copy of its row's trace states
+        has_act = act.any(1)
+        act, trace, hidden = act[has_act], (batch.trace & batch.valid)[has_act], hidden[has_act]
+        rows = torch.arange(len(act), device=act.device)[:, None].expand_as(act)
+        memory, pad = _gather_runs(hidden, trace, rows)
+        queries, _ = _gather_runs(hidden, act, rows)
+        q_rank = act.long().cumsum(1) - 1
+        return self.trace_reader(queries, memory, pad)[rows[act], q_rank[act]]
 
     def forward(self, batch: PackedBatch) -> dict[str, torch.Tensor]:
         """L_text, L_flow, L_action (and L_aux) of a packed batch (see the module docstring)."""
@@ -532,6 +531,18 @@ class IVLRModel(GenerationMixin, nn.Module):
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+def _gather_runs(hidden: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The positions ``mask`` picks in each row of ``hidden`` (R, L, d), left-aligned into
+    (R, W, d) with W the longest run (at least 1), and (R, W) True where a row has fewer."""
+    rank = mask.long().cumsum(1) - 1
+    width = max(int(mask.sum(1).max()) if len(mask) else 0, 1)
+    out = hidden.new_zeros(len(mask), width, hidden.shape[-1])
+    pad = torch.ones(len(mask), width, dtype=torch.bool, device=mask.device)
+    out[rows[mask], rank[mask]] = hidden[mask]
+    pad[rows[mask], rank[mask]] = False
+    return out, pad
 
 
 def sample_flow_noise(shape, generator: torch.Generator | None, time_shift: float | None) -> tuple[torch.Tensor, float]:

@@ -35,11 +35,11 @@ class GatedTraceReader(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def forward(self, h: torch.Tensor, trace: torch.Tensor, pad: torch.Tensor | None = None) -> torch.Tensor:
-        """``h`` (Q, d) ``[ACT]`` states; ``trace`` (Q, M, d) the trace states each one reads;
-        ``pad`` (Q, M) True where a row's trace is shorter than M."""
+        """``h`` (R, Q, d) each row's ``[ACT]`` states; ``trace`` (R, M, d) the trace states that
+        row's queries read; ``pad`` (R, M) True where a row's trace is shorter than M."""
         kv = self.norm_trace(trace)
-        read, _ = self.attention(self.norm_query(h)[:, None], kv, kv, key_padding_mask=pad, need_weights=False)
-        h = h + read[:, 0]
+        read, _ = self.attention(self.norm_query(h), kv, kv, key_padding_mask=pad, need_weights=False)
+        h = h + read
         return h + self.ff(self.norm_ff(h))
 
     @property
