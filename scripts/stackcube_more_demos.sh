@@ -24,8 +24,9 @@
 # (runs/stackcube_rf/ship, the rf round's twin): full is warm-started as model.overrides.trace_read=gated (its
 # actions read the trace only through the zero-gated reader, so it starts acting exactly as the no_trace model), its
 # planner trained from there (self keyframes from step 500); no_trace runs the same 1,000 steps as its paired twin;
-# into runs/stackcube_gated; ROUND=gated2 is 1,000 more steps of the same recipe from that round's pair (the reader's
-# output norms were still growing), self keyframes refreshed from its first step, into runs/stackcube_gated2. A chained round starts each fine-tune seed from the same seed of the round before
+# into runs/stackcube_gated; ROUND=gated2 is 1,000 more steps of the same recipe from that round's shipped seed-0 pair
+# (checkpoints/stackcube_gated; the reader's output norms were still growing), self keyframes refreshed from its
+# first step, into runs/stackcube_gated2; every seed starts from that pair (seeds 1+ are fine-tune seed replicates). A chained round starts each fine-tune seed from the same seed of the round before
 # (@SEED@ in INIT). VARIANTS picks which of full,no_trace a round trains.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
@@ -66,7 +67,7 @@ case ${ROUND:=1} in
   gated) OUT=runs/stackcube_gated INIT=runs/stackcube_rf/ship/no_trace_seed@SEED@ STEPS=1000
     EXTRA=("${AUX[@]}" --set augment.prefix_shift=true --set model.overrides.trace_read=gated
       --set self_keyframes.start=500) ;;
-  gated2) OUT=runs/stackcube_gated2 INIT=runs/stackcube_gated/ship/%s_seed@SEED@ STEPS=1000
+  gated2) OUT=runs/stackcube_gated2 INIT=checkpoints/stackcube_gated/%s STEPS=1000
     EXTRA=("${AUX[@]}" --set augment.prefix_shift=true --set model.overrides.trace_read=gated
       --set self_keyframes.start=1) ;;
   *) echo "ROUND=$ROUND: use 1 (from the shipped 800-step pair), 2 (600 more steps from round 1), aux, aux2, aux3, mask, both, both2, rf, gated or gated2" >&2
