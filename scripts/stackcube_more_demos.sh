@@ -36,7 +36,7 @@
 #   ROUND=both SEEDS=0,1 bash scripts/stackcube_more_demos.sh && ROUND=both2 SEEDS=0,1 bash scripts/stackcube_more_demos.sh
 #   ROUND=rf SEEDS=0,1 bash scripts/stackcube_more_demos.sh
 #   ROUND=gated SEEDS=0,1 EPISODES=50 bash scripts/stackcube_more_demos.sh
-#   ROUND=gated2 SEEDS=0,1 EPISODES=50 ORACLE_EPISODES=0 bash scripts/stackcube_more_demos.sh
+#   ROUND=gated2 SEEDS=0,1,2 EPISODES=100 ORACLE_EPISODES=10 bash scripts/stackcube_more_demos.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
