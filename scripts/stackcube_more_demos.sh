@@ -26,8 +26,9 @@
 # planner trained from there (self keyframes from step 500); no_trace runs the same 1,000 steps as its paired twin;
 # into runs/stackcube_gated; ROUND=gated2 is 1,000 more steps of the same recipe from that round's shipped seed-0 pair
 # (checkpoints/stackcube_gated; the reader's output norms were still growing), self keyframes refreshed from its
-# first step, into runs/stackcube_gated2; every seed starts from that pair (seeds 1+ are fine-tune seed replicates). A chained round starts each fine-tune seed from the same seed of the round before
-# (@SEED@ in INIT). VARIANTS picks which of full,no_trace a round trains.
+# first step, into runs/stackcube_gated2; every seed starts from that pair (seeds 1+ are fine-tune seed replicates).
+# A chained round starts each fine-tune seed from the same seed of the round before (@SEED@ in INIT). VARIANTS picks
+# which of full,no_trace a round trains.
 #   bash scripts/stackcube_more_demos.sh
 #   SEEDS=1 bash scripts/stackcube_more_demos.sh     # a fine-tune seed replicate (same data, codec, init)
 #   ROUND=2 bash scripts/stackcube_more_demos.sh

@@ -351,18 +351,16 @@ class IVLRModel(GenerationMixin, nn.Module):
         """(Q, d) the states the action (and auxiliary) heads read: each ``[ACT]`` position's,
         through the gated reader over its own row's trace states when the layout is gated."""
         act = batch.kind == KIND_ACT
-        states = hidden[act]
-        if self.trace_reader is None or not len(states):
-            return states
+        if self.trace_reader is None or not act.any():
+            return hidden[act]
         # rows that hold an [ACT] position, each padded to the longest trace and query run: the
-        # reader attends per row, so no query carries its own copy of its row's trace states
+        # reader attends per row, so no query carries its own copy of its row's trace states;
+        # the unpadded query slots, read row by row, are hidden[act]'s order
         has_act = act.any(1)
         act, trace, hidden = act[has_act], (batch.trace & batch.valid)[has_act], hidden[has_act]
-        rows = torch.arange(len(act), device=act.device)[:, None].expand_as(act)
-        memory, pad = _gather_runs(hidden, trace, rows)
-        queries, _ = _gather_runs(hidden, act, rows)
-        q_rank = act.long().cumsum(1) - 1
-        return self.trace_reader(queries, memory, pad)[rows[act], q_rank[act]]
+        memory, pad = _gather_runs(hidden, trace)
+        queries, query_pad = _gather_runs(hidden, act)
+        return self.trace_reader(queries, memory, pad)[~query_pad]
 
     def forward(self, batch: PackedBatch) -> dict[str, torch.Tensor]:
         """L_text, L_flow, L_action (and L_aux) of a packed batch (see the module docstring)."""
@@ -533,9 +531,10 @@ class IVLRModel(GenerationMixin, nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
 
-def _gather_runs(hidden: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _gather_runs(hidden: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The positions ``mask`` picks in each row of ``hidden`` (R, L, d), left-aligned into
     (R, W, d) with W the longest run (at least 1), and (R, W) True where a row has fewer."""
+    rows = torch.arange(len(mask), device=mask.device)[:, None].expand_as(mask)
     rank = mask.long().cumsum(1) - 1
     width = max(int(mask.sum(1).max()) if len(mask) else 0, 1)
     out = hidden.new_zeros(len(mask), width, hidden.shape[-1])
