@@ -54,8 +54,21 @@ DOWN = Rotation.from_euler("x", np.pi)
 """Hand pointing down with the fingers closing along world y: yaw 0."""
 
 PLACE_PREDICATES = ("on", "in")
-"""BDDL goal predicates solved by pick-and-place (``turnon`` has its own primitive; the rest are
-reported in the log and left undone)."""
+"""BDDL goal predicates solved by pick-and-place (``turnon``, ``open`` and ``close`` have their
+own primitives; the rest are reported in the log and left undone)."""
+ARTICULATION_PREDICATES = ("open", "close")
+PUSH_TILT = np.deg2rad(45.0)
+"""How far a hand pushing a drawer leans its fingertips forward."""
+HINGE_LEAD = 0.2
+"""Radians the commanded grip point runs ahead of the door it swings."""
+FINGERTIP = 0.009
+"""Metres the (closed) fingertips reach past the grip site along the hand's pointing axis."""
+FINGER_HALF = 0.01
+"""Half the closed fingers' thickness across the palm's thin side."""
+PALM_ABOVE_GRIP = 0.031
+"""Metres from the grip site up to the palm's bottom (Panda hand)."""
+PALM_HALF = 0.032
+"""Half the palm's thickness across its thin side."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +87,31 @@ class TurnOnGoal:
     obj: str
 
 
+@dataclass(frozen=True)
+class ArticulationGoal:
+    """``(close|open target)``: a drawer (a slide joint, named by its region) or a door (a hinge,
+    named by its fixture) pushed to the end of its range that the predicate tests."""
+
+    predicate: str  # "close" or "open"
+    target: str
+
+
+Goal = PlaceGoal | TurnOnGoal | ArticulationGoal
+
+
+@dataclass(frozen=True)
+class Joint:
+    """The joint an :class:`ArticulationGoal` moves (world frame) and the qpos to drive it to."""
+
+    name: str
+    kind: str  # "slide" or "hinge"
+    body: int
+    anchor: np.ndarray
+    axis: np.ndarray
+    qpos: float
+    target: float
+
+
 @dataclass
 class Grasp:
     """Where the grip site goes and how the fingers close (world frame)."""
@@ -83,9 +121,11 @@ class Grasp:
     kind: str  # "centre" or "rim"
 
 
-def parse_goals(predicates: list[list[str]]) -> tuple[list[PlaceGoal | TurnOnGoal], list[list[str]]]:
-    """BDDL goal predicates → the goals the expert solves, in BDDL order, and the others."""
-    goals: list[PlaceGoal | TurnOnGoal] = []
+def parse_goals(predicates: list[list[str]]) -> tuple[list[Goal], list[list[str]]]:
+    """BDDL goal predicates → the goals the expert solves, in the order it solves them, and the
+    others. Openings come first and closings last, whatever the BDDL order: "put the bowl in the
+    drawer and close it" lists the closing first, but a closed drawer takes no bowl."""
+    goals: list[Goal] = []
     unsupported = []
     for p in predicates:
         head = p[0].lower()
@@ -93,8 +133,12 @@ def parse_goals(predicates: list[list[str]]) -> tuple[list[PlaceGoal | TurnOnGoa
             goals.append(PlaceGoal(head, p[1], p[2]))
         elif head == "turnon" and len(p) == 2:
             goals.append(TurnOnGoal(p[1]))
+        elif head in ARTICULATION_PREDICATES and len(p) == 2:
+            goals.append(ArticulationGoal(head, p[1]))
         else:
             unsupported.append(list(p))
+    rank = {"open": 0, "close": 2}
+    goals.sort(key=lambda g: rank.get(g.predicate, 1) if isinstance(g, ArticulationGoal) else 1)
     return goals, unsupported
 
 
@@ -168,6 +212,19 @@ def wrap_yaw(yaw: float, near: float = 0.0) -> float:
     return float(yaw)
 
 
+def hand_rotation(yaw: float, tilt: np.ndarray | None = None) -> Rotation:
+    """The hand pointing down at ``yaw``, then tipped by the rotation vector ``tilt`` (world frame):
+    a pushing hand leans its fingertips forward so that the palm stays behind them."""
+    r = Rotation.from_euler("z", yaw) * DOWN
+    return r if tilt is None else Rotation.from_rotvec(tilt) * r
+
+
+def yaw_closing_along(v: np.ndarray, near: float = 0.0) -> float:
+    """The yaw at which the fingers close along the horizontal direction ``v`` (the palm's long
+    side along ``v``, its thin side across it)."""
+    return wrap_yaw(float(np.arctan2(v[0], -v[1])), near)
+
+
 def grasp_candidates(
     cloud: np.ndarray,
     max_width: float = 0.068,
@@ -224,6 +281,36 @@ def grasp_candidates(
     ]
 
 
+def handle_grasp(cloud: np.ndarray, max_width: float = 0.06) -> tuple[Grasp, np.ndarray] | None:
+    """A top-down pinch across an object's handle (a mug's) and the horizontal unit vector from
+    the object's body centre to it, or None when nothing sticks out like a handle. The body's
+    centre is that of its foot (handles start above it); the handle is what reaches ≥ 1.5 cm
+    beyond the median reach around that centre."""
+    foot = cloud[cloud[:, 2] < cloud[:, 2].min() + 0.008]
+    centre = (foot[:, :2].max(0) + foot[:, :2].min(0)) / 2
+    phis = np.deg2rad(np.arange(0, 360, 10.0))
+    dirs = np.stack([np.cos(phis), np.sin(phis)], 1)
+    reach = ((cloud[:, :2] - centre) @ dirs.T).max(0)
+    out = reach > np.median(reach) + 0.015
+    if not out.any():
+        return None
+    ang = np.arctan2(*(cloud[:, :2] - centre).T[::-1])
+    near = np.min(np.abs((ang[:, None] - phis[out][None, :] + np.pi) % (2 * np.pi) - np.pi), axis=1)
+    radius = float(np.median(reach))
+    rel = cloud[:, :2] - centre
+    handle = cloud[(near <= np.deg2rad(15)) & (np.linalg.norm(rel, axis=1) > radius + 0.008)]
+    if len(handle) == 0:
+        return None
+    u = handle[:, :2].mean(0) - centre
+    u = u / np.linalg.norm(u)
+    tangent = np.array([-u[1], u[0]])
+    if float(np.ptp(handle[:, :2] @ tangent)) > max_width:
+        return None
+    top = float(handle[:, 2].max())
+    pos = np.array([*handle[:, :2].mean(0), top - 0.012])
+    return Grasp(pos, yaw_closing_along(tangent), "handle"), u
+
+
 @dataclass(frozen=True)
 class Box:
     """An oriented box (world frame): a collision geom's vertices bounded in the geom's own axes."""
@@ -244,6 +331,22 @@ def geom_boxes(sim: Any, body: int) -> list[Box]:
         lo, hi = local.min(0), local.max(0)
         out.append(Box(d.geom_xpos[g] + axes @ ((lo + hi) / 2), axes.copy(), (hi - lo) / 2))
     return out
+
+
+def geom_boxes_of(sim: Any, body: int) -> list[Box]:
+    """:func:`geom_boxes` of ``body``'s own geoms (not its children's)."""
+    d = sim.data._data
+    out = []
+    for g, pts in zip(_collision_geoms(sim, body, children=False), geom_clouds(sim, body, children=False)):
+        axes = d.geom_xmat[g].reshape(3, 3)
+        local = (pts - d.geom_xpos[g]) @ axes
+        lo, hi = local.min(0), local.max(0)
+        out.append(Box(d.geom_xpos[g] + axes @ ((lo + hi) / 2), axes.copy(), (hi - lo) / 2))
+    return out
+
+
+def _inside(box: Box, point: np.ndarray) -> bool:
+    return bool(np.all(np.abs((point - box.centre) @ box.axes) <= box.half))
 
 
 def hand_penetration(
@@ -358,9 +461,11 @@ class LiberoExpert(ChunkedPolicy):
         inner = self._inner
         return object_cloud(inner.sim, inner.obj_body_id[name])
 
-    def _goal_true(self, goal: PlaceGoal | TurnOnGoal) -> bool:
+    def _goal_true(self, goal: Goal) -> bool:
         if isinstance(goal, TurnOnGoal):
             return bool(self._inner._eval_predicate(["turnon", goal.obj]))
+        if isinstance(goal, ArticulationGoal):
+            return bool(self._inner._eval_predicate([goal.predicate, goal.target]))
         return bool(self._inner._eval_predicate([goal.predicate, goal.obj, goal.target]))
 
     def _table_z(self) -> float:
@@ -448,11 +553,13 @@ class LiberoExpert(ChunkedPolicy):
         return best
 
     # ---- primitives -----------------------------------------------------------------------
-    def _action(self, pos: np.ndarray, yaw: float, grip: float, speed: float) -> np.ndarray:
+    def _action(
+        self, pos: np.ndarray, yaw: float, grip: float, speed: float, tilt: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Servo towards ``pos`` with the hand at ``hand_rotation(yaw, tilt)``."""
         p, r = self._eef()
         dp = np.clip(self.gain * (pos - p) / POS_SCALE, -speed, speed)
-        target = Rotation.from_euler("z", yaw) * DOWN
-        rot = (target * r.inv()).as_rotvec()
+        rot = (hand_rotation(yaw, tilt) * r.inv()).as_rotvec()
         dr = np.clip(rot / ROT_SCALE, -1.0, 1.0)
         return np.concatenate([dp, dr, [grip]]).astype(np.float32)
 
@@ -467,15 +574,26 @@ class LiberoExpert(ChunkedPolicy):
         speed: float | None = None,
         tol: float | None = None,
         max_steps: int = 80,
+        tilt: np.ndarray | None = None,
     ) -> Iterator[np.ndarray]:
-        """Servo the grip site to ``pos`` with hand yaw ``yaw`` until within ``tol``."""
+        """Servo the grip site to ``pos`` with hand yaw ``yaw`` (and ``tilt``, see
+        :func:`hand_rotation`) until within ``tol``."""
         speed = self.speed if speed is None else speed
         tol = self.pos_tol if tol is None else tol
         for _ in range(max_steps):
-            p, _ = self._eef()
-            if np.linalg.norm(pos - p) < tol and abs(wrap_yaw(self._yaw() - yaw, 0.0)) < 0.08:
+            p, r = self._eef()
+            if np.linalg.norm(pos - p) < tol and self._turn_left(r, yaw, tilt) < 0.08:
                 return
-            yield self._action(pos, yaw, grip, speed)
+            yield self._action(pos, yaw, grip, speed, tilt)
+
+    @staticmethod
+    def _turn_left(r: Rotation, yaw: float, tilt: np.ndarray | None) -> float:
+        """Radians between the hand's rotation ``r`` and the commanded one (fingers are symmetric,
+        so a half turn about the pointing axis counts as none)."""
+        if tilt is None:  # the yaw alone, as for every top-down motion
+            return abs(wrap_yaw(float((r * DOWN.inv()).as_euler("zyx")[0]) - yaw, 0.0))
+        target = hand_rotation(yaw, tilt)
+        return min((target * r.inv()).magnitude(), (hand_rotation(yaw + np.pi, tilt) * r.inv()).magnitude())
 
     def _descend(self, pos: np.ndarray, yaw: float, grip: float, tol: float = 0.006) -> Iterator[np.ndarray]:
         """Fast to a few centimetres above ``pos``, then slowly the rest of the way."""
@@ -519,12 +637,20 @@ class LiberoExpert(ChunkedPolicy):
                 continue
             self._tried = []
             for attempt in range(self.attempts):
-                done = yield from (self._turn_on(goal) if isinstance(goal, TurnOnGoal) else self._place(goal))
+                done = yield from self._solve(goal)
                 if done:
                     break
                 self._note(f"{goal}: attempt {attempt + 1} failed")
         while True:
             yield self._hold(GRIPPER_OPEN)
+
+    def _solve(self, goal: Goal) -> Iterator[np.ndarray]:
+        """One attempt at ``goal`` with its primitive; returns whether it holds afterwards."""
+        if isinstance(goal, TurnOnGoal):
+            return (yield from self._turn_on(goal))
+        if isinstance(goal, ArticulationGoal):
+            return (yield from self._articulate(goal))
+        return (yield from self._place(goal))
 
     def _turn_on(self, goal: TurnOnGoal) -> Iterator[np.ndarray]:
         """Grip the fixture's knob lever from above and twist the wrist until the hinge is 0.5 rad
@@ -561,8 +687,148 @@ class LiberoExpert(ChunkedPolicy):
         yield from self._retreat(self._yaw())
         return self._goal_true(goal)
 
+    # ---- drawers and doors ------------------------------------------------------------------
+    def _joint(self, goal: ArticulationGoal) -> Joint | None:
+        """The joint ``goal`` moves and the qpos to drive it to, or None if the target has none."""
+        inner = self._inner
+        if goal.target in inner.object_sites_dict:
+            site = inner.object_sites_dict[goal.target]
+            joints, owner = list(site.joints), inner.get_object(site.parent_name)
+        else:
+            owner = inner.get_object(goal.target)
+            joints = list(getattr(owner, "joints", []))
+        if not joints:
+            return None
+        model, data = inner.sim.model, inner.sim.data
+        jid = model.joint_name2id(joints[0])
+        kinds = {2: "slide", 3: "hinge"}  # mjtJoint
+        kind = kinds.get(int(model._model.jnt_type[jid]))
+        ranges = owner.object_properties["articulation"].get(f"default_{goal.predicate}_ranges")
+        if kind is None or not ranges:
+            return None
+        qpos = float(data.qpos[model.get_joint_qpos_addr(joints[0])])
+        target = max(ranges, key=lambda q: abs(q - qpos))  # the far end of the range: robust to springback
+        return Joint(
+            name=joints[0],
+            kind=kind,
+            body=int(model._model.jnt_bodyid[jid]),
+            anchor=np.array(data._data.xanchor[jid]),
+            axis=np.array(data._data.xaxis[jid]),
+            qpos=qpos,
+            target=float(target),
+        )
+
+    def _articulate(self, goal: ArticulationGoal) -> Iterator[np.ndarray]:
+        """Push a drawer shut (:meth:`_push_slide`) or swing a door (:meth:`_push_hinge`)."""
+        joint = self._joint(goal)
+        if joint is None:
+            self._note(f"{goal.target}: no joint with a {goal.predicate} range")
+            return False
+        if joint.kind == "slide" and goal.predicate == "open":
+            self._note(f"{goal.target}: opening a drawer needs a pull; not attempted")
+            return False
+        if joint.kind == "hinge" and abs(joint.axis[2]) < 0.9:
+            self._note(f"{goal.target}: a hinge that is not vertical; not attempted")
+            return False
+        self._note(
+            f"{goal.target}: {goal.predicate} {joint.kind} {joint.name} from {joint.qpos:.3f} to {joint.target:.3f}"
+        )
+        push = self._push_slide if joint.kind == "slide" else self._push_hinge
+        yield from push(goal, joint)
+        for _ in range(5):  # let it settle before judging
+            yield self._hold(GRIPPER_CLOSE)
+        return self._goal_true(goal)
+
+    def _push_slide(self, goal: ArticulationGoal, joint: Joint) -> Iterator[np.ndarray]:
+        """Push the drawer's front (its handle, the part that sticks out most) along the slide
+        with closed fingers, the hand leaning :data:`PUSH_TILT` forward so that the palm stays
+        behind the fingertips and clears the drawer above when this one is flush."""
+        d = np.sign(joint.target - joint.qpos) * joint.axis
+        flat = np.array([d[0], d[1], 0.0]) / (np.linalg.norm(d[:2]) + 1e-9)
+        cloud = object_cloud(self._inner.sim, joint.body)
+        along = cloud @ d
+        face = cloud[along < along.min() + 0.004].mean(0)
+        tilt = PUSH_TILT * np.cross([0.0, 0.0, -1.0], flat)
+        yaw = yaw_closing_along(np.array([-flat[1], flat[0]]), self._yaw())
+        # how far the leaning fingertips reach ahead of the grip site
+        ahead = np.sin(PUSH_TILT) * FINGERTIP + np.cos(PUSH_TILT) * FINGER_HALF + 0.003
+        contact = face - d * ahead
+        start = contact - d * 0.05
+        p, _ = self._eef()
+        safe = max(p[2], start[2] + 0.08)
+        yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_CLOSE, tol=0.03)
+        yield from self._move(np.array([start[0], start[1], safe]), yaw, GRIPPER_CLOSE, tol=0.02, tilt=tilt)
+        yield from self._move(start, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01, tilt=tilt)
+        end = contact + d * (abs(joint.target - joint.qpos) + 0.01)
+        yield from self._push_until(goal, end, yaw, tilt, max_steps=120)
+        p, _ = self._eef()
+        yield from self._move(
+            p - d * 0.05 + np.array([0, 0, 0.05]), yaw, GRIPPER_CLOSE, tol=0.02, max_steps=30, tilt=tilt
+        )
+
+    def _push_until(
+        self, goal: ArticulationGoal, end: np.ndarray, yaw: float, tilt: np.ndarray | None, max_steps: int
+    ) -> Iterator[np.ndarray]:
+        """Push towards ``end`` until the goal has held for a few steps."""
+        held = 0
+        for _ in range(max_steps):
+            held = held + 1 if self._goal_true(goal) else 0
+            if held >= 4:
+                return
+            yield self._action(end, yaw, GRIPPER_CLOSE, self.fine_speed, tilt)
+
+    def _push_hinge(self, goal: ArticulationGoal, joint: Joint) -> Iterator[np.ndarray]:
+        """Swing a door about its vertical hinge: closed fingers against the face it moves away
+        from, at 70 % of its width (off the handle near the free edge), the palm just above the
+        door's top; then follow the arc, leading the door by a few degrees, until it holds."""
+        inner = self._inner
+        data = inner.sim.data
+        sign = float(np.sign(joint.target - joint.qpos))
+        u = joint.axis / np.linalg.norm(joint.axis)
+        cloud = object_cloud(inner.sim, joint.body)
+        rel = cloud - joint.anchor
+        radial = rel.mean(0) - (rel.mean(0) @ u) * u
+        e_r = radial / np.linalg.norm(radial)
+        e_m = sign * np.cross(u, e_r)  # where the door goes
+        rr, nn = rel @ e_r, rel @ e_m
+        panel = rr < 0.85 * rr.max()  # the face, not the handle near the free edge
+        grip = (
+            joint.anchor
+            + 0.7 * rr.max() * e_r
+            + (nn[panel].min() - FINGER_HALF - 0.003) * e_m
+            + (cloud[:, 2].max() - PALM_ABOVE_GRIP - 0.005 - joint.anchor[2]) * np.array([0, 0, 1.0])
+        )
+        yaw = yaw_closing_along(e_r, self._yaw())
+        start = grip - e_m * 0.05
+        p, _ = self._eef()
+        safe = max(p[2], cloud[:, 2].max() + 0.08)
+        yield from self._move(np.array([p[0], p[1], safe]), self._yaw(), GRIPPER_CLOSE, tol=0.03)
+        yield from self._move(np.array([start[0], start[1], safe]), yaw, GRIPPER_CLOSE, tol=0.02)
+        yield from self._move(start, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
+        yield from self._move(grip, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01, max_steps=30)
+        body0 = Rotation.from_matrix(np.array(data.body_xmat[joint.body]).reshape(3, 3))
+        local = body0.inv().apply(grip - np.array(data.body_xpos[joint.body]))
+        held = 0
+        for _ in range(150):
+            held = held + 1 if self._goal_true(goal) else 0
+            if held >= 4:
+                break
+            body = Rotation.from_matrix(np.array(data.body_xmat[joint.body]).reshape(3, 3))
+            riding = np.array(data.body_xpos[joint.body]) + body.apply(local)  # the grip point, carried by the door
+            lead = Rotation.from_rotvec(u * sign * HINGE_LEAD)
+            target = joint.anchor + lead.apply(riding - joint.anchor)
+            along = (lead * body * body0.inv()).apply(e_r)
+            yield self._action(target, yaw_closing_along(along, self._yaw()), GRIPPER_CLOSE, self.fine_speed)
+        p, _ = self._eef()
+        away = (body * body0.inv()).apply(e_m)
+        yield from self._move(
+            p - away * 0.05 + np.array([0, 0, 0.05]), self._yaw(), GRIPPER_CLOSE, tol=0.02, max_steps=30
+        )
+
     def _place(self, goal: PlaceGoal) -> Iterator[np.ndarray]:
         """One attempt at ``goal``; returns whether it holds afterwards."""
+        if goal.predicate == "in" and (opening := self._opening(goal.target)) is not None:
+            return (yield from self._insert(goal, *opening))
         cloud = self._cloud(goal.obj)
         table = self._table_z()
         grasp = self._choose_grasp(goal, cloud, table)
@@ -613,6 +879,117 @@ class LiberoExpert(ChunkedPolicy):
         yield from self._gripper(GRIPPER_OPEN, 10)
         yield from self._retreat(yaw)
         for _ in range(10):  # let the object settle before judging
+            if self._goal_true(goal):
+                return True
+            yield self._hold(GRIPPER_OPEN)
+        return self._goal_true(goal)
+
+    # ---- closed containers (the microwave) ---------------------------------------------------
+    def _owner_boxes(self, region: str) -> tuple[list[Box], np.ndarray, np.ndarray, np.ndarray] | None:
+        """The fixed walls (no jointed parts) of the fixture a site region belongs to, and the
+        region's centre, half size and axes; None when the region has no fixture owner."""
+        inner = self._inner
+        if region not in inner.object_sites_dict:
+            return None
+        owner = inner.object_sites_dict[region].parent_name
+        if owner not in inner.fixtures_dict:
+            return None
+        model = inner.sim.model
+        root = inner.obj_body_id[owner]
+        bodies = _subtree(model._model, root)
+        moving: set[int] = set()  # doors, drawers and whatever hangs on them
+        for b in bodies:
+            if model._model.body_jntnum[b] > 0:
+                moving |= _subtree(model._model, b)
+        walls = [box for b in bodies - moving for box in geom_boxes_of(inner.sim, b)]
+        site = model.site_name2id(region)
+        centre = np.array(inner.sim.data.site_xpos[site])
+        return walls, centre, np.array(model.site_size[site]), np.array(inner.sim.data.site_xmat[site]).reshape(3, 3)
+
+    def _opening(self, region: str) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """For a region with a roof over it (inside the microwave): the horizontal direction out
+        of its open side, the point where the roof ends along it, and the floor's height; None for
+        open containers (a basket, a drawer), which are filled from above."""
+        found = self._owner_boxes(region)
+        if found is None:
+            return None
+        walls, centre, half, axes = found
+        roof = np.array([centre[0], centre[1], centre[2] + half[2] + 0.005])
+        if not any(_inside(b, roof) for b in walls):
+            return None
+        best = None
+        for k in (0, 1):
+            for sign in (-1.0, 1.0):
+                o = sign * np.array([axes[0, k], axes[1, k], 0.0])
+                o /= np.linalg.norm(o)
+                steps = np.arange(0.0, 0.4, 0.004)
+                side = [centre + s * o for s in steps]
+                if any(_inside(b, q) for b in walls for q in side):
+                    continue  # a wall on this side
+                covered = [s for s in steps if any(_inside(b, roof + s * o) for b in walls)]
+                toward = float(o[:2] @ (self._robot_xy() - centre[:2]))
+                if best is None or toward > best[0]:
+                    best = (toward, o, roof + max(covered) * o)
+        if best is None:
+            return None
+        under = [b for b in walls if _inside(b, np.array([centre[0], centre[1], b.centre[2]]))]
+        floor = max(
+            (float(b.centre[2] + np.abs(b.axes[2]) @ b.half) for b in under if b.centre[2] < centre[2]),
+            default=centre[2] - half[2],
+        )
+        return best[1], best[2], floor
+
+    def _insert(self, goal: PlaceGoal, out: np.ndarray, lip: np.ndarray, floor: float) -> Iterator[np.ndarray]:
+        """Put ``goal.obj`` into a closed container through its open side: pinch its handle from
+        above (the palm stays outside, beyond the roof's edge), carry it level with the floor,
+        slide it in, let go. The object turns in the hand so that its handle faces out."""
+        cloud = self._cloud(goal.obj)
+        found = handle_grasp(cloud)
+        if found is None:
+            self._note(f"{goal.obj}: no handle to slide it into {goal.target} by")
+            return False
+        grasp, u = found
+        turn = float(np.arctan2(out[1], out[0]) - np.arctan2(u[1], u[0]))
+        turn = (turn + np.pi) % (2 * np.pi) - np.pi
+        yaw_end = grasp.yaw + turn
+        if abs(yaw_end) > np.pi / 2 + 0.3:  # the same fingers, half a turn round: inside the wrist's range
+            yaw_end -= np.pi * np.sign(yaw_end)
+        self._note(
+            f"{goal.obj}: handle grasp at {np.round(grasp.pos, 3).tolist()} yaw {grasp.yaw:.2f}, turn {turn:.2f}"
+        )
+        yield from self._approach(grasp.pos, grasp.yaw, goal.obj, float(cloud[:, 2].max()))
+        yield from self._gripper(GRIPPER_CLOSE)
+        obj0 = self._body_pos(goal.obj)
+        p, _ = self._eef()
+        rot = Rotation.from_euler("z", turn)
+        offset = rot.apply(obj0 - p)  # object origin from the grip site, once turned
+        bottom = float(cloud[:, 2].min()) - grasp.pos[2]
+        grip_end = lip + out * (PALM_HALF + 0.008)
+        grip_end[2] = floor + 0.018 - bottom  # a mug held by its handle tips forward: keep its lip off the floor edge
+        target_xy, _, _ = self._target(goal)
+        lateral = np.array([-out[1], out[0], 0.0])
+        grip_end += lateral * float((np.append(target_xy, 0) - (grip_end + offset)) @ lateral)
+        staging = grip_end + out * 0.12
+        lift_z = max(
+            self._obstacle_top(goal.obj, obj0[:2], staging[:2]) + self.clearance - bottom, staging[2], p[2] + 0.03
+        )
+        yield from self._move(p + np.array([0, 0, 0.03]), grasp.yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
+        yield from self._move(np.array([p[0], p[1], lift_z]), grasp.yaw, GRIPPER_CLOSE, tol=0.02)
+        if self._body_pos(goal.obj)[2] - obj0[2] < 0.02:
+            self._note(f"{goal.obj}: not lifted")
+            yield from self._gripper(GRIPPER_OPEN, 8)
+            return False
+        yield from self._move(
+            np.array([staging[0], staging[1], lift_z]), yaw_end, GRIPPER_CLOSE, tol=0.015, max_steps=100
+        )
+        yield from self._move(staging, yaw_end, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
+        self._note("at the opening")
+        yield from self._move(grip_end, yaw_end, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.006, max_steps=60)
+        yield from self._gripper(GRIPPER_OPEN, 10)
+        p, _ = self._eef()
+        yield from self._move(p + out * 0.06, yaw_end, GRIPPER_OPEN, tol=0.02, max_steps=30)
+        yield from self._retreat(yaw_end)
+        for _ in range(10):
             if self._goal_true(goal):
                 return True
             yield self._hold(GRIPPER_OPEN)

@@ -20,6 +20,7 @@ from ivlr_gym.data.collect.collect_libero import (
 )
 from ivlr_gym.data.io.demo import read_demos, write_demos
 from policies.libero_expert import (
+    ArticulationGoal,
     Box,
     Grasp,
     LiberoExpert,
@@ -27,6 +28,7 @@ from policies.libero_expert import (
     TurnOnGoal,
     grasp_candidates,
     hand_penetration,
+    handle_grasp,
     parse_goals,
     wrap_yaw,
 )
@@ -38,21 +40,40 @@ def _box_cloud(size, yaw=0.0, centre=(0.0, 0.0, 0.0)):
     return Rotation.from_euler("z", yaw).apply(corners * size) + centre
 
 
-def test_parse_goals_keeps_order_and_reports_the_rest():
+def test_parse_goals_opens_first_closes_last_and_reports_the_rest():
     goals, rest = parse_goals(
         [
+            ["Close", "white_cabinet_1_bottom_region"],
             ["On", "a_1", "plate_1"],
             ["Turnon", "flat_stove_1"],
             ["In", "b_1", "basket_1_contain_region"],
             ["Open", "microwave_1"],
+            ["Upright", "a_1"],
         ]
     )
     assert goals == [
+        ArticulationGoal("open", "microwave_1"),
         PlaceGoal("on", "a_1", "plate_1"),
         TurnOnGoal("flat_stove_1"),
         PlaceGoal("in", "b_1", "basket_1_contain_region"),
+        ArticulationGoal("close", "white_cabinet_1_bottom_region"),
     ]
-    assert rest == [["Open", "microwave_1"]]
+    assert rest == [["Upright", "a_1"]]
+
+
+def test_handle_grasp_pinches_across_a_mugs_handle():
+    ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    body = np.concatenate(
+        [np.stack([0.05 * np.cos(ang), 0.05 * np.sin(ang), np.full_like(ang, z)], 1) for z in (0.0, 0.1)]
+    )
+    handle = np.array([[x, y, z] for x in (-0.006, 0.006) for y in (-0.05, -0.075) for z in (0.02, 0.085)])
+    assert handle_grasp(body) is None  # a plain cylinder has no handle
+    grasp, out = handle_grasp(np.concatenate([body, handle]) + [0.3, 0.1, 0.0])
+    np.testing.assert_allclose(out, [0.0, -1.0], atol=0.05)  # the handle points -y
+    assert grasp.kind == "handle" and grasp.pos[1] < 0.1 - 0.05
+    closing = np.array([-np.sin(grasp.yaw), np.cos(grasp.yaw)])
+    assert abs(closing[0]) == pytest.approx(1.0, abs=1e-6)  # fingers close across the handle (along x)
+    assert grasp.pos[2] == pytest.approx(0.085 - 0.012)
 
 
 def test_wrap_yaw_uses_the_finger_symmetry_and_stays_in_range():
@@ -140,6 +161,40 @@ def test_expert_turns_on_the_stove():
         ok, _, expert, _ = _solve(env, 7)
         assert ok, expert.log
         assert any("knob grasp" in line for line in expert.log)
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize(
+    ("task_id", "closing"),
+    [(3, ["close", "white_cabinet_1_bottom_region"]), (9, ["close", "microwave_1"])],
+    ids=["drawer", "microwave_door"],
+)
+def test_expert_puts_it_in_and_closes_it(task_id, closing):
+    """LIBERO-Long task 3 (the bowl into the bottom drawer, then close it) and task 9 (the mug into
+    the microwave, then close its door): success holds only once the drawer/door is closed, and
+    not while the object is already inside with it open."""
+    env = gym.make("IVLR-LiberoLong-v0", image_size=32)
+    try:
+        expert = _bound_expert(env)
+        obs, _ = env.reset(options={"task_id": task_id, "episode": 0})
+        expert.reset()
+        inner = env.unwrapped.backend.env
+        place = next(g for g in inner.parsed_problem["goal_state"] if g[0].lower() == "in")
+        assert not inner._eval_predicate(closing)  # it starts open
+        inside_while_open = 0
+        for _ in range(env.unwrapped.max_episode_steps):
+            env.unwrapped.request_images(False)
+            obs, _, terminated, truncated, info = env.step(expert.act(obs))
+            closed = bool(inner._eval_predicate(closing))
+            assert not (info["success"] and not closed), "success reported with it still open"
+            inside_while_open += bool(inner._eval_predicate(place)) and not closed
+            if terminated or truncated:
+                break
+        assert info["success"] and terminated, expert.log
+        assert inside_while_open > 0  # the object was in before the closing, and that was no success
+        assert any(f"{closing[0]} " in line and closing[1] in line for line in expert.log)
     finally:
         env.close()
 
