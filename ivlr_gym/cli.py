@@ -541,8 +541,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="passed to gym.make (repeatable)")
     ev.add_argument(
         "--stress", action="append", metavar="KIND[:K=V,...]",
-        help="stress wrapper (repeatable): ee_perturbation, trace_mask, stale_trace, "
-        "e.g. trace_mask:rate=0.3,mode=visual",
+        help="stress wrapper or trace control (repeatable): ee_perturbation, trace_mask, stale_trace, "
+        "foreign_trace, e.g. trace_mask:rate=0.3,mode=visual, trace_mask:rate=1,mode=stages (the empty trace)",
     )  # fmt: skip
     ev.set_defaults(fn=_cmd_eval)
 

@@ -109,6 +109,18 @@ class Trace:
     def __len__(self) -> int:
         return len(self.stages)
 
+    def drop_stages(self, rate: float, rng: np.random.Generator) -> "Trace":
+        """The trace without ``round(rate · len)`` of its stages (drawn by ``rng``), order kept:
+        ``rate=1`` is the empty trace, a policy's "no plan" control at evaluation."""
+        if not 0.0 <= rate <= 1.0:
+            raise ValueError(f"drop_stages rate must be in [0, 1], got {rate}")
+        n = int(round(rate * len(self.stages)))
+        dropped = set(rng.choice(len(self.stages), size=n, replace=False).tolist()) if n else set()
+        stages = [s for i, s in enumerate(self.stages) if i not in dropped]
+        return Trace(
+            stages, instruction=self.instruction, metadata={**self.metadata, "dropped_stages": sorted(dropped)}
+        )
+
     # ---- appendix JSON ------------------------------------------------------------------
     def to_records(self) -> list[dict[str, Any]]:
         return [s.record(i) for i, s in enumerate(self.stages)]

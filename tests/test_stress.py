@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 import ivlr_gym
+from ivlr_gym.contract import decode_text
 from ivlr_gym.model.tokenizer import MASK_TOKEN
 from ivlr_gym.trace import Stage, Trace
-from wrappers import EEPerturbation, StaleTrace, StressSpec, TraceMask, find_trace_wrapper
+from wrappers import EEPerturbation, ForeignTrace, StaleTrace, StressSpec, TraceMask, find_trace_wrapper
 
 pytestmark = pytest.mark.maniskill
 
@@ -147,3 +148,65 @@ def test_stale_trace_on_libero_moves_a_movable_object_clear_of_the_rest():
         assert np.abs(obs["image"].astype(int) - plain_obs["image"]).mean() > 0.2
     finally:
         env.close()
+
+
+def test_trace_mask_stages_at_rate_one_leaves_the_empty_trace(env):
+    obs, info = TraceMask(env, rate=1.0, mode="stages", seed=0).reset(seed=2)
+    assert len(info["trace"]) == 0 and len(info["trace_unmasked"]) == 3
+    assert info["stress"]["trace_mask"]["masked_stages"] == 3
+    assert not obs["trace_stage_mask"].any() and not obs["trace_keyframe_mask"].any()
+    one = TraceMask(env, rate=0.34, mode="stages", seed=0).reset(seed=2)[1]["trace"]
+    kept = [s.caption for s in one.stages]
+    assert len(kept) == 2 and kept == [c for c in [s.caption for s in Plan().generate_trace(obs).stages] if c in kept]
+
+
+def test_foreign_trace_needs_another_trial_on_a_one_task_suite(env):
+    with pytest.raises(ValueError, match="episode_offset"):
+        ForeignTrace(env).reset(seed=2)
+    with pytest.raises(ValueError, match="own trace"):
+        ForeignTrace(env, task_offset=0, episode_offset=0)
+
+
+class InstructionPlan:
+    """One stage whose caption is the instruction the generator was shown."""
+
+    def generate_trace(self, obs):
+        text = decode_text(obs["instruction"])
+        return Trace([Stage(text, keyframe=np.array(obs["image"]))], instruction=text)
+
+
+@pytest.mark.libero
+def test_foreign_trace_gives_each_episode_another_tasks_trace_on_its_own_start(tmp_path):
+    """LIBERO-Long: the trace comes from task t + 1's first observation (its instruction, its
+    scene), the episode itself starts exactly where a plain reset puts it, and the control runs
+    through evaluate with its source in every record."""
+    env = gym.make("IVLR-LiberoLong-v0", trace_generator=InstructionPlan(), image_size=32)
+    try:
+        base = env.unwrapped
+        for task in (0, 9):
+            options = {"task_id": task, "episode": 1}
+            plain, _ = env.reset(seed=4, options=options)
+            obs, info = ForeignTrace(env).reset(seed=4, options=options)
+            report = info["stress"]["foreign_trace"]
+            assert report["task_id"] == (task + 1) % 10 and report["episode"] == 1
+            assert info["trace"].instruction == report["instruction"] != base.instruction == report["own_instruction"]
+            assert info["trace_own"].instruction == base.instruction
+            assert decode_text(obs["instruction"]) == base.instruction  # the policy still reads its own task
+            assert base.episode.task_id == task
+            np.testing.assert_array_equal(obs["state"], plain["state"])  # back at its own start
+            np.testing.assert_array_equal(obs["image"], plain["image"])
+            np.testing.assert_array_equal(base.observe()["state"], plain["state"])
+    finally:
+        env.close()
+
+    from policies import RandomPolicy
+
+    class Planner(RandomPolicy):
+        def generate_trace(self, obs):
+            return InstructionPlan().generate_trace(obs)
+
+    result = ivlr_gym.evaluate(Planner(), "IVLR-LiberoLong-v0", episodes=1, tasks=[3], out_dir=tmp_path,
+                               stress="foreign_trace", env_kwargs={"image_size": 32}, progress=False)  # fmt: skip
+    (record,) = result.records
+    source = record.extra["stress"]["foreign_trace"]
+    assert source["task_id"] == 4 and source["instruction"] != source["own_instruction"]

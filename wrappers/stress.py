@@ -10,7 +10,11 @@ same whichever worker or shard runs it.
   by ``distance`` metres in a random direction (the paper: 2 cm).
 - :class:`TraceMask`: a fraction of the cached trace's caption words (``mode="text"``) or of
   its keyframes (``mode="visual"``) is masked, stage order kept, by the very code that masks
-  traces in training (:func:`ivlr_gym.training.augment.mask_trace`).
+  traces in training (:func:`ivlr_gym.training.augment.mask_trace`); ``mode="stages"`` drops
+  whole stages (``rate=1``: the empty trace).
+- :class:`ForeignTrace`: the trace the generator makes for another task's (or another trial's)
+  first observation replaces the episode's own — the control that says whether a gain comes
+  from the trace's content.
 - :class:`StaleTrace`: one task object is moved to another free spot after the trace was
   generated, so the cached plan no longer matches the scene (the failure the paper names but
   does not measure).
@@ -25,6 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ivlr_gym.contract import decode_text
 from ivlr_gym.model.tokenizer import MASK_TOKEN
 from ivlr_gym.training.augment import mask_trace
 from wrappers.trace import find_trace_wrapper
@@ -129,14 +134,16 @@ class EEPerturbation(_Stress):
 
 class TraceMask(_Stress):
     """Mask exactly ``rate`` of the cached trace's caption words (``mode="text"``, words become
-    ``[MASK]``) or of its keyframes (``mode="visual"``, the stage keeps its caption), once per
-    episode right after generation. The policy sees the masked trace in every observation."""
+    ``[MASK]``), of its keyframes (``mode="visual"``, the stage keeps its caption) or of its
+    stages (``mode="stages"``, caption and keyframe go; ``rate=1`` leaves the empty trace), once
+    per episode right after generation. The policy sees the masked trace in every observation."""
 
     kind = "trace_mask"
+    MODES = ("text", "visual", "stages")
 
     def __init__(self, env: gym.Env, rate: float = 0.3, mode: str = "text", seed: int = 0) -> None:
-        if mode not in ("text", "visual"):
-            raise ValueError(f"TraceMask mode must be 'text' or 'visual', got {mode!r}")
+        if mode not in self.MODES:
+            raise ValueError(f"TraceMask mode must be one of {self.MODES}, got {mode!r}")
         if not 0.0 <= rate <= 1.0:
             raise ValueError(f"TraceMask rate must be in [0, 1], got {rate}")
         super().__init__(env, seed, rate=rate, mode=mode)
@@ -146,8 +153,11 @@ class TraceMask(_Stress):
         obs, info = self.env.reset(**kwargs)
         tw = self._trace_wrapper()
         original = tw.trace
-        text, visual = (self.rate, 0.0) if self.mode == "text" else (0.0, self.rate)
-        masked = mask_trace(original, text, visual, self._rng(), exact=True)
+        if self.mode == "stages":
+            masked = original.drop_stages(self.rate, self._rng())
+        else:
+            text, visual = (self.rate, 0.0) if self.mode == "text" else (0.0, self.rate)
+            masked = mask_trace(original, text, visual, self._rng(), exact=True)
         tw.set_trace(masked)
         obs = {**obs, **tw.trace_obs()}
         words = sum(len(s.caption.split()) for s in original.stages)
@@ -161,9 +171,53 @@ class TraceMask(_Stress):
             "words": words,
             "masked_keyframes": keyframes - sum(s.keyframe is not None for s in masked.stages),
             "keyframes": keyframes,
+            "masked_stages": len(original) - len(masked),
+            "stages": len(original),
         }
         info["trace"], info["trace_unmasked"] = masked, original
         return obs, self._info(info)
+
+
+class ForeignTrace(_Stress):
+    """Act on another episode's trace: the one the generator makes from the first observation
+    (scene and instruction) of task ``task_id + task_offset`` (modulo the suite's tasks), trial
+    ``episode + episode_offset``; the policy still sees its own scene and instruction. A control
+    rather than a stress: a policy that scores as well on another task's trace as on its own
+    does not use what its trace says. Costs one more trace generation and two resets an episode
+    (LIBERO rebuilds the model on a task change)."""
+
+    kind = "foreign_trace"
+
+    def __init__(self, env: gym.Env, task_offset: int = 1, episode_offset: int = 0, seed: int = 0) -> None:
+        if task_offset == 0 and episode_offset == 0:
+            raise ValueError("ForeignTrace with task_offset=0 and episode_offset=0 is the episode's own trace")
+        super().__init__(env, seed, task_offset=task_offset, episode_offset=episode_offset)
+        self.task_offset, self.episode_offset = int(task_offset), int(episode_offset)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        tw = self._trace_wrapper()
+        base = self.env.unwrapped
+        own = base.episode
+        task = (own.task_id + self.task_offset) % base.num_tasks
+        trial = own.episode + self.episode_offset
+        if task == own.task_id and trial == own.episode:
+            raise ValueError(
+                f"ForeignTrace: {base.suite} has {base.num_tasks} task(s), so task_offset={self.task_offset} "
+                "lands on the episode's own task; add an episode_offset (another trial's trace)"
+            )
+        other = base.peek_start(task, trial)
+        foreign = tw.generate(other)
+        own_trace = tw.trace
+        tw.set_trace(foreign)
+        self.report = {
+            "task_id": task,
+            "episode": trial,
+            "instruction": decode_text(other["instruction"]),
+            "own_instruction": base.instruction,
+        }
+        info["trace"], info["trace_own"] = foreign, own_trace
+        return {**obs, **tw.trace_obs()}, self._info(info)
 
 
 class StaleTrace(_Stress):
@@ -230,7 +284,7 @@ class StaleTrace(_Stress):
         return obs, self._info(info)
 
 
-STRESS = {cls.kind: cls for cls in (EEPerturbation, TraceMask, StaleTrace)}
+STRESS = {cls.kind: cls for cls in (EEPerturbation, TraceMask, StaleTrace, ForeignTrace)}
 
 
 @dataclass(frozen=True)

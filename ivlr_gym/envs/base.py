@@ -195,6 +195,21 @@ class SuiteEnv(gym.Env):
             raise RuntimeError("call reset() before observe()")
         return self._observation()
 
+    def peek_start(self, task_id: int, episode: int) -> dict[str, np.ndarray]:
+        """The first observation (images rendered) of another episode, after which the env is
+        back at the start of the current one, counters included — for controls that hand a
+        policy what another episode would have shown it (``foreign_trace``). Call it right after
+        ``reset()``, before the first step: the current episode restarts from its seed."""
+        if self.episode is None or self._elapsed:
+            raise RuntimeError("peek_start works right after reset(), before the first step")
+        current, counters = self.episode, (self._base_seed, self._episodes_started)
+        try:
+            other, _ = self.reset(options={"task_id": int(task_id), "episode": int(episode)})
+        finally:
+            self.reset(seed=current.seed, options={"task_id": current.task_id, "episode": current.episode})
+            self._base_seed, self._episodes_started = counters
+        return other
+
     def perturb_eef(self, delta_xyz) -> np.ndarray:
         """Displace the end effector by ``delta_xyz`` metres (stress test); returns the achieved
         displacement. The controller steps it takes do not count against the step budget."""
