@@ -57,6 +57,8 @@ PLACE_PREDICATES = ("on", "in")
 """BDDL goal predicates solved by pick-and-place (``turnon``, ``open`` and ``close`` have their
 own primitives; the rest are reported in the log and left undone)."""
 ARTICULATION_PREDICATES = ("open", "close")
+DRAWER_FRONT_SHIFT = 0.025
+"""Metres towards its front an object goes into an open drawer from the region's centre."""
 PUSH_TILT = np.deg2rad(45.0)
 """How far a hand pushing a drawer leans its fingertips forward."""
 HINGE_LEAD = 0.2
@@ -489,8 +491,19 @@ class LiberoExpert(ChunkedPolicy):
             if goal.predicate == "in":
                 # The region belongs to a container: drop the object from just above its rim.
                 owner = next((n for n in inner.objects_dict if goal.target.startswith(n + "_")), None)
-                owner = owner or next((n for n in inner.fixtures_dict if goal.target.startswith(n + "_")), None)
-                rim = float(self._cloud(owner)[:, 2].max()) if owner else centre[2] + size[2]
+                if owner is not None:
+                    rim = float(self._cloud(owner)[:, 2].max())
+                else:  # a fixture's region: the rim of the part that holds it (the drawer, not the cabinet)
+                    body = int(inner.sim.model._model.site_bodyid[site])
+                    part = object_cloud(inner.sim, body)
+                    rim = float(part[:, 2].max()) if len(part) else centre[2] + size[2]
+                    if inner.sim.model._model.body_jntnum[body] > 0:  # a drawer: down to its floor,
+                        # towards its front, so that the object clears the fixed part above it when it shuts
+                        rim = centre[2] - float((np.abs(axes) @ size)[2])
+                        parent = int(inner.sim.model._model.body_parentid[body])
+                        front = np.array(inner.sim.data.body_xpos[body] - inner.sim.data.body_xpos[parent])[:2]
+                        if np.linalg.norm(front) > 1e-6:
+                            centre[:2] += DRAWER_FRONT_SHIFT * front / np.linalg.norm(front)
                 surface = max(rim, centre[2] - size[2])
             else:
                 surface = centre[2] + size[2]
@@ -984,8 +997,11 @@ class LiberoExpert(ChunkedPolicy):
         )
         yield from self._move(staging, yaw_end, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
         self._note("at the opening")
-        yield from self._move(grip_end, yaw_end, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.006, max_steps=60)
+        yield from self._move(grip_end, yaw_end, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.006, max_steps=80)
         yield from self._gripper(GRIPPER_OPEN, 10)
+        p, _ = self._eef()
+        yield from self._move(p + np.array([0, 0, 0.04]), yaw_end, GRIPPER_OPEN, tol=0.015, max_steps=30)
+        yield from self._nudge_in(goal, out, lip, yaw_end)
         p, _ = self._eef()
         yield from self._move(p + out * 0.06, yaw_end, GRIPPER_OPEN, tol=0.02, max_steps=30)
         yield from self._retreat(yaw_end)
@@ -994,6 +1010,33 @@ class LiberoExpert(ChunkedPolicy):
                 return True
             yield self._hold(GRIPPER_OPEN)
         return self._goal_true(goal)
+
+    def _nudge_in(self, goal: PlaceGoal, out: np.ndarray, lip: np.ndarray, yaw: float) -> Iterator[np.ndarray]:
+        """Push the object, by its outermost part (the handle), until its origin lies 1.5 cm
+        inside the region — as far as the palm can follow without passing under the roof."""
+        inner = self._inner
+        site = inner.sim.model.site_name2id(goal.target)
+        centre = np.array(inner.sim.data.site_xpos[site])
+        axes = np.array(inner.sim.data.site_xmat[site]).reshape(3, 3)
+        reach = float(np.abs(axes.T @ out) @ np.array(inner.sim.model.site_size[site]))
+        need = float((centre - out * (reach - 0.015) - self._body_pos(goal.obj)) @ -out)  # metres still to go
+        if need <= 0:
+            return
+        cloud = self._cloud(goal.obj)
+        along = cloud @ out
+        face = cloud[along > along.max() - 0.005]
+        contact = face.mean(0) + out * (FINGER_HALF + 0.012)
+        contact[2] = float(np.median(face[:, 2]))
+        deepest = float(lip @ -out) - PALM_HALF - 0.003  # the grip site may go this far in
+        end = contact - out * (need + 0.012 + 0.005)
+        end -= out * min(0.0, deepest - float(end @ -out))  # (never past it)
+        self._note(f"{goal.obj}: nudged {need:.3f} m in")
+        yield from self._gripper(GRIPPER_CLOSE, 6)
+        p, _ = self._eef()
+        yield from self._move(np.array([contact[0], contact[1], p[2]]), yaw, GRIPPER_CLOSE, tol=0.01, max_steps=40)
+        yield from self._move(contact, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.008, max_steps=40)
+        yield from self._move(end, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.006, max_steps=60)
+        yield from self._gripper(GRIPPER_OPEN, 4)
 
     def _hand_local(self) -> tuple[np.ndarray, np.ndarray]:
         """The open hand's collision vertices in the grip-site frame, and the forearm's (link 6)
