@@ -134,7 +134,14 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
             int(size) if size is not None else None,
             aux=aux_targets(demo, cfg) if cfg.aux_targets else None,
         )
-        for rec in traces.get(demo.demo_id, {}).get("stages", []):
+        line = traces.get(demo.demo_id, {})
+        if line.get("instruction", demo.instruction) != demo.instruction:
+            raise DataError(
+                f"the trace of demo {demo.demo_id!r} was made for {line['instruction']!r}, but the demo is "
+                f"{demo.instruction!r}: the traces were built from another file; rebuild them with "
+                f"`ivlr-gym traces build {path}`"
+            )
+        for rec in line.get("stages", []):
             k = rec.get("keyframe_index")
             if k is not None and not 0 <= int(k) < ep.num_frames:
                 raise DataError(
