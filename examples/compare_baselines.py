@@ -51,7 +51,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE", help="gym.make kwargs for every env")
     p.add_argument("--settings", default=",".join(s.name for s in ex.DEFAULT_SETTINGS),
-                   help=f"comma-separated subset of {[s.name for s in ex.DEFAULT_SETTINGS]}")  # fmt: skip
+                   help=f"comma-separated subset of {list(ex.SETTINGS)} (default: the paper's)")  # fmt: skip
     p.add_argument("--episodes", type=int, default=50, help="episodes per cell")
     p.add_argument(
         "--oracle-episodes", type=int, default=None,
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_random:
         rows.append(ex.Row("random", "random"))
     rows += [ex.Row(spec.rpartition(":")[2], spec) for spec in args.policy]
-    known = {s.name: s for s in ex.DEFAULT_SETTINGS}
+    known = ex.SETTINGS
     unknown = [s for s in args.settings.split(",") if s not in known]
     if unknown:
         raise SystemExit(f"unknown setting(s) {unknown}; known: {sorted(known)}")

@@ -60,6 +60,18 @@ DEFAULT_SETTINGS = (
 """The paper's stress tests (2 cm end-effector perturbation, 30 % trace masking in text and in
 visual mode), the stale trace beyond it, and the oracle-trace ceiling."""
 
+CONTROL_SETTINGS = (
+    Setting("foreign_trace", ("foreign_trace",), needs_trace=True),
+    Setting("keyframes_removed", ("trace_mask:rate=1,mode=visual",), needs_trace=True),
+    Setting("empty_trace", ("trace_mask:rate=1,mode=stages",), needs_trace=True),
+)
+"""The trace's parts at evaluation, beside Table 3: the trace made for another task's episode
+(a gain that survives it is not the trace's content), every keyframe removed (captions kept),
+and the empty trace."""
+
+SETTINGS = {s.name: s for s in DEFAULT_SETTINGS + CONTROL_SETTINGS}
+"""Every named setting ``compare_baselines.py --settings`` accepts."""
+
 
 @dataclass(frozen=True)
 class Row:
