@@ -406,3 +406,20 @@ def test_showo2_architecture_trains_through_the_loop(demos, tmp_path):
     assert len(logged) == 3 and all(np.isfinite(m["flow"]) and m["flow"] > 0 for m in logged)
     trained = IVLRModel.from_pretrained(ckpt.last_checkpoint(tmp_path / "run") / ckpt.MODEL_DIR)
     assert trained.config.flow_head_type == "sequence" and trained.image_embedder is not None
+
+
+def test_held_out_demos_stay_out_of_training_and_get_validation_losses(demos, tmp_path):
+    out = tmp_path / "val"
+    cfg = config(demos, out, max_steps=20, save_every=10, **{"data.val_demos_per_task": 1})
+    train(cfg, progress=False)
+    episodes = sorted(load_episodes(cfg.data), key=lambda e: e.demo_id)
+    setup = json.loads((out / "setup.json").read_text())
+    assert setup["held_out"] == [episodes[-1].demo_id] and setup["episodes"] == 2
+    trained = IVLRModel.from_pretrained(ckpt.last_checkpoint(out) / ckpt.MODEL_DIR)
+    kept = np.concatenate([e.actions for e in episodes[:-1]])
+    np.testing.assert_allclose(trained.action_head.mean.numpy(), kept.mean(0), atol=1e-5)  # stats without it
+    val = [json.loads(line) for line in (out / "val.jsonl").read_text().splitlines()]
+    assert [v["step"] for v in val] == [10, 20]
+    assert all(math.isfinite(v["action"]) and v["action"] > 0 for v in val)
+    with pytest.raises(DataError, match="val_demos_per_task=3 leaves no training demo"):
+        train(config(demos, tmp_path / "none", **{"data.val_demos_per_task": 3}), progress=False)

@@ -49,6 +49,10 @@ class DataConfig:
     context rows carry action queries (half as many action samples per batch)."""
     demo_ids: list[str] | None = None
     """Train on these demos only (default: all)."""
+    val_demos_per_task: int = 0
+    """Demos of each task (each instruction) held out of training, the last ones in id order;
+    the model's losses on them are logged as ``val/*`` (``val.jsonl``) at every checkpoint —
+    whether the model is big enough for the data, or too big for it. 0: none held out."""
     hold_last_action: bool = False
     """Action chunks that run past a demo's end repeat its last action and count in L_action (as
     diffusion policy's sequence sampler pads), instead of being left out. Collected demos end on
@@ -86,6 +90,8 @@ class DataConfig:
             raise ValueError(f"data.queries_per_row must be >= 1, got {self.queries_per_row}")
         if not 0.0 <= self.reasoning_fraction <= 1.0:
             raise ValueError(f"data.reasoning_fraction must be in [0, 1], got {self.reasoning_fraction}")
+        if self.val_demos_per_task < 0:
+            raise ValueError(f"data.val_demos_per_task must be >= 0, got {self.val_demos_per_task}")
 
 
 @dataclass

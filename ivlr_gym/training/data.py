@@ -61,6 +61,28 @@ def convert_frames(frames: np.ndarray, source: str, target: str) -> np.ndarray:
     return convert_images(frames, source, target)
 
 
+def split_validation(episodes: Sequence["Episode"], per_task: int) -> tuple[list["Episode"], list["Episode"]]:
+    """(training, held out): the last ``per_task`` episodes (in id order) of every instruction.
+
+    Raises:
+        DataError: a task would keep no training demo.
+    """
+    if per_task <= 0:
+        return list(episodes), []
+    by_task: dict[str, list[Episode]] = {}
+    for ep in episodes:
+        by_task.setdefault(ep.instruction, []).append(ep)
+    held: set[str] = set()
+    for instruction, eps in by_task.items():
+        if len(eps) <= per_task:
+            raise DataError(
+                f"data.val_demos_per_task={per_task} leaves no training demo of {instruction!r} "
+                f"({len(eps)} demo(s)); lower it or collect more demos"
+            )
+        held |= {e.demo_id for e in sorted(eps, key=lambda e: e.demo_id)[-per_task:]}
+    return [e for e in episodes if e.demo_id not in held], [e for e in episodes if e.demo_id in held]
+
+
 # ---- episodes ------------------------------------------------------------------------------
 @dataclass
 class Episode:

@@ -39,6 +39,7 @@ from ivlr_gym.training.data import (
     fit_codec,
     load_episodes,
     normalisation_stats,
+    split_validation,
 )
 from ivlr_gym.training.optim import make_optimizer, set_lr
 from ivlr_gym.training.self_keyframes import SelfKeyframeBank
@@ -246,7 +247,9 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
     elif main and ckpt.last_checkpoint(out) is not None:
         raise TrainingError(f"{out} already holds checkpoints; pass resume (--resume) or use another out_dir")
 
-    episodes = load_episodes(cfg.data, need_traces=cfg.model.variant != "no_trace")
+    episodes, held_out = split_validation(
+        load_episodes(cfg.data, need_traces=cfg.model.variant != "no_trace"), cfg.data.val_demos_per_task
+    )
     if last is not None:
         from ivlr_gym.model.ivlr import IVLRModel
 
@@ -257,6 +260,7 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
     with accelerator.main_process_first():
         dataset = build_dataset(cfg, model, episodes, progress and main)
     self_kf = _SelfKeyframes(cfg, dataset, accelerator) if dataset.self_fraction > 0 else None
+    validator = _Validator(cfg, accelerator.unwrap_model(model), held_out, dataset) if held_out and main else None
     if self_kf is not None and last is not None:
         dataset.bank = SelfKeyframeBank.load(last / ckpt.STATE_DIR)
     model.train()
@@ -268,7 +272,8 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
     if main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-        (out / "setup.json").write_text(json.dumps({"episodes": len(episodes), **info}, indent=2, default=str))
+        setup = {"episodes": len(episodes), "held_out": [e.demo_id for e in held_out], **info}
+        (out / "setup.json").write_text(json.dumps(setup, indent=2, default=str))
     accelerator.init_trackers("ivlr", config=_flat(cfg.to_dict()))
 
     steps_per_epoch = math.ceil(len(loader) / cfg.optim.grad_accum)
@@ -326,6 +331,11 @@ def _train(cfg: TrainConfig, resume: bool, progress: bool, until: int | None) ->
                         _append_jsonl(out / "self_keyframes.jsonl", {"step": step, **stats})
                     t_log = time.perf_counter()
                 halt = step >= total_steps or stop.requested or step == until
+                if validator is not None and (step % cfg.save_every == 0 or halt):
+                    losses = validator.run(accelerator.unwrap_model(model))
+                    accelerator.log({f"val/{k}": v for k, v in losses.items()}, step=step)
+                    _append_jsonl(out / "val.jsonl", {"step": step, **losses})
+                    t_log = time.perf_counter()
                 if step % cfg.save_every == 0 or halt:
                     state.update(world_size=accelerator.num_processes, config=cfg.to_dict())
                     ckpt.save_checkpoint(
@@ -427,6 +437,36 @@ class _Evaluator:
     def close(self) -> None:
         if self.env is not None:
             self.env.close()
+
+
+class _Validator:
+    """Losses on the held-out demos (``data.val_demos_per_task``): the rows of one fixed epoch,
+    built like the training rows (same augmentation, the training set's statistics), in eval mode."""
+
+    MAX_ROWS = 256
+
+    def __init__(self, cfg: TrainConfig, model, episodes, train: RowDataset) -> None:
+        keys = dict.fromkeys(["image", *model.config.observation_keys])
+        latents = {k: LatentCache.build(model, cfg.data, episodes, k, progress=False) for k in keys}
+        self.dataset = RowDataset(model, episodes, latents, cfg.data, cfg.augment, cfg.seed)
+        self.dataset.aux_mean, self.dataset.aux_std = train.aux_mean, train.aux_std
+        self.rows = list(range(min(len(self.dataset), self.MAX_ROWS)))
+        self.batch_size = cfg.batch_size
+
+    @torch.no_grad()
+    def run(self, model) -> dict[str, float]:
+        was_training = model.training
+        model.eval()
+        try:
+            sums: dict[str, float] = {}
+            for i in range(0, len(self.rows), self.batch_size):
+                rows = self.rows[i : i + self.batch_size]
+                batch = self.dataset.collate([self.dataset[j] for j in rows])
+                for k, v in model(batch).items():
+                    sums[k] = sums.get(k, 0.0) + float(v) * len(rows)
+        finally:
+            model.train(was_training)
+        return {k: v / len(self.rows) for k, v in sums.items()}
 
 
 class _SelfKeyframes:
