@@ -612,8 +612,32 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tn.add_argument("--no-progress", action="store_true")
     tn.set_defaults(fn=_cmd_train)
+    st = sub.add_parser("study", help="run a study file's steps in order (collect, annotate, train, evaluate)")
+    sts = st.add_subparsers(dest="study_command", required=True)
+    sr = sts.add_parser("run", help="run the steps (each resumable; a step whose `creates` exists is skipped)")
+    sr.add_argument("file", help="study YAML, e.g. studies/libero_long_suite/study.yaml")
+    sr.add_argument("--only", default=None, metavar="STEP,STEP", help="run only these steps")
+    sr.add_argument("--dry-run", action="store_true", help="print the commands without running them")
+    sr.set_defaults(fn=_cmd_study)
+    sl = sts.add_parser("list", help="print the study's question and steps")
+    sl.add_argument("file")
+    sl.set_defaults(fn=_cmd_study)
     _add_data_commands(sub)
     return parser
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from ivlr_gym.study import Study
+
+    study = Study.load(args.file)
+    if args.study_command == "list":
+        print(f"{study.study}: {study.question}".rstrip(": "))
+        for step in study.steps:
+            print(f"  {step.name}: {step.run}")
+        return 0
+    only = [s for s in args.only.split(",") if s] if args.only else None
+    study.run(only, dry_run=args.dry_run)
+    return 0
 
 
 DEBUG_ENV = "IVLR_DEBUG"
