@@ -157,3 +157,30 @@ def test_captioner_modules_depend_one_way():
 def test_a_captioner_named_by_entry_point(monkeypatch):
     monkeypatch.setitem(CAPTIONERS, "mine", "ivlr_gym.data.annotate.captioners:PrivilegedStateCaptioner")
     assert isinstance(make_captioner("mine"), PrivilegedStateCaptioner)
+
+
+def test_a_fixture_goal_that_comes_true_names_its_stage():
+    """LIBERO demos record each BDDL goal's truth per step: the stage in which the drawer shuts
+    (or the stove goes on) is captioned with that verb and the fixture, in the instruction's words."""
+    length = 60
+    tcp = _lerp([0.0, 0.0, 0.3], [0.0, 0.2, 0.1], length)
+    shut, on = np.zeros(length, bool), np.zeros(length, bool)
+    shut[45:], on[15:] = True, True
+    demo = Demo(
+        "task3_init0",
+        np.zeros((length - 1, 7)),
+        obs={"gripper_states": np.full((length, 2), 0.01)},
+        instruction="put the black bowl in the bottom drawer of the cabinet and close it",
+        env_id="IVLR-LiberoLong-v0",
+        privileged={
+            "tcp_pos": tcp,
+            "objects/akita_black_bowl_1/pos": np.repeat([[0.0, 0.25, 0.0]], length, 0),
+            "goal/0": shut,
+            "goal/1": on,
+        },
+        metadata={"goal_predicates": [["close", "white_cabinet_1_bottom_region"], ["turnon", "flat_stove_1"]]},
+    )
+    records = PrivilegedStateCaptioner().caption(demo, [(0, 9), (10, 29), (30, 59)])
+    assert [r["caption"] for r in records[1:]] == ["turn on the stove", "close the bottom drawer of the cabinet"]
+    assert records[2]["objects"] == ["bottom drawer of the cabinet"] and records[2]["keyframe_index"] == 59
+    assert "close" not in records[0]["caption"] and "turn on" not in records[0]["caption"]

@@ -76,6 +76,9 @@ LIBERO_NAMES: dict[str, str] = {
 """LIBERO object name without its ``_<k>`` suffix → the words LIBERO's instructions use
 (others read as the name with spaces: ``alphabet_soup_1`` → "alphabet soup")."""
 
+FIXTURE_VERBS = {"close": "close", "open": "open", "turnon": "turn on", "turnoff": "turn off"}
+"""BDDL goal predicates on fixtures (LIBERO) → the verb of the stage that makes them true."""
+
 MAIN_OBJECT = {
     "PickCube-v1": "cube",
     "PlaceSphere-v1": "sphere",
@@ -292,6 +295,22 @@ class PrivilegedStateCaptioner:
             return (GOAL_RELATIONS[head], owner) if owner else ("at", target)
         return None
 
+    def _goal_event(self, demo: "Demo", start: int, end: int) -> tuple[str, str] | None:
+        """A fixture goal (``close``/``open``/``turnon``/``turnoff`` of a drawer, door or knob)
+        that becomes true during the segment: (verb, readable thing), e.g. ("close", "bottom
+        drawer of the cabinet"); None if none does."""
+        for k, pred in enumerate(demo.metadata.get("goal_predicates") or []):
+            flag = demo.privileged.get(f"goal/{k}")
+            head = str(pred[0]).lower() if pred else ""
+            if len(pred) != 2 or head not in FIXTURE_VERBS or flag is None or end >= len(flag):
+                continue
+            if bool(flag[end]) and not bool(flag[start]):
+                target = str(pred[1])
+                level = re.match(r"^(.+?)_(top|middle|bottom)_region$", target)
+                thing = f"{level.group(2)} drawer of the {self._name(level.group(1), demo)}" if level else None
+                return FIXTURE_VERBS[head], thing or self._name(target, demo)
+        return None
+
     def relation(
         self, demo: "Demo", actor: str, t: int, tracks: dict[str, _Track] | None = None
     ) -> tuple[str, str | None]:
@@ -371,6 +390,17 @@ class PrivilegedStateCaptioner:
         lifted = subject is not None and tracks[subject].pos[end][2] - tracks[subject].pos[start][2] > cfg.lift
         objects = [name(a) for a in (subject, other) if a is not None and a in tracks]  # regions are no objects
 
+        event = self._goal_event(demo, start, end)
+        if event is not None and not (released or grasped):
+            verb, thing = event
+            return {
+                "stage_id": stage_id,
+                "caption": f"{verb} the {thing}",
+                "objects": [thing],
+                "gripper_action": "none",
+                "spatial_relation": "",
+                "keyframe_index": int(end),
+            }
         if released:
             x = name(released[-1])
             verb = f"pick up the {x} and place it" if grasped and grasped[0] == released[-1] else f"place the {x}"
@@ -412,6 +442,9 @@ class PrivilegedStateCaptioner:
             objects = [name(near)] if near is not None else []
             rel_text = ""
             action = "none"
+        if event is not None:  # a pick-and-place stage that also shut (or opened) something
+            caption += f" and {event[0]} the {event[1]}"
+            objects.append(event[1])
         return {
             "stage_id": stage_id,
             "caption": caption,
