@@ -322,24 +322,13 @@ class Box:
     half: np.ndarray
 
 
-def geom_boxes(sim: Any, body: int) -> list[Box]:
+def geom_boxes(sim: Any, body: int, children: bool = True) -> list[Box]:
     """One oriented bounding box per collision geom of ``body`` and its children. Boxes in the
-    geoms' own frames stay tight for the rotated panels of cabinets and drawers."""
+    geoms' own frames stay tight for the rotated panels of cabinets and drawers. ``children=False``:
+    the body's own geoms only."""
     d = sim.data._data
     out = []
-    for g, pts in zip(_collision_geoms(sim, body), geom_clouds(sim, body)):
-        axes = d.geom_xmat[g].reshape(3, 3)
-        local = (pts - d.geom_xpos[g]) @ axes
-        lo, hi = local.min(0), local.max(0)
-        out.append(Box(d.geom_xpos[g] + axes @ ((lo + hi) / 2), axes.copy(), (hi - lo) / 2))
-    return out
-
-
-def geom_boxes_of(sim: Any, body: int) -> list[Box]:
-    """:func:`geom_boxes` of ``body``'s own geoms (not its children's)."""
-    d = sim.data._data
-    out = []
-    for g, pts in zip(_collision_geoms(sim, body, children=False), geom_clouds(sim, body, children=False)):
+    for g, pts in zip(_collision_geoms(sim, body, children), geom_clouds(sim, body, children)):
         axes = d.geom_xmat[g].reshape(3, 3)
         local = (pts - d.geom_xpos[g]) @ axes
         lo, hi = local.min(0), local.max(0)
@@ -914,7 +903,7 @@ class LiberoExpert(ChunkedPolicy):
         for b in bodies:
             if model._model.body_jntnum[b] > 0:
                 moving |= _subtree(model._model, b)
-        walls = [box for b in bodies - moving for box in geom_boxes_of(inner.sim, b)]
+        walls = [box for b in bodies - moving for box in geom_boxes(inner.sim, b, children=False)]
         site = model.site_name2id(region)
         centre = np.array(inner.sim.data.site_xpos[site])
         return walls, centre, np.array(model.site_size[site]), np.array(inner.sim.data.site_xmat[site]).reshape(3, 3)
@@ -964,9 +953,7 @@ class LiberoExpert(ChunkedPolicy):
         grasp, u = found
         turn = float(np.arctan2(out[1], out[0]) - np.arctan2(u[1], u[0]))
         turn = (turn + np.pi) % (2 * np.pi) - np.pi
-        yaw_end = grasp.yaw + turn
-        if abs(yaw_end) > np.pi / 2 + 0.3:  # the same fingers, half a turn round: inside the wrist's range
-            yaw_end -= np.pi * np.sign(yaw_end)
+        yaw_end = wrap_yaw(grasp.yaw + turn, grasp.yaw + turn)  # half a turn round if the wrist needs it
         self._note(
             f"{goal.obj}: handle grasp at {np.round(grasp.pos, 3).tolist()} yaw {grasp.yaw:.2f}, turn {turn:.2f}"
         )
