@@ -22,14 +22,17 @@ How a place goal ``(On|In obj target)`` is solved, closed loop every step:
    target surface, **open**, **retreat**.
 
 A ``(Turnon fixture)`` goal (the stove) grips the knob's lever from above and twists the wrist
-until the hinge is past the fixture's "on" angle. ``Open``/``Close`` (drawers, the microwave
-door) are not solved: a drawer handle sits under the cabinet's upper body, so a top-down hand
-hits the cabinet, and pushing a drawer shut stalls with the hand against the frame; those need
-a sideways hand orientation this script does not have, so the tasks are reported as failures
-rather than scripted unreliably.
+until the hinge is past the fixture's "on" angle. ``Close`` pushes: a drawer by its handle with
+closed fingers, the hand leaning 45° forward so that the palm stays behind the fingertips and
+clears the drawer above; a door (the microwave's) along its hinge's arc, the palm just above the
+door's top. ``Open`` on a drawer pulls: the hand horizontal, pointing at the drawer, the fingers
+closing up and down across its handle bar. An ``In`` region under a roof (inside the microwave)
+is filled through its open side: the object is pinched by its handle, slid in level with the
+floor and nudged until it lies inside, the palm never passing under the roof.
 
-Goals are taken in the order the BDDL lists them; goals already true are skipped. Actions are
-LIBERO's OSC_POSE deltas (Δxyz/0.05 m, Δ axis-angle/0.5 rad, gripper −1 open / +1 close): the
+Goals are taken in the order the BDDL lists them, except that openings come first and closings
+last, and a placement into a shut drawer is preceded by opening it; goals already true are
+skipped. Actions are LIBERO's OSC_POSE deltas (Δxyz/0.05 m, Δ axis-angle/0.5 rad, gripper −1 open / +1 close): the
 controller's goal is ``current + delta`` and ``R_delta @ R_current`` in the world frame, so the
 commanded rotation is the axis-angle of ``R_target @ R_current⁻¹``.
 """
@@ -629,6 +632,7 @@ class LiberoExpert(ChunkedPolicy):
 
     def _run(self) -> Iterator[np.ndarray]:
         goals, unsupported = parse_goals([list(g) for g in self._inner.parsed_problem["goal_state"]])
+        goals = self._with_openings(goals)
         self._slots = self._plan_slots([g for g in goals if isinstance(g, PlaceGoal)])
         missing = [p for p in unsupported if not self._inner._eval_predicate(p)]
         if missing:
@@ -645,6 +649,20 @@ class LiberoExpert(ChunkedPolicy):
                 self._note(f"{goal}: attempt {attempt + 1} failed")
         while True:
             yield self._hold(GRIPPER_OPEN)
+
+    def _with_openings(self, goals: list[Goal]) -> list[Goal]:
+        """``goals`` with an opening before each placement into a drawer that is shut ("open the
+        top drawer and put the bowl inside" states only the placement as its goal)."""
+        inner = self._inner
+        out: list[Goal] = []
+        for goal in goals:
+            region = goal.target if isinstance(goal, PlaceGoal) and goal.predicate == "in" else None
+            site = inner.object_sites_dict.get(region) if region else None
+            opening = ArticulationGoal("open", region) if site is not None and list(site.joints) else None
+            if opening is not None and opening not in out and not self._goal_true(opening):
+                out.append(opening)
+            out.append(goal)
+        return out
 
     def _solve(self, goal: Goal) -> Iterator[np.ndarray]:
         """One attempt at ``goal`` with its primitive; returns whether it holds afterwards."""
@@ -726,16 +744,16 @@ class LiberoExpert(ChunkedPolicy):
         if joint is None:
             self._note(f"{goal.target}: no joint with a {goal.predicate} range")
             return False
-        if joint.kind == "slide" and goal.predicate == "open":
-            self._note(f"{goal.target}: opening a drawer needs a pull; not attempted")
-            return False
         if joint.kind == "hinge" and abs(joint.axis[2]) < 0.9:
             self._note(f"{goal.target}: a hinge that is not vertical; not attempted")
             return False
         self._note(
             f"{goal.target}: {goal.predicate} {joint.kind} {joint.name} from {joint.qpos:.3f} to {joint.target:.3f}"
         )
-        push = self._push_slide if joint.kind == "slide" else self._push_hinge
+        if joint.kind == "slide":
+            push = self._push_slide if goal.predicate == "close" else self._pull_slide
+        else:
+            push = self._push_hinge
         yield from push(goal, joint)
         for _ in range(5):  # let it settle before judging
             yield self._hold(GRIPPER_CLOSE)
@@ -767,6 +785,55 @@ class LiberoExpert(ChunkedPolicy):
         yield from self._move(
             p - d * 0.05 + np.array([0, 0, 0.05]), yaw, GRIPPER_CLOSE, tol=0.02, max_steps=30, tilt=tilt
         )
+
+    def _pull_slide(self, goal: ArticulationGoal, joint: Joint) -> Iterator[np.ndarray]:
+        """Open a drawer: the hand pointing at the drawer (horizontal), fingers closing up and down
+        across its handle bar, pull along the slide, let go."""
+        d = np.sign(joint.target - joint.qpos) * joint.axis  # where the drawer goes: towards us
+        flat = np.array([d[0], d[1], 0.0]) / (np.linalg.norm(d[:2]) + 1e-9)
+        cloud = object_cloud(self._inner.sim, joint.body)
+        along = cloud @ d
+        bar = cloud[along > along.max() - 0.01]  # the handle: what sticks out most towards us
+        centre = bar.mean(0)
+        centre[2] = (bar[:, 2].max() + bar[:, 2].min()) / 2
+        inward = -flat
+        tilt = (np.pi / 2) * np.cross([0.0, 0.0, -1.0], inward)
+        yaw = yaw_closing_along(inward, self._yaw())
+        grip = centre + inward * 0.004  # the pads a little beyond the bar's front face
+        start = grip - inward * 0.08
+        p, _ = self._eef()
+        yield from self._gripper(GRIPPER_OPEN, 4)
+        yield from self._move(
+            np.array([start[0], start[1], max(p[2], start[2])]), yaw, GRIPPER_OPEN, tol=0.02, tilt=tilt, max_steps=100
+        )
+        yield from self._move(start, yaw, GRIPPER_OPEN, tol=0.01, tilt=tilt)
+        yield from self._move(grip, yaw, GRIPPER_OPEN, speed=self.fine_speed, tol=0.006, tilt=tilt)
+        for _ in range(12):
+            yield self._action(grip, yaw, GRIPPER_CLOSE, self.fine_speed, tilt)
+        end = grip + d * (abs(joint.target - joint.qpos) + 0.02)
+        held = 0
+        for _ in range(120):
+            held = held + 1 if self._goal_true(goal) else 0
+            if held >= 4:
+                break
+            yield self._action(end, yaw, GRIPPER_CLOSE, self.fine_speed, tilt)
+        for _ in range(8):
+            yield self._action(self._eef()[0], yaw, GRIPPER_OPEN, self.fine_speed, tilt)
+        p, _ = self._eef()
+        yield from self._move(
+            p + flat * 0.05 + np.array([0, 0, 0.05]), yaw, GRIPPER_OPEN, tol=0.02, max_steps=30, tilt=tilt
+        )
+        yield from self._level(GRIPPER_OPEN)
+
+    def _level(self, grip: float, max_steps: int = 40) -> Iterator[np.ndarray]:
+        """Back to pointing down (after a tilted primitive), in place; the top-down motions
+        check only their yaw."""
+        p, _ = self._eef()
+        yaw = self._yaw()
+        for _ in range(max_steps):
+            if (hand_rotation(yaw) * self._eef()[1].inv()).magnitude() < 0.08:
+                return
+            yield self._action(p + np.array([0, 0, 0.01]), yaw, grip, self.fine_speed)
 
     def _push_until(
         self, goal: ArticulationGoal, end: np.ndarray, yaw: float, tilt: np.ndarray | None, max_steps: int

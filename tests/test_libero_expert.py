@@ -200,6 +200,21 @@ def test_expert_puts_it_in_and_closes_it(task_id, closing):
 
 
 @pytest.mark.libero
+def test_expert_pulls_a_drawer_open():
+    """LIBERO-Goal task 0 ("open the middle drawer of the cabinet"): a horizontal pinch across the
+    handle bar and a pull along the slide."""
+    env = gym.make("IVLR-LiberoGoal-v0", image_size=32)
+    try:
+        env.reset(options={"task_id": 0, "episode": 0})
+        assert not env.unwrapped.goal_predicates()[0][1]  # the drawer starts shut
+        ok, steps, expert, _ = _solve(env, 0)
+        assert ok, expert.log
+        assert any("open slide" in line for line in expert.log) and steps < 200
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
 def test_expert_runs_in_evaluate_on_libero_long(tmp_path):
     """Long task 0 (two objects into the basket), first init state, through ``evaluate``."""
     env = gym.make("IVLR-LiberoLong-v0", image_size=32)
