@@ -25,11 +25,11 @@ import difflib
 import shlex
 import subprocess
 import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from ivlr_gym.errors import IVLRError
+from ivlr_gym.errors import IVLRError, check_kwargs
 
 
 class StudyError(IVLRError, ValueError):
@@ -132,13 +132,15 @@ class Study:
 
 
 def _known(raw: Any, cls: type, where: str) -> None:
+    """``raw`` is a mapping of ``cls``'s fields (unknown ones named with the nearest known one) that
+    holds every field without a default."""
     if not isinstance(raw, dict):
         raise StudyError(f"{where}: expected a mapping, got {type(raw).__name__}")
-    known = [f.name for f in fields(cls)]
-    for key in raw:
-        if key not in known:
-            close = difflib.get_close_matches(str(key), known, n=1)
-            raise StudyError(f"{where}: unknown field {key!r}" + (f"; did you mean {close[0]!r}?" if close else ""))
-    missing = [f.name for f in fields(cls) if f.name in ("name", "run", "study") and f.name not in raw]
+    try:
+        check_kwargs(cls, raw, where)
+    except ValueError as exc:
+        raise StudyError(str(exc)) from None
+    required = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
+    missing = [name for name in required if name not in raw]
     if missing:
         raise StudyError(f"{where}: missing {missing[0]!r}")

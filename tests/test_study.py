@@ -63,11 +63,11 @@ steps:
 @pytest.mark.parametrize(
     ("text", "match"),
     [
-        ("study: x\nstep: []\n", "unknown field 'step'; did you mean 'steps'"),
+        ("study: x\nstep: []\n", "no setting 'step'. Did you mean 'steps'"),
         ("study: x\nsteps:\n  - name: a\n    run: echo {nope}\n", "uses {nope}, which vars does not define"),
         ("study: x\nsteps: [\n", "not valid YAML"),
         ("study: x\nsteps:\n  - {name: a, run: echo}\n  - {name: a, run: echo}\n", "step names repeat"),
-        ("study: x\nsteps:\n  - {name: a, rnu: echo}\n", "did you mean 'run'"),
+        ("study: x\nsteps:\n  - {name: a, rnu: echo}\n", "no setting 'rnu'. Did you mean 'run'"),
         ("steps:\n  - {name: a, run: echo}\n", "missing 'study'"),
     ],
 )
