@@ -913,12 +913,7 @@ class LiberoExpert(ChunkedPolicy):
         xy_t, surface, narrow = self._target(goal)
         bottom_off = float(cloud[:, 2].min()) - grasp.pos[2]  # object bottom relative to the grip site
         lift_z = max(self._obstacle_top(goal.obj, obj0[:2], xy_t), surface) + self.clearance - bottom_off
-        p, _ = self._eef()
-        yield from self._move(p + np.array([0, 0, 0.03]), grasp.yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
-        yield from self._move(np.array([p[0], p[1], lift_z]), grasp.yaw, GRIPPER_CLOSE, tol=0.02)
-        if self._body_pos(goal.obj)[2] - obj0[2] < 0.02:
-            self._note(f"{goal.obj}: not lifted")
-            yield from self._gripper(GRIPPER_OPEN, 8)
+        if not (yield from self._lift(goal.obj, obj0, grasp.yaw, lift_z)):
             return False
         self._note("lifted")
         # carry: the object's origin over the target, keeping the grasp offset
@@ -1040,11 +1035,7 @@ class LiberoExpert(ChunkedPolicy):
         lift_z = max(
             self._obstacle_top(goal.obj, obj0[:2], staging[:2]) + self.clearance - bottom, staging[2], p[2] + 0.03
         )
-        yield from self._move(p + np.array([0, 0, 0.03]), grasp.yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
-        yield from self._move(np.array([p[0], p[1], lift_z]), grasp.yaw, GRIPPER_CLOSE, tol=0.02)
-        if self._body_pos(goal.obj)[2] - obj0[2] < 0.02:
-            self._note(f"{goal.obj}: not lifted")
-            yield from self._gripper(GRIPPER_OPEN, 8)
+        if not (yield from self._lift(goal.obj, obj0, grasp.yaw, lift_z)):
             return False
         yield from self._move(
             np.array([staging[0], staging[1], lift_z]), yaw_end, GRIPPER_CLOSE, tol=0.015, max_steps=100
@@ -1091,6 +1082,18 @@ class LiberoExpert(ChunkedPolicy):
         yield from self._move(contact, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.008, max_steps=40)
         yield from self._move(end, yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.006, max_steps=60)
         yield from self._gripper(GRIPPER_OPEN, 4)
+
+    def _lift(self, obj: str, obj0: np.ndarray, yaw: float, lift_z: float) -> Iterator[np.ndarray]:
+        """Just grasped ``obj`` (resting at ``obj0``): up 3 cm slowly, then to ``lift_z``; returns
+        whether it came along (if not, the fingers open again)."""
+        p, _ = self._eef()
+        yield from self._move(p + np.array([0, 0, 0.03]), yaw, GRIPPER_CLOSE, speed=self.fine_speed, tol=0.01)
+        yield from self._move(np.array([p[0], p[1], lift_z]), yaw, GRIPPER_CLOSE, tol=0.02)
+        if self._body_pos(obj)[2] - obj0[2] < 0.02:
+            self._note(f"{obj}: not lifted")
+            yield from self._gripper(GRIPPER_OPEN, 8)
+            return False
+        return True
 
     def _hand_local(self) -> tuple[np.ndarray, np.ndarray]:
         """The open hand's collision vertices in the grip-site frame, and the forearm's (link 6)

@@ -152,15 +152,22 @@ def test_expert_solves_libero_object_task_from_first_init_state():
 
 
 @pytest.mark.libero
-def test_expert_turns_on_the_stove():
-    """LIBERO-Goal task 7: grip the knob lever and twist the wrist past the "on" angle."""
+@pytest.mark.parametrize(
+    ("task_id", "primitive", "max_steps"),
+    [(7, "knob grasp", 300), (0, "open slide", 199)],
+    ids=["stove_on", "drawer_open"],
+)
+def test_expert_works_a_fixture(task_id, primitive, max_steps):
+    """LIBERO-Goal task 7: grip the knob lever and twist the wrist past the "on" angle; task 0
+    ("open the middle drawer of the cabinet"): a horizontal pinch across the handle bar and a pull
+    along the slide. The goal starts false (the stove off, the drawer shut)."""
     env = gym.make("IVLR-LiberoGoal-v0", image_size=32)
     try:
-        env.reset(options={"task_id": 7, "episode": 0})
-        assert not env.unwrapped.goal_predicates()[0][1]  # the stove starts off
-        ok, _, expert, _ = _solve(env, 7)
+        env.reset(options={"task_id": task_id, "episode": 0})
+        assert not env.unwrapped.goal_predicates()[0][1]
+        ok, steps, expert, _ = _solve(env, task_id)
         assert ok, expert.log
-        assert any("knob grasp" in line for line in expert.log)
+        assert any(primitive in line for line in expert.log) and steps <= max_steps
     finally:
         env.close()
 
@@ -195,21 +202,6 @@ def test_expert_puts_it_in_and_closes_it(task_id, closing):
         assert info["success"] and terminated, expert.log
         assert inside_while_open > 0  # the object was in before the closing, and that was no success
         assert any(f"{closing[0]} " in line and closing[1] in line for line in expert.log)
-    finally:
-        env.close()
-
-
-@pytest.mark.libero
-def test_expert_pulls_a_drawer_open():
-    """LIBERO-Goal task 0 ("open the middle drawer of the cabinet"): a horizontal pinch across the
-    handle bar and a pull along the slide."""
-    env = gym.make("IVLR-LiberoGoal-v0", image_size=32)
-    try:
-        env.reset(options={"task_id": 0, "episode": 0})
-        assert not env.unwrapped.goal_predicates()[0][1]  # the drawer starts shut
-        ok, steps, expert, _ = _solve(env, 0)
-        assert ok, expert.log
-        assert any("open slide" in line for line in expert.log) and steps < 200
     finally:
         env.close()
 
