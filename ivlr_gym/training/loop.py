@@ -142,12 +142,13 @@ def env_hint(cfg: TrainConfig, episodes) -> dict[str, Any] | None:
     return {"id": ids.pop(), "kwargs": kwargs}
 
 
-def build_dataset(cfg: TrainConfig, model, episodes, progress: bool = True) -> RowDataset:
+def build_dataset(cfg: TrainConfig, model, episodes, progress: bool = True, self_keyframes: bool = True) -> RowDataset:
+    """Rows of ``episodes`` over their cached latents; ``self_keyframes=False``: no action row
+    draws the model's own keyframe samples (the validation rows)."""
     keys = dict.fromkeys(["image", *model.config.observation_keys])
     latents = {k: LatentCache.build(model, cfg.data, episodes, k, progress) for k in keys}
-    return RowDataset(
-        model, episodes, latents, cfg.data, cfg.augment, cfg.seed, self_fraction=cfg.self_keyframes.fraction
-    )
+    fraction = cfg.self_keyframes.fraction if self_keyframes else 0.0
+    return RowDataset(model, episodes, latents, cfg.data, cfg.augment, cfg.seed, self_fraction=fraction)
 
 
 def make_loader(dataset: RowDataset, cfg: TrainConfig) -> tuple[torch.utils.data.DataLoader, EpochSampler]:
@@ -446,9 +447,7 @@ class _Validator:
     MAX_ROWS = 256
 
     def __init__(self, cfg: TrainConfig, model, episodes, train: RowDataset) -> None:
-        keys = dict.fromkeys(["image", *model.config.observation_keys])
-        latents = {k: LatentCache.build(model, cfg.data, episodes, k, progress=False) for k in keys}
-        self.dataset = RowDataset(model, episodes, latents, cfg.data, cfg.augment, cfg.seed)
+        self.dataset = build_dataset(cfg, model, episodes, progress=False, self_keyframes=False)
         self.dataset.aux_mean, self.dataset.aux_std = train.aux_mean, train.aux_std
         self.rows = list(range(min(len(self.dataset), self.MAX_ROWS)))
         self.batch_size = cfg.batch_size
