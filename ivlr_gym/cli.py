@@ -224,11 +224,13 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             args.env, args.out, inits=args.n, tasks=tasks, image_size=args.image_size,
             wrist=not args.no_wrist, workers=args.workers, render=not args.no_render,
             progress=not args.no_progress, init_states=args.libero_init, seed=args.seed,
-            action_noise=args.action_noise,
+            action_noise=args.action_noise, low_poly_meshes=args.low_poly_meshes,
         )  # fmt: skip
         print(report.summary())
         print(report.table())
         return 0
+    if args.low_poly_meshes:
+        raise ValueError("--low-poly-meshes is a LIBERO option (ManiSkill's frames: --exact-housing); leave it out")
     if args.action_noise:
         raise ValueError("--action-noise is a LIBERO option for now (measured there only); leave it out")
     from ivlr_gym.data.collect.collect import collect_maniskill
@@ -391,6 +393,11 @@ def _add_data_commands(sub: Any) -> None:
         "--exact-housing", action="store_true",
         help="ManiSkill: the third-person frames draw the wrist camera's housing exactly, not decimated "
         "(as files collected before the decimated housing; low_poly_housing=False)",
+    )  # fmt: skip
+    co.add_argument(
+        "--low-poly-meshes", action="store_true",
+        help="LIBERO: draw the frames with decimated visual meshes (same physics, ≈ 5x cheaper renders on a "
+        "CPU; evaluate with --env-kwarg low_poly_meshes=true)",
     )  # fmt: skip
     co.add_argument(
         "--after-success", type=int, default=0, metavar="N",

@@ -31,6 +31,11 @@ from the distribution the official states were drawn from. Demonstrations for tr
 these, so that the official states stay held out for the report (``ivlr-gym collect --libero-init
 sampled``).
 
+Meshes (``low_poly_meshes=True``, off by default): the cameras draw decimated copies of the
+visual meshes (:mod:`ivlr_gym.envs.mujoco_meshes`), ≈ 5× faster on a CPU renderer; physics and
+every state are bit-identical, frames differ in shading (≈ 4 of 255 on average at 64 px). Off,
+frames are the official loop's.
+
 Frames: robosuite samples observables on a substep clock inside its step, so a step's
 observation is not quite the state at the step's end. On steps that render, the cameras are
 sampled inside LIBERO's step on that clock with the rest of the observation, as in the official
@@ -135,6 +140,7 @@ class LiberoEnv(SuiteEnv):
         success_rule: str | None = None,
         fixtures: str | None = None,
         init_states: str = "official",
+        low_poly_meshes: bool = False,
     ) -> None:
         if suite not in LIBERO_SUITES:
             raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(LIBERO_SUITES)}")
@@ -153,8 +159,11 @@ class LiberoEnv(SuiteEnv):
                 "init_states='sampled' draws the placement from the episode's seed: use fixtures='seeded' "
                 "(the default for sampled starts); the official fixture sequence belongs to the official states"
             )
+        if not isinstance(low_poly_meshes, bool):
+            raise TypeError(f"low_poly_meshes={low_poly_meshes!r}: pass True or False")
         self.fixtures = fixtures
         self.init_states = init_states
+        self.low_poly_meshes = low_poly_meshes
         self.suite_key = suite
         self.spec_suite = LIBERO_SUITES[suite]
         self.suite = self.spec_suite.title
@@ -213,6 +222,18 @@ class LiberoEnv(SuiteEnv):
         self._fixture_defaults = _fixture_defaults(inner)
         self._index_grasp_geoms()
         self._set_camera_observables(False)
+        if self.low_poly_meshes:
+            self._decimate_meshes()
+
+    def _decimate_meshes(self) -> None:
+        """Draw the decimated visual meshes (:mod:`ivlr_gym.envs.mujoco_meshes`); physics unchanged."""
+        from ivlr_gym.envs.mujoco_meshes import decimate_visual_meshes, upload_meshes
+
+        sim = self._sim.env.sim
+        done = decimate_visual_meshes(sim.model._model)
+        if sim._render_context_offscreen is not None:  # made at construction: send it the new faces
+            upload_meshes(sim.model._model, sim._render_context_offscreen, done.meshes)
+        logger.debug("low-poly meshes: %d -> %d visual triangles", done.faces_before, done.faces_after)
 
     @property
     def backend(self):

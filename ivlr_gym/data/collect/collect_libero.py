@@ -348,6 +348,7 @@ def collect_libero(
     init_states: str = "official",
     seed: int = 0,
     action_noise: float = 0.0,
+    low_poly_meshes: bool = False,
 ) -> LiberoCollectReport:
     """Roll the expert out from official init states (or sampled ones) and store the successful
     episodes.
@@ -367,6 +368,8 @@ def collect_libero(
         seed: base seed of the sampled starts (ignored for official ones).
         action_noise: σ of the DART-style noise on the executed Δposition (:class:`ActionNoise`;
             0: the expert's actions are executed as they are). A file keeps one setting.
+        low_poly_meshes: frames drawn with the decimated visual meshes (the env's option: same
+            physics, ≈ 5× cheaper renders, shading slightly different). A file keeps one setting.
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
@@ -392,6 +395,12 @@ def collect_libero(
                 f"{out_path} holds demos collected with action noise {had}, not {action_noise}; "
                 f"use another --out (or --action-noise {had} to add to it)"
             )
+        drawn = bool(first.metadata.get("low_poly_meshes", False))
+        if render and drawn != bool(low_poly_meshes):
+            raise DemoFormatError(
+                f"{out_path} holds frames drawn with low_poly_meshes={drawn}, not {bool(low_poly_meshes)}; "
+                "use another --out (or the file's setting to add to it)"
+            )
     env = gym.make(env_id, image_size=image_size, init_states=init_states)
     base = env.unwrapped
     sampled_seed = int(seed) if init_states == "sampled" else None
@@ -407,6 +416,7 @@ def collect_libero(
         "image_size": image_size,
         "image_convention": base.image_convention,
         "init_states": init_states,
+        "low_poly_meshes": bool(low_poly_meshes),
     }
     renderer = StateRenderer(env_kwargs, workers) if render else None
     writer = DeferredWriter(out_path, renderer, wrist)
@@ -431,6 +441,7 @@ def collect_libero(
                         "image_size": int(image_size),
                         "wrist": bool(wrist and render),
                         "image_convention": base.image_convention,
+                        "low_poly_meshes": bool(low_poly_meshes and render),
                     }
                 )
                 kept(writer.put(demo, task_id))
