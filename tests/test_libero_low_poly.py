@@ -69,28 +69,39 @@ def test_decimation_refuses_a_fraction_outside_the_unit_interval():
 
 @pytest.mark.libero
 def test_libero_low_poly_meshes_keep_the_physics_and_most_pixels():
-    """LIBERO-Long task 3 (cabinet, wine rack, drawer joints), random actions: every state and
-    proprio reading equal, frames within a few grey levels on average, ≥ 4× fewer triangles."""
+    """LIBERO-Long task 3 (cabinet, wine rack, drawer joints), random actions, an official and a
+    decimated env alive side by side in one process, stepped in turn: every state and proprio
+    reading equal, frames within a few grey levels on average, ≥ 4× fewer triangles; and each env
+    draws its own meshes (robosuite draws in the last env's GL context unless told otherwise)."""
     actions = np.random.default_rng(0).uniform(-1, 1, (12, 7)).astype(np.float32)
-    runs = {}
-    for low in (False, True):
-        env = gym.make("IVLR-LiberoLong-v0", task_id=3, image_size=64, low_poly_meshes=low)
-        obs, _ = env.reset(options={"episode": 2})
-        frames, states = [obs], [env.unwrapped.backend.env.sim.get_state().flatten()]
+    envs = [gym.make("IVLR-LiberoLong-v0", task_id=3, image_size=64, low_poly_meshes=low) for low in (False, True)]
+    try:
+        runs = [([env.reset(options={"episode": 2})[0]], []) for env in envs]
         for a in actions:
-            obs, *_ = env.step(a)
-            frames.append(obs)
-            states.append(env.unwrapped.backend.env.sim.get_state().flatten())
-        model = env.unwrapped.backend.env.sim.model._model
-        runs[low] = frames, states, sum(int(model.mesh_facenum[m]) for m in visual_only_meshes(model))
-        if low:
-            identity = evaluation_identity(env, "IVLR-LiberoLong-v0", RandomPolicy(), EvalConfig())
-        env.close()
-    (full, full_states, full_faces), (low, low_states, low_faces) = runs[False], runs[True]
-    assert all(np.array_equal(a, b) for a, b in zip(full_states, low_states))
-    assert all(np.array_equal(a["state"], b["state"]) for a, b in zip(full, low))
-    for key in ("image", "wrist_image"):
-        diff = np.mean([np.abs(a[key].astype(int) - b[key].astype(int)).mean() for a, b in zip(full, low)])
-        assert 0.1 < diff < 10, (key, diff)  # drawn differently, but the same scene
-    assert low_faces * 4 < full_faces
-    assert identity["env_kwargs"]["low_poly_meshes"] is True  # never resumes into official frames
+            for env, (frames, states) in zip(envs, runs):
+                frames.append(env.step(a)[0])
+                states.append(env.unwrapped.backend.env.sim.get_state().flatten())
+        (full, full_states), (low, low_states) = runs
+        assert all(np.array_equal(a, b) for a, b in zip(full_states, low_states))
+        assert all(np.array_equal(a["state"], b["state"]) for a, b in zip(full, low))
+        for key in ("image", "wrist_image"):
+            diff = np.mean([np.abs(a[key].astype(int) - b[key].astype(int)).mean() for a, b in zip(full, low)])
+            assert 0.1 < diff < 10, (key, diff)  # drawn differently, but the same scene
+        alone = gym.make("IVLR-LiberoLong-v0", task_id=3, image_size=64)
+        try:  # the official env, stepped beside the decimated one, drew what an env alone draws
+            obs = alone.reset(options={"episode": 2})[0]
+            for a in actions:
+                obs = alone.step(a)[0]
+            assert np.array_equal(obs["image"], full[-1]["image"])
+        finally:
+            alone.close()
+        faces = [
+            sum(int(m.mesh_facenum[i]) for i in visual_only_meshes(m))
+            for m in (env.unwrapped.backend.env.sim.model._model for env in envs)
+        ]
+        assert faces[1] * 4 < faces[0]
+        identity = evaluation_identity(envs[1], "IVLR-LiberoLong-v0", RandomPolicy(), EvalConfig())
+        assert identity["env_kwargs"]["low_poly_meshes"] is True  # never resumes into official frames
+    finally:
+        for env in envs:
+            env.close()

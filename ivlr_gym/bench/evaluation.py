@@ -353,6 +353,55 @@ def profile_libero_render(image_size: int = 128, repeats: int = 10) -> dict[str,
     return out
 
 
+def compare_libero_low_poly(image_size: int = 64, pairs: int = 8) -> dict[str, float]:
+    """LIBERO-Long task 0's two cameras drawn with the official meshes and with the decimated
+    ones (``low_poly_meshes=True``), side by side in one env (ABBA pairs; the meshes are swapped
+    and uploaded between the timed draws), the triangles drawn and the frames' mean absolute
+    difference (grey levels of 255)."""
+    import gymnasium as gym
+
+    from ivlr_gym.bench.timing import paired
+    from ivlr_gym.envs.mujoco_meshes import decimate_visual_meshes, upload_meshes, visual_only_meshes
+    from ivlr_gym.registration import register_envs
+
+    register_envs()
+    env = gym.make("IVLR-LiberoLong-v0", task_id=0, image_size=image_size)
+    env.reset(options={"episode": 0})
+    base = env.unwrapped
+    sim = base.backend.env.sim
+    m = sim.model._model
+    fields = ("mesh_face", "mesh_facenormal", "mesh_facetexcoord", "mesh_normal", "mesh_facenum")
+    triangles = lambda: sum(int(m.mesh_facenum[i]) for i in visual_only_meshes(m)) / 1e3  # noqa: E731
+    out = {"image_size": float(image_size), "official_visual_triangles_k": triangles()}
+    official = {f: getattr(m, f).copy() for f in fields}
+    meshes = decimate_visual_meshes(m).meshes
+    low = {f: getattr(m, f).copy() for f in fields}
+    out["low_poly_visual_triangles_k"] = triangles()
+
+    def drawn_with(arrays: dict[str, np.ndarray]) -> Callable[[], float]:
+        def timed() -> float:
+            for f in fields:
+                getattr(m, f)[:] = arrays[f]
+            upload_meshes(m, sim._render_context_offscreen, meshes)
+            return _median_ms(base._render_now, 3) / 1e3
+
+        return timed
+
+    t_official, t_low, ratio = paired(drawn_with(official), drawn_with(low), pairs=pairs)
+    out.update(
+        official_two_cameras_ms=1e3 * t_official, low_poly_two_cameras_ms=1e3 * t_low, low_poly_vs_official_ratio=ratio
+    )
+    frames = []
+    for arrays in (official, low):
+        drawn_with(arrays)()
+        frames.append(base._render_now())
+    for cam in frames[0]:
+        diff = np.abs(frames[0][cam].astype(int) - frames[1][cam].astype(int))
+        out[f"{cam}_mean_abs_difference"] = float(diff.mean())
+    env.close()
+    return out
+
+
 def print_render(rows: list[tuple[str, dict[str, Any]]]) -> None:
     for name, res in rows:
         print(f"{name}:")
@@ -370,6 +419,7 @@ def main(what: str, args: Any) -> int:
         rows = [("ManiSkill PushCube, both cameras, 64 px (median ms)", profile_maniskill_render())]
         if not getattr(args, "skip_libero", False):
             rows.append(("LIBERO-Long task 0, both cameras, 128 px (median ms)", profile_libero_render()))
+            rows.append(("LIBERO-Long task 0, official vs decimated meshes, 64 px", compare_libero_low_poly()))
         print_render(rows)
         return 0
     raise SystemExit(f"unknown benchmark {what!r}")

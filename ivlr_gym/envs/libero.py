@@ -271,6 +271,7 @@ class LiberoEnv(SuiteEnv):
         if not images:
             yield
             return
+        self._make_gl_current()
         self._set_camera_observables(True)
         try:
             yield
@@ -363,6 +364,7 @@ class LiberoEnv(SuiteEnv):
         """Camera frames of the current state; only the cameras' observables are touched, so the
         other observables keep the sampling clock the official loop has."""
         observables = self.backend.env._observables
+        self._make_gl_current()
         frames = {}
         for cam in CAMERAS.values():
             observable = observables[cam]
@@ -373,6 +375,13 @@ class LiberoEnv(SuiteEnv):
             finally:
                 observable.set_enabled(False)
         return frames
+
+    def _make_gl_current(self) -> None:
+        """robosuite draws in whichever GL context is current, which is the last env's made in this
+        process: with two LIBERO envs alive the first would draw with the other's mesh buffers."""
+        context = self.backend.env.sim._render_context_offscreen
+        if context is not None:
+            context.gl_ctx.make_current()
 
     def _orient(self, image: np.ndarray) -> np.ndarray:
         """MuJoCo's raw rows → ``image_convention`` (:mod:`ivlr_gym.images`)."""
