@@ -10,7 +10,9 @@ vars:
   demos: demos/libero_long_suite/libero10_64.hdf5
   runs: runs/libero_long_suite
   config: studies/libero_long_suite/train.yaml
-  official: --env IVLR-LiberoLong-v0 --episodes 10 --workers 2 --no-progress
+  # official init states, budgets and success; frames drawn with the decimated meshes the demos
+  # were drawn with (same physics, ≈ 5x cheaper renders; eval-full-official-meshes checks the gap)
+  official: --env IVLR-LiberoLong-v0 --episodes 10 --workers 2 --no-progress --env-kwarg low_poly_meshes=true
   ivlr: --policy-kwarg n_action_steps=4
 steps:
   # the expert's ceiling: official init states 0-9 and 10 sampled starts (eval seed 7) of every task
@@ -44,12 +46,15 @@ steps:
   # the controls, on seed 0 of full: the oracle trace (3 states a task), another task's trace,
   # keyframes removed, the empty trace; random as the floor
   - name: eval-full-oracle
-    run: ivlr-gym eval --checkpoint {runs}/full/seed0 --env IVLR-LiberoLong-v0 --episodes 3 --workers 2 --no-progress {ivlr} --trace oracle --out {runs}/eval/full_oracle
+    run: ivlr-gym eval --checkpoint {runs}/full/seed0 {official} --episodes 3 {ivlr} --trace oracle --out {runs}/eval/full_oracle
   - name: eval-full-foreign
     run: ivlr-gym eval --checkpoint {runs}/full/seed0 {official} {ivlr} --stress foreign_trace --out {runs}/eval/full_foreign
   - name: eval-full-no-keyframes
     run: ivlr-gym eval --checkpoint {runs}/full/seed0 {official} {ivlr} --stress trace_mask:rate=1,mode=visual --out {runs}/eval/full_no_keyframes
   - name: eval-full-empty
     run: ivlr-gym eval --checkpoint {runs}/full/seed0 {official} {ivlr} --stress trace_mask:rate=1,mode=stages --out {runs}/eval/full_empty
+  - name: eval-full-official-meshes
+    run: ivlr-gym eval --checkpoint {runs}/full/seed0 --env IVLR-LiberoLong-v0 --episodes 10 --workers 2 --no-progress {ivlr} --out {runs}/eval/full_official_meshes
+  # random acts blind: its row is the official loop's, frames and all
   - name: eval-random
-    run: ivlr-gym eval --policy random {official} --out {runs}/eval/random
+    run: ivlr-gym eval --policy random --env IVLR-LiberoLong-v0 --episodes 10 --workers 2 --no-progress --out {runs}/eval/random
