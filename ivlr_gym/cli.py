@@ -151,6 +151,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             env_kwargs=env_kwargs,
             stress=args.stress,
             trace_source=args.trace,
+            backend=args.backend,
+            ray_address=args.ray_address,
         )
         results.append(result)
         print(result.table())
@@ -533,7 +535,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--tasks", default=None, help="comma-separated task ids (default: all)")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", default=None, help="result folder (resumes when it exists)")
-    ev.add_argument("--workers", type=int, default=1, help="simulator processes")
+    ev.add_argument("--workers", type=int, default=1, help="simulator processes (Ray actors with --backend ray)")
+    ev.add_argument(
+        "--backend", choices=("local", "ray"), default="local",
+        help="local: this machine's processes; ray: Ray actors, one env each (pip install 'ivlr-gym[distributed]')",
+    )  # fmt: skip
+    ev.add_argument("--ray-address", default=None, help="with --backend ray: the cluster to join (default: local Ray)")
     ev.add_argument("--shard", default=None, help="i/n: run every n-th episode from i")
     ev.add_argument("--video", action="store_true", help="write an mp4 per episode")
     ev.add_argument("--storyboard", action="store_true", help="write each episode's trace PNG")

@@ -46,5 +46,5 @@ echo "[setup] building $VENV"
 "$VENV/bin/python" -m pip install -q --upgrade "pip>=24"
 # The CPU wheel lies on this disk; a plain 'torch' requirement would pull a multi-GB CUDA build.
 "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-"$VENV/bin/python" -m pip install -q -e ".[all,test]"
+"$VENV/bin/python" -m pip install -q -e ".[all,distributed,test]"
 echo "$want" > "$stamp"

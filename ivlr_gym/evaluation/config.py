@@ -36,6 +36,8 @@ class StressTest(Protocol):
 
 
 ON_ERROR = ("raise", "record")
+BACKENDS = ("local", "ray")
+"""``EvalConfig.backend`` values: this machine's process pool, or Ray actors (``[distributed]``)."""
 TRACE_SOURCES = ("self", "oracle", "self+oracle")
 """``EvalConfig.trace_source`` values (see the field's docstring)."""
 
@@ -78,6 +80,14 @@ class EvalConfig:
     ``oracle`` (the scripted expert's pseudo-trace of the same episode: a ceiling, see
     :mod:`ivlr_gym.evaluation.oracle`) or ``self+oracle`` (its own, with the oracle trace built
     beside it for trace fidelity and the storyboard)."""
+    backend: str = "local"
+    """Where the episodes run (:data:`BACKENDS`): ``local`` (this process, or ``workers``
+    processes of this machine) or ``ray`` (``workers`` Ray actors, each holding one env, on a
+    local Ray or the cluster at ``ray_address``). Records and folders are the same either way:
+    a folder one backend began, the other resumes."""
+    ray_address: str | None = None
+    """With ``backend="ray"``: the cluster to join (``"auto"``, ``"ray://host:10001"``, ...);
+    None starts a local Ray for the evaluation and stops it afterwards."""
 
     def __post_init__(self) -> None:
         for name, value in self._normalised().items():
@@ -92,6 +102,10 @@ class EvalConfig:
             raise ValueError(f"on_error must be 'raise' or 'record', got {self.on_error!r}")
         if self.episode_timeout is not None and not self.episode_timeout > 0:
             raise ValueError(f"episode_timeout must be > 0 seconds, got {self.episode_timeout}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {self.backend!r}")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ValueError(f"ray_address={self.ray_address!r} is for backend='ray'; add backend='ray' (--backend)")
         if self.trace_source not in TRACE_SOURCES:
             close = difflib.get_close_matches(str(self.trace_source), TRACE_SOURCES, n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""

@@ -178,7 +178,7 @@ def _frame(obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
-def _failed_record(env_id: str, suite: str, task_names: list[str], spec: EpisodeSpec, error: str) -> EpisodeRecord:
+def failed_record(env_id: str, suite: str, task_names: list[str], spec: EpisodeSpec, error: str) -> EpisodeRecord:
     return EpisodeRecord(
         env_id=env_id,
         suite=suite,
@@ -436,7 +436,7 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
         bar.set_postfix(success=f"{sum(r.success for r in records) / len(records):.2f}")
 
     try:
-        if todo and cfg.workers == 1 and cfg.episode_timeout is None:
+        if todo and cfg.workers == 1 and cfg.episode_timeout is None and cfg.backend == "local":
             _run_in_process(env, policy, todo, cfg, env_id, finish)
         elif todo:
             if env.spec is None:
@@ -446,7 +446,12 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
                 )
             hook = find_trace_hook(env)
             rebind = hook is not None and hook.trace_generator is policy
-            WorkerPool(env_id, env.spec, policy, rebind, todo, cfg, base, finish).run()
+            if cfg.backend == "ray":
+                from ivlr_gym.evaluation.ray_pool import RayPool
+
+                RayPool(env_id, env.spec, policy, rebind, todo, cfg, base, finish).run()
+            else:
+                WorkerPool(env_id, env.spec, policy, rebind, todo, cfg, base, finish).run()
     finally:
         bar.close()
     return EvalResult(records, policy_name(policy))
@@ -469,13 +474,13 @@ def _run_in_process(
             except Exception as exc:
                 if cfg.on_error == "raise":
                     raise
-                rec = _failed_record(env_id, base.suite, base.task_names, spec, _describe(exc))
+                rec = failed_record(env_id, base.suite, base.task_names, spec, describe_exception(exc))
             finish(rec)
     finally:
         release_oracle(env)  # the expert's env is ours; the evaluated env is the caller's
 
 
-def _describe(exc: BaseException) -> str:
+def describe_exception(exc: BaseException) -> str:
     return "".join(traceback.format_exception_only(type(exc), exc)).strip()
 
 
@@ -484,24 +489,39 @@ DIE_AFTER_REPORT_ENV = "IVLR_EVAL_TEST_DIE_AFTER_REPORT"
 """Tests only: a worker exits right after reporting the episode with this index."""
 
 
+def build_worker_env(payload: bytes, rebind: bool) -> tuple[gym.Env, Any, EvalConfig]:
+    """The env, policy and config a worker runs episodes with, from the pickled (env spec,
+    policy, config): the env rebuilt from its full spec (kwargs, TimeLimit and wrappers
+    included), prepared as in this process and warmed up; with ``rebind`` the policy is the
+    env's trace generator, so the copy in the spec is replaced by it."""
+    from ivlr_gym.registration import register_envs
+
+    register_envs()  # the ids, in this fresh interpreter
+    env_spec, policy, config = pickle.loads(payload)
+    env = gym.make(env_spec)
+    if rebind:
+        find_trace_hook(env).trace_generator = policy
+    env = prepare_env(env, policy, config.stress, config.trace_source)
+    getattr(env.unwrapped, "warm_up", lambda: None)()  # simulator start-up is not an episode's time
+    return env, policy, config
+
+
+def fatal_worker_error(message: str, tb: str) -> "EvaluationError":
+    """A worker could not build its env: the same failure would repeat in every worker."""
+    return EvaluationError(
+        f"a worker could not build the env from env.spec ({message}). Make the env with "
+        f"gym.make(id, ...) (a hand-applied TraceWrapper cannot be rebuilt: pass "
+        f"trace_generator= to gym.make, or let evaluate() attach the policy's).\n{tb}"
+    )
+
+
 def _worker_main(env_id: str, payload: bytes, rebind: bool, tasks: Any, results: Any) -> None:
-    """One simulator per process: rebuild the env from its full spec (kwargs, TimeLimit and
-    wrappers included), then run the episodes sent on ``tasks``. ``payload`` is the pickled
-    (env spec, policy, config); with ``rebind`` the policy is the env's trace generator, so the
-    copy in the spec is replaced by it."""
+    """One simulator per process (:func:`build_worker_env`), running the episodes sent on
+    ``tasks``."""
     try:
-        from ivlr_gym.registration import register_envs
-
-        register_envs()  # the ids, in this fresh interpreter
-        env_spec, policy, config = pickle.loads(payload)
-
-        env = gym.make(env_spec)
-        if rebind:
-            find_trace_hook(env).trace_generator = policy
-        env = prepare_env(env, policy, config.stress, config.trace_source)
-        getattr(env.unwrapped, "warm_up", lambda: None)()  # simulator start-up is not an episode's time
+        env, policy, config = build_worker_env(payload, rebind)
     except Exception as exc:  # the same failure would repeat in every worker: stop the run
-        results.put(("fatal", (_describe(exc), traceback.format_exc())))
+        results.put(("fatal", (describe_exception(exc), traceback.format_exc())))
         return
     while True:
         spec = tasks.get()
@@ -512,7 +532,7 @@ def _worker_main(env_id: str, payload: bytes, rebind: bool, tasks: Any, results:
             rec = run_episode(env, policy, spec, config, env_id)
             results.put(("ok", (asdict(spec), asdict(rec))))
         except Exception as exc:
-            results.put(("error", (asdict(spec), _describe(exc), traceback.format_exc())))
+            results.put(("error", (asdict(spec), describe_exception(exc), traceback.format_exc())))
         if os.environ.get(DIE_AFTER_REPORT_ENV) == str(spec.episode):  # test hook: die right after reporting
             results.close()
             results.join_thread()
@@ -592,18 +612,13 @@ class WorkerPool:
 
     def fail(self, wid: int, error: str) -> None:
         slot = self.slots[wid]
-        self.finish(_failed_record(self.env_id, self.base.suite, self.base.task_names, slot.spec, error))
+        self.finish(failed_record(self.env_id, self.base.suite, self.base.task_names, slot.spec, error))
         slot.spec = None
 
     # ---- messages -----------------------------------------------------------------------------
     def handle(self, kind: str, payload: Any) -> None:
         if kind == "fatal":
-            message, tb = payload
-            raise EvaluationError(
-                f"a worker could not build the env from env.spec ({message}). Make the env with "
-                f"gym.make(id, ...) (a hand-applied TraceWrapper cannot be rebuilt: pass "
-                f"trace_generator= to gym.make, or let evaluate() attach the policy's).\n{tb}"
-            )
+            raise fatal_worker_error(*payload)
         spec_dict = payload[0]
         wid = self.holder(spec_dict)
         if wid is None:  # already recorded (its worker was declared dead or timed out)
@@ -618,7 +633,7 @@ class WorkerPool:
             raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{payload[2]}")
         else:
             self.finish(
-                _failed_record(self.env_id, self.base.suite, self.base.task_names, EpisodeSpec(**spec_dict), payload[1])
+                failed_record(self.env_id, self.base.suite, self.base.task_names, EpisodeSpec(**spec_dict), payload[1])
             )
         slot.spec = None
         self.assign(wid)
