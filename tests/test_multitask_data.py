@@ -49,3 +49,24 @@ def test_a_trace_made_for_another_instruction_is_refused(suite_file, tmp_path):
     swapped.write_text("".join(json.dumps(line) + "\n" for line in lines))
     with pytest.raises(DataError, match="was made for"):
         load_episodes(DataConfig(demos=str(suite_file), traces=str(swapped)))
+
+
+def test_rollout_workers_play_the_same_demos_in_the_same_order(suite_file, tmp_path):
+    """Two rollout processes (states only, no frames) give the demos of one process, in its order."""
+    import numpy as np
+
+    from ivlr_gym.data.io.demo import demo_ids
+
+    path = tmp_path / "parallel.hdf5"
+    report = collect_libero("IVLR-LiberoLong-v0", path, inits=1, tasks=list(TASKS), image_size=32, render=False,
+                            rollout_workers=2, progress=False, init_states="sampled", seed=3)  # fmt: skip
+    assert report.written == ["task0_seed3_0", "task3_seed3_0"] and demo_ids(path) == demo_ids(suite_file)
+    ours = {d.demo_id: d for d in read_demos(path, keys=["ee_states"])}
+    for demo in read_demos(suite_file, keys=["ee_states"]):
+        assert np.array_equal(ours[demo.demo_id].states, demo.states)
+        assert np.array_equal(ours[demo.demo_id].actions, demo.actions)
+    with pytest.raises(ValueError, match="not an instance"):
+        from policies.libero_expert import LiberoExpert
+
+        collect_libero("IVLR-LiberoLong-v0", tmp_path / "x.hdf5", inits=1, tasks=[0], render=False,
+                       rollout_workers=2, expert=LiberoExpert(), progress=False)  # fmt: skip

@@ -24,8 +24,7 @@ from typing import Any, Callable
 
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv
 from ivlr_gym.evaluation.config import EvalConfig
-from ivlr_gym.evaluation.results import EpisodeRecord
-from ivlr_gym.evaluation.runner import (
+from ivlr_gym.evaluation.episode import (
     EvaluationError,
     build_worker_env,
     describe_exception,
@@ -33,6 +32,7 @@ from ivlr_gym.evaluation.runner import (
     fatal_worker_error,
     run_episode,
 )
+from ivlr_gym.evaluation.results import EpisodeRecord
 
 ATTEMPTS = 2
 """Runs an episode gets when its actor dies under it: the first and one retry."""

@@ -317,6 +317,47 @@ class DeferredWriter:
         return demo.demo_id
 
 
+# ---- rollouts in worker processes ------------------------------------------------------------
+_ROLLOUT: Any = None
+
+
+def _rollout_init(spec: tuple[str, dict[str, Any], Any]) -> None:
+    global _ROLLOUT
+    import gymnasium as gym
+
+    from ivlr_gym.registration import register_envs
+
+    register_envs()
+    env_id, kwargs, expert = spec
+    env = gym.make(env_id, **kwargs)
+    expert = make_expert("libero", expert)
+    expert.bind(env)
+    _ROLLOUT = (env, expert)
+
+
+def _rollout(job: tuple[int, int, int | None, float]) -> tuple[Demo, bool]:
+    env, expert = _ROLLOUT
+    task_id, init, sampled_seed, action_noise = job
+    return record_episode(env, expert, task_id, init, sampled_seed=sampled_seed, action_noise=action_noise)
+
+
+class RolloutPool:
+    """Worker processes, each with its own env and expert, playing episodes camera-free."""
+
+    def __init__(self, spec: tuple[str, dict[str, Any], Any], workers: int) -> None:
+        self.pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_rollout_init, initargs=(spec,)
+        )
+
+    def play(self, todo: Sequence[tuple[int, int]], sampled_seed: int | None, action_noise: float):
+        """(demo, solved) of every (task, init) of ``todo``, in its order, as they come."""
+        jobs = [(int(t), int(i), sampled_seed, float(action_noise)) for t, i in todo]
+        return self.pool.map(_rollout, jobs)
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
 # ---- collection -----------------------------------------------------------------------------
 @dataclass
 class LiberoCollectReport(CollectReport):
@@ -349,6 +390,7 @@ def collect_libero(
     seed: int = 0,
     action_noise: float = 0.0,
     low_poly_meshes: bool = False,
+    rollout_workers: int = 1,
 ) -> LiberoCollectReport:
     """Roll the expert out from official init states (or sampled ones) and store the successful
     episodes.
@@ -370,6 +412,10 @@ def collect_libero(
             0: the expert's actions are executed as they are). A file keeps one setting.
         low_poly_meshes: frames drawn with the decimated visual meshes (the env's option: same
             physics, ≈ 5× cheaper renders, shading slightly different). A file keeps one setting.
+        rollout_workers: processes that play the expert's episodes side by side (each its own env
+            and expert; > 1 needs an expert given as None, a class or a string). The demos are
+            those of one process, written in the same order: every episode is a function of
+            its seeds. With cheap renders the expert's physics is a collection's cost.
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
@@ -382,6 +428,13 @@ def collect_libero(
         raise ValueError(
             f"collect_libero needs a harness LIBERO env id like 'IVLR-LiberoLong-v0', got {env_id!r}; "
             "list them with `ivlr-gym list-envs`"
+        )
+    if isinstance(rollout_workers, bool) or not isinstance(rollout_workers, int) or rollout_workers < 1:
+        raise ValueError(f"rollout_workers={rollout_workers!r}: give 1 (this process) or more")
+    if rollout_workers > 1 and expert is not None and not isinstance(expert, (str, type)):
+        raise ValueError(
+            "rollout_workers > 1 rebuilds the expert in each worker: give it as a class or a "
+            "'module:Class' string, not an instance"
         )
     out_path = Path(out_path)
     present = set(demo_ids(out_path)) if out_path.exists() else set()
@@ -401,7 +454,8 @@ def collect_libero(
                 f"{out_path} holds frames drawn with low_poly_meshes={drawn}, not {bool(low_poly_meshes)}; "
                 "use another --out (or the file's setting to add to it)"
             )
-    env = gym.make(env_id, image_size=image_size, init_states=init_states)
+    play_kwargs = {"image_size": image_size, "init_states": init_states, "low_poly_meshes": bool(low_poly_meshes)}
+    env = gym.make(env_id, **play_kwargs)
     base = env.unwrapped
     sampled_seed = int(seed) if init_states == "sampled" else None
     task_list = list(tasks) if tasks is not None else base.task_ids()
@@ -409,6 +463,10 @@ def collect_libero(
     todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i, sampled_seed) not in present]
     report = LiberoCollectReport(env_id=env_id, out_path=str(out_path))
     report.skipped = sorted(present)
+    rollouts = None
+    if rollout_workers > 1 and todo:
+        spec = (env_id, play_kwargs, expert)
+        rollouts = RolloutPool(spec, rollout_workers)
     expert = make_expert("libero", expert)
     expert.bind(env)
     env_kwargs = {
@@ -428,8 +486,13 @@ def collect_libero(
 
     bar = tqdm(total=len(todo), disable=not progress, desc=f"collect {env_id}")
     try:
-        for task_id, init in todo:
-            demo, ok = record_episode(env, expert, task_id, init, sampled_seed=sampled_seed, action_noise=action_noise)
+        if rollouts is None:
+            played = (
+                record_episode(env, expert, t, i, sampled_seed=sampled_seed, action_noise=action_noise) for t, i in todo
+            )
+        else:
+            played = rollouts.play(todo, sampled_seed, action_noise)
+        for (task_id, init), (demo, ok) in zip(todo, played):
             report.attempts += 1
             report.steps += demo.num_steps
             stat = report.per_task.setdefault(int(task_id), [0, 0])
@@ -460,6 +523,8 @@ def collect_libero(
         bar.close()
         if renderer is not None:
             renderer.close()
+        if rollouts is not None:
+            rollouts.close()
         env.close()
     report.seconds = time.perf_counter() - t0
     return report
