@@ -227,7 +227,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             wrist=not args.no_wrist, workers=args.workers, render=not args.no_render,
             progress=not args.no_progress, init_states=args.libero_init, seed=args.seed,
             action_noise=args.action_noise, low_poly_meshes=args.low_poly_meshes,
-            rollout_workers=args.rollout_workers,
+            rollout_workers=args.rollout_workers, retry_failed=args.retry_failed,
         )  # fmt: skip
         print(report.summary())
         print(report.table())
@@ -412,6 +412,10 @@ def _add_data_commands(sub: Any) -> None:
     co.add_argument("--no-progress", action="store_true")
     co.add_argument("--tasks", default=None, help="LIBERO: comma-separated task ids (default all)")
     co.add_argument("--workers", type=int, default=2, help="LIBERO: render processes")
+    co.add_argument(
+        "--retry-failed", action="store_true",
+        help="LIBERO: play again the starts the expert failed before (<out>.failed.json; by default skipped)",
+    )  # fmt: skip
     co.add_argument(
         "--rollout-workers", type=int, default=1,
         help="LIBERO: processes playing the expert side by side (the same demos, in the same order)",

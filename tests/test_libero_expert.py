@@ -309,3 +309,37 @@ def test_collect_renders_stored_states_like_live_frames_and_resumes(tmp_path):
     captions = " | ".join(s["caption"] for s in line["stages"])
     assert len(line["stages"]) >= 2, line
     assert "alphabet soup" in captions and "basket" in captions, captions
+
+
+class StandStill:
+    """An "expert" that never moves: every episode it plays fails, after the whole step budget."""
+
+    def bind(self, env):
+        pass
+
+    def reset(self, seed=None):
+        pass
+
+    def act(self, obs):
+        return np.array([0, 0, 0, 0, 0, 0, -1], np.float32)
+
+
+@pytest.mark.libero
+def test_a_start_the_expert_failed_is_not_played_again(tmp_path):
+    """A failure repeats (an episode is a function of its seeds): a rerun skips it, as the
+    failure log beside the file says, unless asked to retry."""
+    out = tmp_path / "goal.hdf5"
+    kwargs = dict(inits=1, tasks=[0], image_size=32, workers=1, expert=StandStill, progress=False)
+    first = collect_libero("IVLR-LiberoSpatial-v0", out, **kwargs)
+    assert first.failed == ["task0_init0"] and first.attempts == 1 and not out.exists()
+    log = json.loads((tmp_path / "goal.hdf5.failed.json").read_text())
+    assert log == {"expert": "StandStill", "action_noise": 0.0, "ids": ["task0_init0"]}
+    again = collect_libero("IVLR-LiberoSpatial-v0", out, **kwargs)
+    assert again.attempts == 0 and again.known_failures == ["task0_init0"] and "failed before" in again.summary()
+    retried = collect_libero("IVLR-LiberoSpatial-v0", out, retry_failed=True, **kwargs)
+    assert retried.attempts == 1 and retried.failed == ["task0_init0"]
+    from ivlr_gym.data.collect.collect_libero import FailureLog
+
+    assert FailureLog(out, "StandStill", 0.0).ids == {"task0_init0"}
+    assert FailureLog(out, "LiberoExpert", 0.0).ids == set()  # another expert's failures are not its own
+    assert FailureLog(out, "StandStill", 0.2).ids == set()  # nor those under another action noise

@@ -25,7 +25,9 @@ already holds and demos of every task of a suite can share one file.
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
+import os
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -317,6 +319,15 @@ class DeferredWriter:
         return demo.demo_id
 
 
+def _expert_name(expert: Any) -> str:
+    """The expert as the failure log names it: its class (or entry-point string)."""
+    if expert is None:
+        return COLLECTOR
+    if isinstance(expert, str):
+        return expert.rpartition(":")[2]
+    return expert.__name__ if isinstance(expert, type) else type(expert).__name__
+
+
 # ---- rollouts in worker processes ------------------------------------------------------------
 _ROLLOUT: Any = None
 
@@ -358,6 +369,30 @@ class RolloutPool:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+class FailureLog:
+    """The starts the expert failed, beside the demo file (``<file>.failed.json``), so that a
+    rerun does not play them again: an episode is a function of its seeds, so a failure repeats
+    (a failing LIBERO episode runs its whole step budget). Kept per expert and action noise."""
+
+    def __init__(self, out_path: Path, expert: str, action_noise: float) -> None:
+        self.path = out_path.with_name(out_path.name + ".failed.json")
+        self.key = {"expert": expert, "action_noise": float(action_noise)}
+        self.ids: set[str] = set()
+        if self.path.is_file():
+            try:
+                saved = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                saved = {}  # unreadable: the failures are played again, nothing else is lost
+            if {k: saved.get(k) for k in self.key} == self.key:
+                self.ids = set(saved.get("ids", []))
+
+    def add(self, demo_id: str) -> None:
+        self.ids.add(demo_id)
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({**self.key, "ids": sorted(self.ids)}, indent=1) + "\n")
+        os.replace(tmp, self.path)  # atomic: a kill never leaves half a log
+
+
 # ---- collection -----------------------------------------------------------------------------
 @dataclass
 class LiberoCollectReport(CollectReport):
@@ -367,6 +402,14 @@ class LiberoCollectReport(CollectReport):
     """task id → [successes, rollouts] of this call."""
     failed: list[str] = field(default_factory=list)
     """Ids (``task<t>_init<i>``) of the rollouts the expert did not solve (not stored)."""
+    known_failures: list[str] = field(default_factory=list)
+    """Ids not played again: the expert failed them in an earlier call (:class:`FailureLog`)."""
+
+    def summary(self) -> str:
+        text = super().summary()
+        if self.known_failures:
+            text += f"; {len(self.known_failures)} starts the expert failed before skipped (--retry-failed)"
+        return text
 
     def table(self) -> str:
         rows = ["| Task | Expert success | Rollouts |", "|---|---|---|"]
@@ -391,6 +434,7 @@ def collect_libero(
     action_noise: float = 0.0,
     low_poly_meshes: bool = False,
     rollout_workers: int = 1,
+    retry_failed: bool = False,
 ) -> LiberoCollectReport:
     """Roll the expert out from official init states (or sampled ones) and store the successful
     episodes.
@@ -416,6 +460,8 @@ def collect_libero(
             and expert; > 1 needs an expert given as None, a class or a string). The demos are
             those of one process, written in the same order: every episode is a function of
             its seeds. With cheap renders the expert's physics is a collection's cost.
+        retry_failed: play again the starts an earlier call's expert failed (by default they are
+            skipped: :class:`FailureLog`; retry after changing the expert).
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
@@ -460,9 +506,12 @@ def collect_libero(
     sampled_seed = int(seed) if init_states == "sampled" else None
     task_list = list(tasks) if tasks is not None else base.task_ids()
     init_list = list(range(inits)) if isinstance(inits, int) else [int(i) for i in inits]
-    todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i, sampled_seed) not in present]
+    failures = FailureLog(out_path, _expert_name(expert), action_noise)
+    known = set() if retry_failed else failures.ids
+    todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i, sampled_seed) not in present | known]
     report = LiberoCollectReport(env_id=env_id, out_path=str(out_path))
     report.skipped = sorted(present)
+    report.known_failures = sorted(known & {libero_demo_id(t, i, sampled_seed) for t in task_list for i in init_list})
     rollouts = None
     if rollout_workers > 1 and todo:
         spec = (env_id, play_kwargs, expert)
@@ -510,6 +559,7 @@ def collect_libero(
                 kept(writer.put(demo, task_id))
             else:
                 report.failed.append(libero_demo_id(task_id, init, sampled_seed))
+                failures.add(report.failed[-1])
             bar.update(1)
             bar.set_postfix(kept=len(report.written) + writer.waiting, failed=len(report.failed))
         kept(writer.flush())
