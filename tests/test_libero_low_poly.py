@@ -105,3 +105,21 @@ def test_libero_low_poly_meshes_keep_the_physics_and_most_pixels():
     finally:
         for env in envs:
             env.close()
+
+
+def test_a_model_trained_on_decimated_frames_is_evaluated_on_them():
+    """The checkpoint's env hint (what `ivlr-gym eval --checkpoint` makes by default) asks for
+    the meshes the demos' frames were drawn with, only when every demo was drawn so."""
+    from ivlr_gym.training.config import TrainConfig
+    from ivlr_gym.training.data import Episode
+    from ivlr_gym.training.loop import env_hint
+
+    def episodes(*low):
+        z = np.zeros((3, 7), np.float32)
+        env = "IVLR-LiberoLong-v0"
+        return [Episode(f"d{i}", "x", z, z, "upright", env, 64, low_poly_meshes=v) for i, v in enumerate(low)]
+
+    cfg = TrainConfig()
+    assert env_hint(cfg, episodes(True, True))["kwargs"] == {"image_size": 64, "image_convention": "upright",
+                                                            "low_poly_meshes": True}  # fmt: skip
+    assert "low_poly_meshes" not in env_hint(cfg, episodes(True, False))["kwargs"]

@@ -98,6 +98,8 @@ class Episode:
     env_id: str = ""
     image_size: int | None = None
     """Frame size the collector rendered at, when it recorded one."""
+    low_poly_meshes: bool = False
+    """Whether the frames were drawn with LIBERO's decimated visual meshes (the demo's metadata)."""
     captions: list[str] = field(default_factory=list)
     keyframes: list[int | None] = field(default_factory=list)
     """Frame index of each stage's keyframe in the third-person camera (None: none)."""
@@ -154,6 +156,7 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
             image_convention_of(demo),
             demo.env_id,
             int(size) if size is not None else None,
+            low_poly_meshes=bool(demo.metadata.get("low_poly_meshes", False)),
             aux=aux_targets(demo, cfg) if cfg.aux_targets else None,
         )
         line = traces.get(demo.demo_id, {})

@@ -125,7 +125,8 @@ def warm_start(model, config, episodes, init: str) -> dict[str, Any]:
 
 def env_hint(cfg: TrainConfig, episodes) -> dict[str, Any] | None:
     """The env the model is trained for: the evaluation env of the config, else the harness env
-    the demos were collected in (at the frame size they were rendered at)."""
+    the demos were collected in (at the frame size they were rendered at, with the meshes they
+    were drawn with)."""
     from ivlr_gym.registration import ENV_IDS
 
     if cfg.eval.env:
@@ -139,6 +140,8 @@ def env_hint(cfg: TrainConfig, episodes) -> dict[str, Any] | None:
         kwargs["image_size"] = sizes.pop()
     if next(iter(ids)).startswith("IVLR-Libero"):
         kwargs["image_convention"] = cfg.data.image_convention
+        if all(e.low_poly_meshes for e in episodes):  # evaluated on the frames it learnt from
+            kwargs["low_poly_meshes"] = True
     return {"id": ids.pop(), "kwargs": kwargs}
 
 
