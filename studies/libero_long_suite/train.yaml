@@ -3,13 +3,13 @@
 # collect.sh) with task 0's recipe: both cameras, self-generated keyframes, 4 actions executed per
 # decode at evaluation. Three demos of every task are held out (data.val_demos_per_task): their
 # losses in val.jsonl say whether `tiny` is big enough for ten tasks. The variant is set per arm
-# in study.yaml (--set model.variant=...). A round is 1,200 steps (≈ 2 s a step on one core, so a
-# round of two variants side by side fits a session); the next round continues from its last
-# checkpoint (model.init), as task 0's rounds did.
+# in study.yaml (--set model.variant=...). A round is 1,000 steps (full ≈ 16 steps a minute
+# beside no_trace's ≈ 43 here, after ≈ 25 minutes of codec fit and latents); the next round
+# continues from its last checkpoint (model.init), as task 0's rounds did.
 out_dir: runs/libero_long_suite/full
 seed: 0
 batch_size: 32
-max_steps: 1200
+max_steps: 1000
 save_every: 200
 log_every: 10
 data:
@@ -35,7 +35,7 @@ eval:
   env: null          # evaluated apart on the official init states (study.yaml's eval steps)
   select: last
 threads: 1           # two runs share the two cores
-self_keyframes:     # task 0's timing scaled to the round: from 42 % of it, every 25 %
+self_keyframes:     # from half the round, refreshed every 300 steps (task 0's rounds, scaled)
   fraction: 0.5
   start: 500
   every: 300
