@@ -9,7 +9,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
@@ -175,6 +175,37 @@ def build_worker_env(payload: bytes, rebind: bool) -> tuple[gym.Env, Any, EvalCo
     env = prepare_env(env, policy, config.stress, config.trace_source)
     getattr(env.unwrapped, "warm_up", lambda: None)()  # simulator start-up is not an episode's time
     return env, policy, config
+
+
+class EpisodePool:
+    """What a pool of worker processes (:class:`~ivlr_gym.evaluation.runner.WorkerPool`) and one
+    of Ray actors (:class:`~ivlr_gym.evaluation.ray_pool.RayPool`) share: the pickled payload
+    every worker rebuilds its env from (:func:`build_worker_env`), how many workers the episodes
+    need, and how a failed episode is recorded (through ``finish``, which writes every record).
+    Subclasses take the same arguments and add their own state after ``super().__init__``."""
+
+    def __init__(
+        self,
+        env_id: str,
+        env_spec: Any,
+        policy: Any,
+        rebind: bool,
+        todo: list[EpisodeSpec],
+        config: EvalConfig,
+        base: SuiteEnv,
+        finish: Callable[[EpisodeRecord], None],
+    ) -> None:
+        self.env_id, self.rebind, self.config, self.base, self.finish = env_id, rebind, config, base, finish
+        # plain pickle bytes, made once: multiprocessing's pickler would hand torch tensors over as
+        # shared file descriptors, which a spawned worker fails to map ("unable to resize file");
+        # the config travels here too, for a generator among its env_kwargs
+        self.payload = pickle.dumps((env_spec, policy, config))
+        self.todo = list(todo)
+        """The episodes to run, in order."""
+        self.workers = min(config.workers, len(todo))
+
+    def record_failed(self, spec: EpisodeSpec, error: str) -> None:
+        self.finish(failed_record(self.env_id, self.base.suite, self.base.task_names, spec, error))
 
 
 def fatal_worker_error(message: str, tb: str) -> "EvaluationError":

@@ -14,21 +14,19 @@ from __future__ import annotations
 
 import collections
 import os
-import pickle
 import sys
 import time
 import traceback
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv
-from ivlr_gym.evaluation.config import EvalConfig
+from ivlr_gym.envs.base import EpisodeSpec
 from ivlr_gym.evaluation.episode import (
+    EpisodePool,
     EvaluationError,
     build_worker_env,
     describe_exception,
-    failed_record,
     fatal_worker_error,
     run_episode,
 )
@@ -96,29 +94,15 @@ class _Running:
     since: float
 
 
-class RayPool:
+class RayPool(EpisodePool):
     """Episodes of one evaluation on ``config.workers`` Ray actors (see the module docstring).
     Joins ``config.ray_address`` when set, else the Ray this process already runs, else starts a
     local one for the evaluation and stops it at the end."""
 
-    def __init__(
-        self,
-        env_id: str,
-        env_spec: Any,
-        policy: Any,
-        rebind: bool,
-        todo: list[EpisodeSpec],
-        config: EvalConfig,
-        base: SuiteEnv,
-        finish: Callable[[EpisodeRecord], None],
-    ) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:  # EpisodePool's arguments
         self.ray = import_ray()
-        self.env_id, self.config, self.base, self.finish = env_id, config, base, finish
-        # plain pickle bytes, as for local workers (torch tensors inside the policy travel whole)
-        self.payload = pickle.dumps((env_spec, policy, config))
-        self.rebind = rebind
-        self.pending = collections.deque(todo)
-        self.workers = min(config.workers, len(todo))
+        super().__init__(*args, **kwargs)
+        self.pending = collections.deque(self.todo)
         self.attempts: collections.Counter = collections.Counter()
         self.booting: dict[Any, Any] = {}  # ready() ref -> actor
         self.idle: list[Any] = []
@@ -171,9 +155,6 @@ class RayPool:
             raise EvaluationError(f"episode {asdict(job.spec)} failed in a Ray worker:\n{result[2]}")
         else:
             self.record_failed(job.spec, result[1])
-
-    def record_failed(self, spec: EpisodeSpec, error: str) -> None:
-        self.finish(failed_record(self.env_id, self.base.suite, self.base.task_names, spec, error))
 
     def check_timeouts(self) -> None:
         timeout = self.config.episode_timeout

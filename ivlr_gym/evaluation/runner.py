@@ -11,7 +11,6 @@ import inspect
 import json
 import multiprocessing as mp
 import os
-import pickle
 import queue as queue_mod
 import time
 import traceback
@@ -24,6 +23,7 @@ import gymnasium as gym
 from ivlr_gym.envs.base import EpisodeSpec, SuiteEnv, episode_seed
 from ivlr_gym.evaluation.config import EvalConfig
 from ivlr_gym.evaluation.episode import (
+    EpisodePool,
     EvaluationError,
     build_worker_env,
     describe_exception,
@@ -394,7 +394,7 @@ class _Slot:
     """When the worker began running it (its ``begin`` message), for the episode timeout."""
 
 
-class WorkerPool:
+class WorkerPool(EpisodePool):
     """Hands episodes to worker processes and keeps, per slot, which episode it holds and
     whether the worker began it — so every episode is recorded exactly once: by its worker's
     report, or as failed when the worker dies while running it or runs past
@@ -402,36 +402,20 @@ class WorkerPool:
     beginning it never ran: it goes back to the queue (twice at most). A dead worker is replaced
     while episodes remain; results for episodes no slot holds any more are ignored."""
 
-    def __init__(
-        self,
-        env_id: str,
-        env_spec: Any,
-        policy: Any,
-        rebind: bool,
-        todo: list[EpisodeSpec],
-        config: EvalConfig,
-        base: SuiteEnv,
-        finish: Callable[[EpisodeRecord], None],
-    ) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:  # EpisodePool's arguments
+        super().__init__(*args, **kwargs)
         self.ctx = mp.get_context("spawn")
         self.results = self.ctx.Queue()
-        self.env_id, self.env_spec, self.policy, self.rebind = env_id, env_spec, policy, rebind
-        self.config, self.base, self.finish = config, base, finish
-        self.pending = list(reversed(todo))
+        self.pending = list(reversed(self.todo))
         self.slots: dict[int, _Slot] = {}
-        self.workers = min(config.workers, len(todo))
         self.unstarted: collections.Counter = collections.Counter()
         """Per episode, how often a worker died holding it before beginning it."""
 
     # ---- slots ------------------------------------------------------------------------------
     def start(self, wid: int) -> None:
         tasks = self.ctx.Queue()
-        # plain pickle bytes: multiprocessing's pickler would hand torch tensors over as shared
-        # file descriptors, which a spawned worker fails to map ("unable to resize file"); the
-        # config travels here too, for a generator among its env_kwargs
-        payload = pickle.dumps((self.env_spec, self.policy, self.config))
         proc = self.ctx.Process(
-            target=_worker_main, args=(self.env_id, payload, self.rebind, tasks, self.results), daemon=True
+            target=_worker_main, args=(self.env_id, self.payload, self.rebind, tasks, self.results), daemon=True
         )
         proc.start()
         self.slots[wid] = _Slot(proc, tasks)
@@ -456,7 +440,7 @@ class WorkerPool:
 
     def fail(self, wid: int, error: str) -> None:
         slot = self.slots[wid]
-        self.finish(failed_record(self.env_id, self.base.suite, self.base.task_names, slot.spec, error))
+        self.record_failed(slot.spec, error)
         slot.spec = None
 
     # ---- messages -----------------------------------------------------------------------------
@@ -476,9 +460,7 @@ class WorkerPool:
         elif self.config.on_error == "raise":
             raise EvaluationError(f"episode {spec_dict} failed in a worker:\n{payload[2]}")
         else:
-            self.finish(
-                failed_record(self.env_id, self.base.suite, self.base.task_names, EpisodeSpec(**spec_dict), payload[1])
-            )
+            self.record_failed(EpisodeSpec(**spec_dict), payload[1])
         slot.spec = None
         self.assign(wid)
 

@@ -508,10 +508,12 @@ def collect_libero(
     init_list = list(range(inits)) if isinstance(inits, int) else [int(i) for i in inits]
     failures = FailureLog(out_path, _expert_name(expert), action_noise)
     known = set() if retry_failed else failures.ids
-    todo = [(t, i) for t in task_list for i in init_list if libero_demo_id(t, i, sampled_seed) not in present | known]
+    starts = {(t, i): libero_demo_id(t, i, sampled_seed) for t in task_list for i in init_list}
+    skip = present | known
+    todo = [start for start, demo_id in starts.items() if demo_id not in skip]
     report = LiberoCollectReport(env_id=env_id, out_path=str(out_path))
     report.skipped = sorted(present)
-    report.known_failures = sorted(known & {libero_demo_id(t, i, sampled_seed) for t in task_list for i in init_list})
+    report.known_failures = sorted(known & set(starts.values()))
     rollouts = None
     if rollout_workers > 1 and todo:
         spec = (env_id, play_kwargs, expert)
