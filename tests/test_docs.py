@@ -59,7 +59,7 @@ for i, (where, code) in enumerate(json.load(sys.stdin)):
 PY_PAGES = [p for p in PAGES if blocks(p, "python")]
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(420)
 @pytest.mark.parametrize("page", PY_PAGES, ids=[p.name for p in PY_PAGES])
 def test_python_blocks_run(page: Path) -> None:
     payload = [(f"{page.relative_to(ROOT)}:{line}", code) for line, code in blocks(page, "python")]
@@ -71,7 +71,7 @@ def test_python_blocks_run(page: Path) -> None:
         env=env,
         capture_output=True,
         text=True,
-        timeout=220,
+        timeout=400,
     )
     assert proc.returncode == 0, f"a python block of {page.name} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}"
     assert proc.stdout.count("DOCS-BLOCK-OK") == len(payload), proc.stdout

@@ -2,7 +2,10 @@
 records of the local pool, a dead worker's episode run once more and counted once, folders
 resumed across backends, and a clear error without Ray."""
 
+import os
+import shutil
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -15,6 +18,7 @@ from policy_helpers import CountingPolicy, CrashOnEpisode
 ray = pytest.importorskip("ray")
 pytestmark = pytest.mark.maniskill
 ENV = "IVLR-ManiSkill-PickCube-v0"
+ROOT = Path(__file__).resolve().parents[1]
 FAST = {"wrist": False, "step_budget": 12}
 STABLE = ("env_id", "task_id", "episode", "seed", "success", "length", "grasp", "success_once", "error")
 
@@ -87,3 +91,37 @@ def test_backend_ray_without_ray_names_the_extra(monkeypatch):
         ivlr_gym.evaluate(CountingPolicy(), ENV, episodes=1, backend="slurm", progress=False, env_kwargs=FAST)
     with pytest.raises(ValueError, match="ray_address.*backend='ray'"):
         ivlr_gym.evaluate(CountingPolicy(), ENV, episodes=1, ray_address="auto", progress=False, env_kwargs=FAST)
+
+
+STALE_CLUSTER_INIT = """
+import ray
+from ivlr_gym.evaluation.ray_pool import ray_init_address
+ray.init(address=ray_init_address(None), include_dashboard=False)
+print("STARTED", ray.cluster_resources().get("CPU"))
+ray.shutdown()
+"""
+
+
+def test_a_cluster_a_crashed_run_left_recorded_is_not_joined():
+    """Ray's temp folder still names the cluster of a killed run (here a dead address): with no
+    address asked for, the pool's ``ray.init`` starts a Ray of its own instead of retrying that
+    one for minutes (Ray's own ``address=None``), and ``RAY_ADDRESS`` still wins when set."""
+    import subprocess
+    import tempfile
+
+    from ivlr_gym.evaluation.ray_pool import ray_init_address
+
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ivr", dir="/tmp"))  # Ray's socket paths must stay short
+    (ray_tmp / "ray").mkdir()  # Ray's temp folder under RAY_TMPDIR
+    (ray_tmp / "ray" / "ray_current_cluster").write_text("127.0.0.1:9")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"} | {"RAY_TMPDIR": str(ray_tmp)}
+    try:
+        proc = subprocess.run([sys.executable, "-c", STALE_CLUSTER_INIT], cwd=ROOT, env=env, capture_output=True,
+                              text=True, timeout=120)  # fmt: skip
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert proc.returncode == 0 and "STARTED" in proc.stdout, proc.stderr[-3000:]
+    assert ray_init_address("ray://head:10001") == "ray://head:10001"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RAY_ADDRESS", "10.0.0.5:6379")
+        assert ray_init_address(None) == "10.0.0.5:6379"

@@ -87,7 +87,8 @@ class EvalConfig:
     a folder one backend began, the other resumes."""
     ray_address: str | None = None
     """With ``backend="ray"``: the cluster to join (``"auto"``, ``"ray://host:10001"``, ...);
-    None starts a local Ray for the evaluation and stops it afterwards."""
+    None joins ``RAY_ADDRESS`` when set, else starts a fresh local Ray for the evaluation and
+    stops it afterwards."""
 
     def __post_init__(self) -> None:
         for name, value in self._normalised().items():

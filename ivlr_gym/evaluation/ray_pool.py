@@ -94,10 +94,19 @@ class _Running:
     since: float
 
 
+def ray_init_address(requested: str | None) -> str:
+    """The ``address`` to give ``ray.init``: the one asked for, else ``RAY_ADDRESS``, else
+    ``"local"``. Ray's own default (None) also joins the last cluster recorded under
+    ``/tmp/ray``, which a killed run leaves behind: ``ray.init`` then retries a dead address."""
+    return requested or os.environ.get("RAY_ADDRESS") or "local"
+
+
 class RayPool(EpisodePool):
     """Episodes of one evaluation on ``config.workers`` Ray actors (see the module docstring).
-    Joins ``config.ray_address`` when set, else the Ray this process already runs, else starts a
-    local one for the evaluation and stops it at the end."""
+    Joins ``config.ray_address`` when set, else the Ray this process already runs, else the
+    cluster ``RAY_ADDRESS`` names, else starts a fresh local one for the evaluation and stops it
+    at the end (never the cluster a crashed run left recorded in Ray's temp folder: joining a
+    dead one hangs)."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:  # EpisodePool's arguments
         self.ray = import_ray()
@@ -174,7 +183,7 @@ class RayPool(EpisodePool):
         ray = self.ray
         started = not ray.is_initialized()
         if started:
-            ray.init(address=self.config.ray_address, include_dashboard=False, log_to_driver=False)
+            ray.init(address=ray_init_address(self.config.ray_address), include_dashboard=False, log_to_driver=False)
         try:
             self.actor_class = ray.remote(num_cpus=1, max_restarts=0)(EpisodeActor)
             self.payload_ref = ray.put(self.payload)
