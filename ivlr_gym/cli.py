@@ -132,9 +132,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     }
     tasks = parse_tasks(args.tasks)
     results = []
-    for policy in policies:
-        name = getattr(policy, "name", type(policy).__name__)
-        out = args.out if args.out is None or len(policies) == 1 else f"{args.out}/{name}"
+    for policy, folder in zip(policies, _policy_folders(policies, args.checkpoint)):
+        out = args.out if args.out is None or len(policies) == 1 else f"{args.out}/{folder}"
         result = ivlr_gym.evaluate(
             policy,
             env_id,
@@ -163,6 +162,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         for i, result in enumerate(results):
             result.to_json(json_path if len(results) == 1 else f"{json_path}.{i}.json")
     return 0
+
+
+def _policy_folders(policies: list[Any], checkpoints: list[str] | None) -> list[str]:
+    """One result folder name per compared policy: its name, and where two share one (seeds of a
+    variant are all ``IVLR-full``) the checkpoint folder's name beside it, so no two write into
+    one folder."""
+    names = [getattr(p, "name", type(p).__name__) for p in policies]
+    ckpts = checkpoints or [None] * len(policies)
+    folders = [f"{n}-{Path(c).name}" if names.count(n) > 1 and c is not None else n for n, c in zip(names, ckpts)]
+    if len(set(folders)) < len(folders):
+        folders = [f"{f}-{i}" for i, f in enumerate(folders)]
+    return folders
 
 
 def _env_hint(policies: list[Any]) -> dict[str, Any] | None:

@@ -325,3 +325,18 @@ def test_training_evaluations_log_their_seeds_and_keep_best_only_when_selected(t
     else:
         assert best["step"] == 20
         assert json.loads((tmp_path / ckpt.BEST / "best.json").read_text())["seeds"] == logged[1]["seeds"]
+
+
+def test_two_seeds_of_a_variant_evaluated_together_get_a_folder_each():
+    """``ivlr-gym eval --checkpoint runs/full/seed0 --checkpoint runs/full/seed1 --out D``: both
+    policies are ``IVLR-full``; their records go to D/IVLR-full-seed0 and D/IVLR-full-seed1, not
+    into one folder."""
+    from types import SimpleNamespace
+
+    from ivlr_gym.cli import _policy_folders
+
+    full, other = SimpleNamespace(name="IVLR-full"), SimpleNamespace(name="IVLR-no_trace")
+    assert _policy_folders([full, full, other], ["r/full/seed0", "r/full/seed1", "r/nt/seed0"]) == [
+        "IVLR-full-seed0", "IVLR-full-seed1", "IVLR-no_trace"]  # fmt: skip
+    assert _policy_folders([full, full], ["a/seed0", "b/seed0"]) == ["IVLR-full-seed0-0", "IVLR-full-seed0-1"]
+    assert _policy_folders([full, other], None) == ["IVLR-full", "IVLR-no_trace"]
