@@ -34,11 +34,16 @@ steps:
     run: ivlr-gym train --config {config} --set model.variant=text_only --set out_dir={runs}/text_only --seeds 0 --resume --no-progress
   - name: train-vision_only
     run: ivlr-gym train --config {config} --set model.variant=vision_only --set out_dir={runs}/vision_only --seeds 0 --resume --no-progress
-  # Table 3 on the official init states 0-9 of every task (100 episodes a row), last checkpoints
-  - name: eval-full
-    run: ivlr-gym eval --checkpoint {runs}/full/seed0 --checkpoint {runs}/full/seed1 {official} {ivlr} --out {runs}/eval/full
-  - name: eval-no_trace
-    run: ivlr-gym eval --checkpoint {runs}/no_trace/seed0 --checkpoint {runs}/no_trace/seed1 {official} {ivlr} --out {runs}/eval/no_trace
+  # Table 3 on the official init states 0-9 of every task (100 episodes a row), last checkpoints,
+  # one folder per training seed (`ivlr-gym replicates` pools them)
+  - name: eval-full-seed0
+    run: ivlr-gym eval --checkpoint {runs}/full/seed0 {official} {ivlr} --out {runs}/eval/full_seed0
+  - name: eval-full-seed1
+    run: ivlr-gym eval --checkpoint {runs}/full/seed1 {official} {ivlr} --out {runs}/eval/full_seed1
+  - name: eval-no_trace-seed0
+    run: ivlr-gym eval --checkpoint {runs}/no_trace/seed0 {official} {ivlr} --out {runs}/eval/no_trace_seed0
+  - name: eval-no_trace-seed1
+    run: ivlr-gym eval --checkpoint {runs}/no_trace/seed1 {official} {ivlr} --out {runs}/eval/no_trace_seed1
   - name: eval-text_only
     run: ivlr-gym eval --checkpoint {runs}/text_only/seed0 {official} {ivlr} --out {runs}/eval/text_only
   - name: eval-vision_only
