@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from ivlr_gym.distributed import BACKENDS
+
 POLICIES = {
     "random": "policies.random_policy:RandomPolicy",
     "maniskill-expert": "policies.maniskill_expert:ManiSkillExpert",
@@ -239,12 +241,13 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             progress=not args.no_progress, init_states=args.libero_init, seed=args.seed,
             action_noise=args.action_noise, low_poly_meshes=args.low_poly_meshes,
             rollout_workers=args.rollout_workers, retry_failed=args.retry_failed,
+            backend=args.backend, ray_address=args.ray_address,
         )  # fmt: skip
         print(report.summary())
         print(report.table())
         return 0
-    if args.rollout_workers != 1:
-        raise ValueError("--rollout-workers is a LIBERO option for now; leave it out")
+    if args.rollout_workers != 1 or args.backend != "local" or args.ray_address:
+        raise ValueError("--rollout-workers, --backend and --ray-address are LIBERO options for now; leave them out")
     if args.low_poly_meshes:
         raise ValueError("--low-poly-meshes is a LIBERO option (ManiSkill's frames: --exact-housing); leave it out")
     if args.action_noise:
@@ -431,6 +434,11 @@ def _add_data_commands(sub: Any) -> None:
         "--rollout-workers", type=int, default=1,
         help="LIBERO: processes playing the expert side by side (the same demos, in the same order)",
     )  # fmt: skip
+    co.add_argument(
+        "--backend", choices=BACKENDS, default="local",
+        help="LIBERO: where the --rollout-workers play: local processes, or Ray actors (ivlr-gym[distributed])",
+    )  # fmt: skip
+    co.add_argument("--ray-address", default=None, help="with --backend ray: the cluster to join (default: local Ray)")
     co.add_argument("--no-render", action="store_true", help="LIBERO: store sim states only, no frames")
     co.add_argument(
         "--libero-init",
@@ -559,7 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", default=None, help="result folder (resumes when it exists)")
     ev.add_argument("--workers", type=int, default=1, help="simulator processes (Ray actors with --backend ray)")
     ev.add_argument(
-        "--backend", choices=("local", "ray"), default="local",
+        "--backend", choices=BACKENDS, default="local",
         help="local: this machine's processes; ray: Ray actors, one env each (pip install 'ivlr-gym[distributed]')",
     )  # fmt: skip
     ev.add_argument("--ray-address", default=None, help="with --backend ray: the cluster to join (default: local Ray)")

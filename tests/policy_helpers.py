@@ -86,3 +86,37 @@ class HangsOnEpisode(_OnEpisode):
         import time
 
         time.sleep(3600)
+
+
+class DigestPolicy(RandomPolicy):
+    """Its own trace generator, reading images, chunks of 3 drawn from its per-episode RNG; the
+    record's ``extra["digest"]`` hashes every trace caption, decoded frame and chunk, so two runs
+    agree only if each decode saw the same observation and RNG state."""
+
+    uses_images = True
+
+    def __init__(self):
+        super().__init__(0, chunk_size=3)
+
+    def _reset_episode(self, seed):
+        import hashlib
+
+        super()._reset_episode(seed)
+        self._digest = hashlib.sha256()
+
+    def generate_trace(self, obs):
+        from ivlr_gym import Stage, Trace, decode_text
+
+        words = [f"stage {int(i)}" for i in self._rng.integers(0, 100, 2)]
+        self._digest.update(" ".join(words).encode())
+        return Trace([Stage(w) for w in words], instruction=decode_text(obs["instruction"]))
+
+    def predict_chunk(self, obs):
+        self._digest.update(np.ascontiguousarray(obs["image"]).tobytes())
+        self._digest.update(np.ascontiguousarray(obs["trace_text"]).tobytes())
+        chunk = super().predict_chunk(obs)
+        self._digest.update(chunk.tobytes())
+        return chunk
+
+    def episode_extra(self):
+        return {"digest": self._digest.hexdigest()}

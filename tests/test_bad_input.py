@@ -32,10 +32,11 @@ SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "pushcube"
 
 # ---- helpers --------------------------------------------------------------------------------
 def hashes(root: Path) -> dict[str, str]:
+    """Every file's digest, but for the empty lock file a writer took (ivlr_gym.writer_lock)."""
     return {
         str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
         for p in sorted(root.rglob("*"))
-        if p.is_file()
+        if p.is_file() and not (p.name.endswith(".lock") and p.stat().st_size == 0)
     }
 
 

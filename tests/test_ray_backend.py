@@ -81,8 +81,30 @@ def test_a_dead_ray_worker_costs_one_rerun_and_a_second_death_a_failed_record(cl
     assert "Ray worker died running it (2 attempts)" in by_episode[2].error
 
 
+@pytest.mark.libero
+def test_ray_rollout_actors_collect_the_demos_of_one_process(cluster, tmp_path):
+    """``collect_libero(..., backend="ray")``: two Ray actors (one per node) play the expert; the
+    file holds the demos one local process writes, in its order, and a rerun plays nothing."""
+    import numpy as np
+
+    from ivlr_gym.data.collect.collect_libero import collect_libero
+    from ivlr_gym.data.io.demo import demo_ids, read_demos
+
+    opts = dict(inits=1, tasks=[0, 1], image_size=32, render=False, progress=False, init_states="sampled", seed=3)
+    local = collect_libero("IVLR-LiberoLong-v0", tmp_path / "local.hdf5", **opts)
+    on_ray = collect_libero("IVLR-LiberoLong-v0", tmp_path / "ray.hdf5", rollout_workers=2, backend="ray", **opts)
+    assert on_ray.written == local.written == ["task0_seed3_0", "task1_seed3_0"]
+    assert demo_ids(tmp_path / "ray.hdf5") == demo_ids(tmp_path / "local.hdf5")
+    ours = {d.demo_id: d for d in read_demos(tmp_path / "ray.hdf5", keys=["ee_states"])}
+    for demo in read_demos(tmp_path / "local.hdf5", keys=["ee_states"]):
+        assert np.array_equal(ours[demo.demo_id].states, demo.states)
+        assert np.array_equal(ours[demo.demo_id].actions, demo.actions)
+    again = collect_libero("IVLR-LiberoLong-v0", tmp_path / "ray.hdf5", rollout_workers=2, backend="ray", **opts)
+    assert again.attempts == 0 and again.skipped == local.written
+
+
 def test_backend_ray_without_ray_names_the_extra(monkeypatch):
-    from ivlr_gym.evaluation.ray_pool import import_ray
+    from ivlr_gym.distributed import import_ray
 
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(ImportError, match=r"pip install 'ivlr-gym\[distributed\]'"):
@@ -91,11 +113,15 @@ def test_backend_ray_without_ray_names_the_extra(monkeypatch):
         ivlr_gym.evaluate(CountingPolicy(), ENV, episodes=1, backend="slurm", progress=False, env_kwargs=FAST)
     with pytest.raises(ValueError, match="ray_address.*backend='ray'"):
         ivlr_gym.evaluate(CountingPolicy(), ENV, episodes=1, ray_address="auto", progress=False, env_kwargs=FAST)
+    from ivlr_gym.data.collect.collect_libero import collect_libero
+
+    with pytest.raises(ValueError, match="backend must be one of 'local', 'ray'"):
+        collect_libero("IVLR-LiberoLong-v0", "x.hdf5", backend="slurm")
 
 
 STALE_CLUSTER_INIT = """
 import ray
-from ivlr_gym.evaluation.ray_pool import ray_init_address
+from ivlr_gym.distributed import ray_init_address
 ray.init(address=ray_init_address(None), include_dashboard=False)
 print("STARTED", ray.cluster_resources().get("CPU"))
 ray.shutdown()
@@ -109,7 +135,7 @@ def test_a_cluster_a_crashed_run_left_recorded_is_not_joined():
     import subprocess
     import tempfile
 
-    from ivlr_gym.evaluation.ray_pool import ray_init_address
+    from ivlr_gym.distributed import ray_init_address
 
     ray_tmp = Path(tempfile.mkdtemp(prefix="ivr", dir="/tmp"))  # Ray's socket paths must stay short
     (ray_tmp / "ray").mkdir()  # Ray's temp folder under RAY_TMPDIR

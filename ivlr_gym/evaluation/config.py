@@ -14,6 +14,7 @@ import os
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
+from ivlr_gym.distributed import check_backend
 from ivlr_gym.entry_points import STRESS_PARSER, load_entry_point
 
 if TYPE_CHECKING:
@@ -36,8 +37,6 @@ class StressTest(Protocol):
 
 
 ON_ERROR = ("raise", "record")
-BACKENDS = ("local", "ray")
-"""``EvalConfig.backend`` values: this machine's process pool, or Ray actors (``[distributed]``)."""
 TRACE_SOURCES = ("self", "oracle", "self+oracle")
 """``EvalConfig.trace_source`` values (see the field's docstring)."""
 
@@ -81,7 +80,7 @@ class EvalConfig:
     :mod:`ivlr_gym.evaluation.oracle`) or ``self+oracle`` (its own, with the oracle trace built
     beside it for trace fidelity and the storyboard)."""
     backend: str = "local"
-    """Where the episodes run (:data:`BACKENDS`): ``local`` (this process, or ``workers``
+    """Where the episodes run (:data:`ivlr_gym.distributed.BACKENDS`): ``local`` (this process, or ``workers``
     processes of this machine) or ``ray`` (``workers`` Ray actors, each holding one env, on a
     local Ray or the cluster at ``ray_address``). Records and folders are the same either way:
     a folder one backend began, the other resumes."""
@@ -89,6 +88,12 @@ class EvalConfig:
     """With ``backend="ray"``: the cluster to join (``"auto"``, ``"ray://host:10001"``, ...);
     None joins ``RAY_ADDRESS`` when set, else starts a fresh local Ray for the evaluation and
     stops it afterwards."""
+
+    policy_server: bool = False
+    """Keep the policy in this process and let the ``workers`` env processes send it their decode
+    requests (the trace at reset, a chunk every K steps), answered in batches: one model for all
+    simulators, as a GPU wants it (:mod:`ivlr_gym.evaluation.policy_server`). The records are
+    those of workers holding their own copy; local backend only."""
 
     def __post_init__(self) -> None:
         for name, value in self._normalised().items():
@@ -103,10 +108,9 @@ class EvalConfig:
             raise ValueError(f"on_error must be 'raise' or 'record', got {self.on_error!r}")
         if self.episode_timeout is not None and not self.episode_timeout > 0:
             raise ValueError(f"episode_timeout must be > 0 seconds, got {self.episode_timeout}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got {self.backend!r}")
-        if self.ray_address is not None and self.backend != "ray":
-            raise ValueError(f"ray_address={self.ray_address!r} is for backend='ray'; add backend='ray' (--backend)")
+        check_backend(self.backend, self.ray_address)
+        if self.policy_server and self.backend != "local":
+            raise ValueError("policy_server serves the env processes of this machine: use it with backend='local'")
         if self.trace_source not in TRACE_SOURCES:
             close = difflib.get_close_matches(str(self.trace_source), TRACE_SOURCES, n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ivlr_gym.distributed import import_ray, ray_session
 from ivlr_gym.envs.base import EpisodeSpec
 from ivlr_gym.evaluation.episode import (
     EpisodePool,
@@ -39,16 +40,6 @@ DIE_IN_EPISODE_ENV = "IVLR_EVAL_TEST_RAY_DIE_IN_EPISODE"
 """Tests only, read by the actors (set it where the Ray workers start): ``"<episode seed>:<marker
 file>"`` — the actor running the episode of that seed exits in the middle of it, the first time
 only (the marker file says it happened)."""
-
-
-def import_ray():
-    try:
-        import ray
-    except ImportError:
-        raise ImportError(
-            "backend='ray' needs Ray: pip install 'ivlr-gym[distributed]' (or leave --backend at local)"
-        ) from None
-    return ray
 
 
 class EpisodeActor:
@@ -94,19 +85,11 @@ class _Running:
     since: float
 
 
-def ray_init_address(requested: str | None) -> str:
-    """The ``address`` to give ``ray.init``: the one asked for, else ``RAY_ADDRESS``, else
-    ``"local"``. Ray's own default (None) also joins the last cluster recorded under
-    ``/tmp/ray``, which a killed run leaves behind: ``ray.init`` then retries a dead address."""
-    return requested or os.environ.get("RAY_ADDRESS") or "local"
-
-
 class RayPool(EpisodePool):
     """Episodes of one evaluation on ``config.workers`` Ray actors (see the module docstring).
-    Joins ``config.ray_address`` when set, else the Ray this process already runs, else the
-    cluster ``RAY_ADDRESS`` names, else starts a fresh local one for the evaluation and stops it
-    at the end (never the cluster a crashed run left recorded in Ray's temp folder: joining a
-    dead one hangs)."""
+    The cluster is :func:`~ivlr_gym.distributed.ray_session`'s: the Ray this process already
+    joined, else ``config.ray_address``, else ``RAY_ADDRESS``, else a fresh local one for the
+    evaluation (never the cluster a killed run left recorded in Ray's temp folder)."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:  # EpisodePool's arguments
         self.ray = import_ray()
@@ -180,26 +163,21 @@ class RayPool(EpisodePool):
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self) -> None:
-        ray = self.ray
-        started = not ray.is_initialized()
-        if started:
-            ray.init(address=ray_init_address(self.config.ray_address), include_dashboard=False, log_to_driver=False)
-        try:
-            self.actor_class = ray.remote(num_cpus=1, max_restarts=0)(EpisodeActor)
-            self.payload_ref = ray.put(self.payload)
-            for _ in range(self.workers):
-                self.spawn()
-            while self.pending or self.running:
-                self.dispatch()
-                refs = list(self.booting) + list(self.running)
-                if not refs:
-                    continue
-                done, _ = ray.wait(refs, num_returns=1, timeout=0.5)
-                for ref in done:
-                    (self.booted if ref in self.booting else self.ran)(ref)
-                self.check_timeouts()
-        finally:
-            for actor in [*self.booting.values(), *self.idle, *(j.actor for j in self.running.values())]:
-                self.retire(actor)
-            if started:
-                ray.shutdown()
+        with ray_session(self.config.ray_address) as ray:
+            try:
+                self.actor_class = ray.remote(num_cpus=1, max_restarts=0)(EpisodeActor)
+                self.payload_ref = ray.put(self.payload)
+                for _ in range(self.workers):
+                    self.spawn()
+                while self.pending or self.running:
+                    self.dispatch()
+                    refs = list(self.booting) + list(self.running)
+                    if not refs:
+                        continue
+                    done, _ = ray.wait(refs, num_returns=1, timeout=0.5)
+                    for ref in done:
+                        (self.booted if ref in self.booting else self.ran)(ref)
+                    self.check_timeouts()
+            finally:
+                for actor in [*self.booting.values(), *self.idle, *(j.actor for j in self.running.values())]:
+                    self.retire(actor)

@@ -7,11 +7,13 @@ seed, so a rerun (or another shard, or a worker process) reproduces the same epi
 from __future__ import annotations
 
 import collections
+import contextlib
 import inspect
 import json
 import multiprocessing as mp
 import os
 import queue as queue_mod
+import shutil
 import time
 import traceback
 from dataclasses import asdict, dataclass
@@ -38,9 +40,11 @@ from ivlr_gym.evaluation.oracle import (
     oracle_identity,
     release_oracle,
 )
+from ivlr_gym.evaluation.policy_server import PolicyServer
 from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, identity_differences, read_records
 from ivlr_gym.jsonl import append_jsonl
 from ivlr_gym.trace import find_trace_hook
+from ivlr_gym.writer_lock import writer_lock
 
 DEFAULT_EPISODES = {"LIBERO": 50, "Simpler": 24}
 """Trials per task of each suite's official protocol (ManiSkill: 50, like LIBERO)."""
@@ -268,6 +272,13 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
     if cfg.trace_source != "self":
         check_oracle_support(env, cfg.trace_source)
     env_id = _env_id(env)
+    with contextlib.ExitStack() as stack:  # the folder's writer lock, for the whole run
+        return _evaluate(env, base, env_id, policy, cfg, stack)
+
+
+def _evaluate(
+    env: gym.Env, base: SuiteEnv, env_id: str, policy: Any, cfg: EvalConfig, stack: contextlib.ExitStack
+) -> EvalResult:
     n_episodes = cfg.episodes if cfg.episodes is not None else default_episodes(base)
     specs = episode_specs(base, n_episodes, cfg.tasks, cfg.seed)
     if cfg.shard is not None:
@@ -278,12 +289,18 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
         out = Path(cfg.out_dir)
         if out.exists() and not out.is_dir():
             raise ValueError(f"out_dir {out} is a file, not a folder")
-        identity = evaluation_identity(env, env_id, policy, cfg)
-        if out.is_dir() and _check_config(out, identity):
-            identity = None  # pinned already
-        elif specs:  # a fresh folder: what fails in the first episode must fail before it is written
-            check_run(env, policy, cfg, specs[0])
-        out.mkdir(parents=True, exist_ok=True)
+        fresh = not out.exists()
+        stack.enter_context(writer_lock(out, "evaluation"))  # before the identity is read
+        try:
+            identity = evaluation_identity(env, env_id, policy, cfg)
+            if not fresh and _check_config(out, identity):
+                identity = None  # pinned already
+            elif specs:  # a fresh folder: what fails in the first episode must fail before it is written
+                check_run(env, policy, cfg, specs[0])
+        except BaseException:
+            if fresh:  # refused before anything was written: leave no folder behind
+                shutil.rmtree(out, ignore_errors=True)
+            raise
         if not os.access(out, os.W_OK):
             raise ValueError(f"out_dir {out} is not writable")
         # episodes that errored or whose worker died are run again; the newest record wins
@@ -310,7 +327,8 @@ def evaluate(policy: Any, env: gym.Env | str, *, config: EvalConfig | None = Non
         bar.set_postfix(success=f"{sum(r.success for r in records) / len(records):.2f}")
 
     try:
-        if todo and cfg.workers == 1 and cfg.episode_timeout is None and cfg.backend == "local":
+        in_process = cfg.workers == 1 and cfg.episode_timeout is None and not cfg.policy_server
+        if todo and in_process and cfg.backend == "local":
             _run_in_process(env, policy, todo, cfg, env_id, finish)
         elif todo:
             if env.spec is None:
@@ -359,11 +377,15 @@ DIE_AFTER_REPORT_ENV = "IVLR_EVAL_TEST_DIE_AFTER_REPORT"
 """Tests only: a worker exits right after reporting the episode with this index."""
 
 
-def _worker_main(env_id: str, payload: bytes, rebind: bool, tasks: Any, results: Any) -> None:
+def _worker_main(
+    env_id: str, payload: bytes, rebind: bool, tasks: Any, results: Any, server: tuple | None = None
+) -> None:
     """One simulator per process (:func:`build_worker_env`), running the episodes sent on
-    ``tasks``."""
+    ``tasks``; with ``server`` (a policy server's channel) its policy is a ``ServedPolicy``."""
     try:
         env, policy, config = build_worker_env(payload, rebind)
+        if server is not None:
+            policy.connect(*server)
     except Exception as exc:  # the same failure would repeat in every worker: stop the run
         results.put(("fatal", (describe_exception(exc), traceback.format_exc())))
         return
@@ -392,6 +414,8 @@ class _Slot:
     """The episode this worker holds (sent, not yet reported)."""
     since: float | None = None
     """When the worker began running it (its ``begin`` message), for the episode timeout."""
+    token: int | None = None
+    """Its channel to the policy server, if one serves the policy."""
 
 
 class WorkerPool(EpisodePool):
@@ -405,6 +429,7 @@ class WorkerPool(EpisodePool):
     def __init__(self, *args: Any, **kwargs: Any) -> None:  # EpisodePool's arguments
         super().__init__(*args, **kwargs)
         self.ctx = mp.get_context("spawn")
+        self.server = PolicyServer(self.served, self.ctx) if self.config.policy_server else None
         self.results = self.ctx.Queue()
         self.pending = list(reversed(self.todo))
         self.slots: dict[int, _Slot] = {}
@@ -414,11 +439,18 @@ class WorkerPool(EpisodePool):
     # ---- slots ------------------------------------------------------------------------------
     def start(self, wid: int) -> None:
         tasks = self.ctx.Queue()
+        channel = None
+        if self.server is not None:
+            if wid in self.slots and self.slots[wid].token is not None:
+                self.server.retire(self.slots[wid].token)
+            channel = self.server.channel()
         proc = self.ctx.Process(
-            target=_worker_main, args=(self.env_id, self.payload, self.rebind, tasks, self.results), daemon=True
+            target=_worker_main,
+            args=(self.env_id, self.payload, self.rebind, tasks, self.results, channel),
+            daemon=True,
         )
         proc.start()
-        self.slots[wid] = _Slot(proc, tasks)
+        self.slots[wid] = _Slot(proc, tasks, token=None if channel is None else channel[0])
         self.assign(wid)
 
     def assign(self, wid: int) -> None:
@@ -505,10 +537,14 @@ class WorkerPool(EpisodePool):
             self.start(wid)
         try:
             while any(s.spec is not None for s in self.slots.values()):
-                try:
-                    self.handle(*self.results.get(timeout=0.5))
-                except queue_mod.Empty:
-                    pass
+                if self.server is not None:  # the policy's requests first: the workers wait on them
+                    self.server.serve(timeout=0.05)
+                    self.drain()
+                else:
+                    try:
+                        self.handle(*self.results.get(timeout=0.5))
+                    except queue_mod.Empty:
+                        pass
                 self.check_workers()
         finally:
             self.close()

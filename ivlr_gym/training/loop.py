@@ -9,6 +9,7 @@ optimiser, RNG and data position, so it continues the same loss curve.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -43,6 +44,7 @@ from ivlr_gym.training.data import (
 )
 from ivlr_gym.training.optim import make_optimizer, set_lr
 from ivlr_gym.training.self_keyframes import SelfKeyframeBank
+from ivlr_gym.writer_lock import writer_lock
 
 RESUME_MUST_MATCH = ("model", "data.demos", "data.traces", "data.image_convention", "data.demo_ids", "seed")
 """Config entries a resumed run must share with its checkpoint (others may change, e.g.
@@ -214,8 +216,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, until: 
     if cfg.deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # what deterministic cuBLAS needs
         torch.use_deterministic_algorithms(True, warn_only=True)
+    main = int(os.environ.get("RANK", "0")) == 0  # under torchrun the main process holds the lock
     try:
-        return _train(cfg, resume, progress, until)
+        with writer_lock(cfg.out_dir, "training run") if main else contextlib.nullcontext():
+            return _train(cfg, resume, progress, until)
     finally:
         torch.use_deterministic_algorithms(before)
 

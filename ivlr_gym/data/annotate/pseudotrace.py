@@ -34,6 +34,7 @@ from ivlr_gym.errors import TraceFormatError
 from ivlr_gym.images import VIEW_TRANSFORMS as IMAGE_VIEW_TRANSFORMS
 from ivlr_gym.images import view_transform
 from ivlr_gym.trace import Trace
+from ivlr_gym.writer_lock import writer_lock
 
 TRACES_FILE = "traces.jsonl"
 
@@ -176,7 +177,7 @@ def build_traces(
     out.parent.mkdir(parents=True, exist_ok=True)
     report = TraceBuildReport(out_path=str(out))
     tmp = out.with_suffix(out.suffix + ".partial")
-    with tmp.open("w") as f:
+    with writer_lock(out, "traces build", folder=False), tmp.open("w") as f:
         for demo in read_demos(h5_path, ids=ids, lerobot_mapping=lerobot_mapping):
             line = trace_line(demo, cap, embedder, cfg, camera, view_transform, filter_config)
             line["source"] = str(Path(h5_path).name)
@@ -186,7 +187,7 @@ def build_traces(
             report.stages_kept += line["filter"]["kept"]
             for reason, n in line["filter"]["counts"].items():
                 report.rejections[reason] = report.rejections.get(reason, 0) + n
-    tmp.replace(out)
+        tmp.replace(out)
     report.seconds = time.perf_counter() - t0
     return report
 

@@ -36,6 +36,7 @@ import numpy as np
 from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
 from ivlr_gym.entry_points import make_expert
 from ivlr_gym.envs.base import episode_seed
+from ivlr_gym.writer_lock import holds_writer_lock
 
 COLLECTOR = "ManiSkillExpert"
 
@@ -255,6 +256,7 @@ def _check_after_success(out_path: Path, metadata: dict[str, Any], want: int) ->
         )
 
 
+@holds_writer_lock("out_path", "collection", folder=False)
 def collect_maniskill(
     env_id: str,
     n: int,

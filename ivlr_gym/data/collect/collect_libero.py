@@ -25,6 +25,7 @@ already holds and demos of every task of a suite can share one file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -38,8 +39,10 @@ import numpy as np
 
 from ivlr_gym.data.collect.collect import CollectReport, _stack
 from ivlr_gym.data.io.demo import Demo, DemoFormatError, demo_ids, read_demos, write_demos
+from ivlr_gym.distributed import check_backend, ray_session
 from ivlr_gym.entry_points import make_expert
 from ivlr_gym.envs.base import episode_seed
+from ivlr_gym.writer_lock import holds_writer_lock
 
 COLLECTOR = "LiberoExpert"
 
@@ -369,6 +372,41 @@ class RolloutPool:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+class RolloutActor:
+    """A Ray actor holding one env and expert (:func:`_rollout_init`'s), playing one episode a call."""
+
+    def __init__(self, spec: tuple[str, dict[str, Any], Any]) -> None:
+        _rollout_init(spec)
+
+    def play(self, job: tuple[int, int, int | None, float]) -> tuple[Demo, bool]:
+        return _rollout(job)
+
+
+class RayRolloutPool:
+    """:class:`RolloutPool` on Ray actors (``backend="ray"``), one episode at a time each, wherever
+    the cluster has a free CPU; results come back in the order of ``todo`` (Ray's ``ActorPool``).
+    An actor that dies stops the collection with its error: every demo before it is written, and
+    the rerun plays the rest (episodes are functions of their seeds, so the file is the same)."""
+
+    def __init__(self, spec: tuple[str, dict[str, Any], Any], workers: int, address: str | None) -> None:
+        self._session = contextlib.ExitStack()
+        self.ray = self._session.enter_context(ray_session(address))
+        from ray.util import ActorPool
+
+        actor = self.ray.remote(num_cpus=1, max_restarts=0)(RolloutActor)
+        self.actors = [actor.remote(spec) for _ in range(workers)]
+        self.pool = ActorPool(self.actors)
+
+    def play(self, todo: Sequence[tuple[int, int]], sampled_seed: int | None, action_noise: float):
+        jobs = [(int(t), int(i), sampled_seed, float(action_noise)) for t, i in todo]
+        return self.pool.map(lambda actor, job: actor.play.remote(job), jobs)
+
+    def close(self) -> None:
+        for actor in self.actors:
+            self.ray.kill(actor)
+        self._session.close()
+
+
 class FailureLog:
     """The starts the expert failed, beside the demo file (``<file>.failed.json``), so that a
     rerun does not play them again: an episode is a function of its seeds, so a failure repeats
@@ -418,6 +456,7 @@ class LiberoCollectReport(CollectReport):
         return "\n".join(rows)
 
 
+@holds_writer_lock("out_path", "collection", folder=False)
 def collect_libero(
     env_id: str,
     out_path: str | Path,
@@ -435,6 +474,8 @@ def collect_libero(
     low_poly_meshes: bool = False,
     rollout_workers: int = 1,
     retry_failed: bool = False,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> LiberoCollectReport:
     """Roll the expert out from official init states (or sampled ones) and store the successful
     episodes.
@@ -462,6 +503,11 @@ def collect_libero(
             its seeds. With cheap renders the expert's physics is a collection's cost.
         retry_failed: play again the starts an earlier call's expert failed (by default they are
             skipped: :class:`FailureLog`; retry after changing the expert).
+        backend: ``"local"`` (``rollout_workers`` processes here) or ``"ray"``
+            (``rollout_workers`` Ray actors, ``pip install 'ivlr-gym[distributed]'``; frames are
+            still rendered by ``workers`` processes here). The demos are the same either way.
+        ray_address: with ``backend="ray"``, the cluster to join (default: ``RAY_ADDRESS``, else a
+            local Ray for the collection: :func:`ivlr_gym.distributed.ray_session`).
     """
     import gymnasium as gym
     from tqdm.auto import tqdm
@@ -477,10 +523,12 @@ def collect_libero(
         )
     if isinstance(rollout_workers, bool) or not isinstance(rollout_workers, int) or rollout_workers < 1:
         raise ValueError(f"rollout_workers={rollout_workers!r}: give 1 (this process) or more")
-    if rollout_workers > 1 and expert is not None and not isinstance(expert, (str, type)):
+    check_backend(backend, ray_address)
+    parallel = rollout_workers > 1 or backend == "ray"
+    if parallel and expert is not None and not isinstance(expert, (str, type)):
         raise ValueError(
-            "rollout_workers > 1 rebuilds the expert in each worker: give it as a class or a "
-            "'module:Class' string, not an instance"
+            "rollout_workers > 1 (or backend='ray') rebuilds the expert in each worker: give it as a "
+            "class or a 'module:Class' string, not an instance"
         )
     out_path = Path(out_path)
     present = set(demo_ids(out_path)) if out_path.exists() else set()
@@ -515,9 +563,12 @@ def collect_libero(
     report.skipped = sorted(present)
     report.known_failures = sorted(known & set(starts.values()))
     rollouts = None
-    if rollout_workers > 1 and todo:
+    if parallel and todo:
         spec = (env_id, play_kwargs, expert)
-        rollouts = RolloutPool(spec, rollout_workers)
+        if backend == "ray":
+            rollouts = RayRolloutPool(spec, rollout_workers, ray_address)
+        else:
+            rollouts = RolloutPool(spec, rollout_workers)
     expert = make_expert("libero", expert)
     expert.bind(env)
     env_kwargs = {
