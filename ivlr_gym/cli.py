@@ -154,6 +154,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             trace_source=args.trace,
             backend=args.backend,
             ray_address=args.ray_address,
+            policy_server=args.policy_server,
         )
         results.append(result)
         print(result.table())
@@ -571,6 +572,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="local: this machine's processes; ray: Ray actors, one env each (pip install 'ivlr-gym[distributed]')",
     )  # fmt: skip
     ev.add_argument("--ray-address", default=None, help="with --backend ray: the cluster to join (default: local Ray)")
+    ev.add_argument(
+        "--policy-server", action="store_true",
+        help="keep the policy here and serve the --workers env processes its decodes (one model for all)",
+    )  # fmt: skip
     ev.add_argument("--shard", default=None, help="i/n: run every n-th episode from i")
     ev.add_argument("--video", action="store_true", help="write an mp4 per episode")
     ev.add_argument("--storyboard", action="store_true", help="write each episode's trace PNG")
@@ -611,14 +616,17 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(fn=_cmd_replicates)
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    bn.add_argument("what", choices=["env", "model", "collect", "train", "latency", "lerobot", "eval", "render"])
+    bn.add_argument(
+        "what", choices=["env", "model", "collect", "train", "latency", "lerobot", "eval", "render", "serve"]
+    )
     bn.add_argument(
         "--preset", default=None, help="latency: comma-separated presets (default tiny; showo2-1.5b is slow on a CPU)"
     )
     bn.add_argument(
         "--checkpoint",
         default=None,
-        help="latency: time this checkpoint instead of a preset; eval: the policy (default checkpoints/pushcube/full)",
+        help="latency: time this checkpoint instead of a preset; eval, serve: the policy "
+        "(default checkpoints/pushcube/full)",
     )
     bn.add_argument(
         "--env",

@@ -103,7 +103,7 @@ def test_ray_rollout_actors_collect_the_demos_of_one_process(cluster, tmp_path):
     assert again.attempts == 0 and again.skipped == local.written
 
 
-def test_backend_ray_without_ray_names_the_extra(monkeypatch):
+def test_backend_ray_without_ray_names_the_extra(monkeypatch, tmp_path):
     from ivlr_gym.distributed import import_ray
 
     monkeypatch.setitem(sys.modules, "ray", None)
@@ -116,7 +116,7 @@ def test_backend_ray_without_ray_names_the_extra(monkeypatch):
     from ivlr_gym.data.collect.collect_libero import collect_libero
 
     with pytest.raises(ValueError, match="backend must be one of 'local', 'ray'"):
-        collect_libero("IVLR-LiberoLong-v0", "x.hdf5", backend="slurm")
+        collect_libero("IVLR-LiberoLong-v0", tmp_path / "x.hdf5", backend="slurm")
 
 
 STALE_CLUSTER_INIT = """

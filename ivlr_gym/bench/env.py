@@ -149,3 +149,25 @@ def bench_parallel(episodes: int) -> dict[str, float]:
     out["total_ratio"] = out["total_eph_2w"] / out["total_eph_1w"]
     out["ratio"] = out["steady_eph_2w"] / out["steady_eph_1w"]
     return out
+
+
+def bench_policy_server(episodes: int = 6, checkpoint: str = "checkpoints/pushcube/full", pairs: int = 2):
+    """Episodes/hour (steady state) of 2 env workers that each hold the IVLR policy vs 2 served
+    by one policy in this process (``policy_server=True``), blocks alternating ABBA; ``ratio`` =
+    served / own: what one model for all simulators costs on a CPU, where nothing is batched."""
+    import ivlr_gym
+    from policies.ivlr import IVLRPolicy
+
+    policy = IVLRPolicy.from_pretrained(checkpoint)
+    hint = policy.model.env_hint or {}
+    env_id = hint.get("id", "IVLR-ManiSkill-PushCube-v0")
+
+    def run(served: bool) -> float:
+        start = time.time()
+        result = ivlr_gym.evaluate(policy, env_id, episodes=episodes, workers=2, policy_server=served,
+                                   progress=False, env_kwargs=hint.get("kwargs", {}))  # fmt: skip
+        done = sorted(r.finished_at for r in result.records)
+        return (done[-1] - done[1]) / max(len(done) - 2, 1) if len(done) > 2 else done[-1] - start
+
+    own, served, ratio = paired(lambda: run(False), lambda: run(True), pairs=pairs)
+    return {"own_eph": 3600 / own, "served_eph": 3600 / served, "ratio": 1 / ratio}
