@@ -2,6 +2,7 @@
 the env workers' trace and chunk requests; the records are those of workers holding their own
 copy, decode for decode, and what cannot be served is refused up front."""
 
+import gymnasium as gym
 import pytest
 
 import ivlr_gym
@@ -28,6 +29,11 @@ def test_served_records_equal_those_of_workers_with_their_own_policy():
     assert len(served.records) == 4 and all(r.extra["digest"] for r in served.records)
     assert _rows(served) == _rows(own)
     assert len({r.extra["digest"] for r in served.records}) == 4  # the episodes differ
+    # the env made with the policy as its trace generator: the workers' envs get the stand-in there
+    policy = DigestPolicy()
+    env = gym.make(ENV, trace_generator=policy, **FAST)
+    opts.pop("env_kwargs")
+    assert _rows(ivlr_gym.evaluate(policy, env, workers=2, policy_server=True, **opts)) == _rows(own)
 
 
 def test_a_failing_request_fails_its_episode_and_what_cannot_be_served_is_refused(tmp_path):

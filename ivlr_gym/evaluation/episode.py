@@ -4,7 +4,6 @@ share."""
 
 from __future__ import annotations
 
-import dataclasses
 import pickle
 import sys
 import time
@@ -197,13 +196,6 @@ class EpisodePool:
         finish: Callable[[EpisodeRecord], None],
     ) -> None:
         self.env_id, self.rebind, self.config, self.base, self.finish = env_id, rebind, config, base, finish
-        self.served = policy
-        if getattr(config, "policy_server", False):  # the workers get a stand-in; the model stays here
-            from ivlr_gym.evaluation.policy_server import served_stand_in
-
-            policy = served_stand_in(policy)
-            if rebind:  # the env's trace generator is the policy: the stand-in there too
-                env_spec = dataclasses.replace(env_spec, kwargs={**env_spec.kwargs, "trace_generator": policy})
         # plain pickle bytes, made once: multiprocessing's pickler would hand torch tensors over as
         # shared file descriptors, which a spawned worker fails to map ("unable to resize file");
         # the config travels here too, for a generator among its env_kwargs

@@ -16,7 +16,7 @@ import queue as queue_mod
 import shutil
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -40,7 +40,7 @@ from ivlr_gym.evaluation.oracle import (
     oracle_identity,
     release_oracle,
 )
-from ivlr_gym.evaluation.policy_server import PolicyServer
+from ivlr_gym.evaluation.policy_server import PolicyServer, served_stand_in
 from ivlr_gym.evaluation.results import EPISODES_FILE, EpisodeRecord, EvalResult, identity_differences, read_records
 from ivlr_gym.jsonl import append_jsonl
 from ivlr_gym.trace import find_trace_hook
@@ -426,10 +426,24 @@ class WorkerPool(EpisodePool):
     beginning it never ran: it goes back to the queue (twice at most). A dead worker is replaced
     while episodes remain; results for episodes no slot holds any more are ignored."""
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:  # EpisodePool's arguments
-        super().__init__(*args, **kwargs)
+    def __init__(
+        self,
+        env_id: str,
+        env_spec: Any,
+        policy: Any,
+        rebind: bool,
+        todo: list[EpisodeSpec],
+        config: EvalConfig,
+        *rest: Any,
+    ) -> None:  # EpisodePool's arguments
         self.ctx = mp.get_context("spawn")
-        self.server = PolicyServer(self.served, self.ctx) if self.config.policy_server else None
+        self.server = None
+        if config.policy_server:  # the workers get a stand-in; the policy stays here
+            self.server = PolicyServer(policy, self.ctx)
+            policy = served_stand_in(policy)
+            if rebind:  # the env's trace generator is the policy: the stand-in there too
+                env_spec = replace(env_spec, kwargs={**env_spec.kwargs, "trace_generator": policy})
+        super().__init__(env_id, env_spec, policy, rebind, todo, config, *rest)
         self.results = self.ctx.Queue()
         self.pending = list(reversed(self.todo))
         self.slots: dict[int, _Slot] = {}
