@@ -68,9 +68,12 @@ def parse_tasks(text: str | None) -> list[int] | None:
     if not text:
         return None
     try:
-        return [int(t) for t in text.split(",")]
+        tasks = [int(t) for t in text.split(",")]
     except ValueError:
         raise ValueError(f"--tasks expects comma-separated task ids such as 0,3, got {text!r}") from None
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"--tasks {text!r} names a task twice; give each once, e.g. --tasks 0,3")
+    return tasks
 
 
 LOOKS_LIKE_JSON = re.compile(r"^\s*([\[{\"]|[-+]?\.?\d)")
@@ -124,6 +127,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     for path, flag, folder in ((args.json, "--json", False), (args.out, "--out", True)):
         if path:
             check_output(path, flag, folder)  # before the work, not after it
+    repeated = sorted({c for c in args.checkpoint or [] if (args.checkpoint or []).count(c) > 1})
+    if repeated:
+        raise ValueError(f"--checkpoint {repeated[0]} is given twice; compare each checkpoint once")
     spec = args.policy or ("ivlr" if args.checkpoint else DEFAULT_POLICY)
     policies = [load_policy(spec, ckpt, kwargs) for ckpt in (args.checkpoint or [None])]
     hint = _env_hint(policies)

@@ -250,6 +250,13 @@ CASES = [
     ("override-list-for-str", _override("model.variant=[1]"), ValueError, r"model\.variant=\[1\]: expected a string"),
     ("eval-negative-seed", _eval_config(seed=-1), ValueError, r"seed must be >= 0"),
     ("eval-negative-episodes", _eval_config(episodes=-2), ValueError, r"episodes must be >= 1"),
+    ("eval-task-twice", _eval_config(tasks=[0, 3, 0]), ValueError, r"tasks \[0, 3, 0\] names a task twice"),
+    (
+        "eval-served-on-ray",
+        _eval_config(policy_server=True, backend="ray"),
+        ValueError,
+        r"policy_server .* backend='local'",
+    ),
     ("eval-bool-as-text", _eval_config(progress="no"), TypeError, r"EvalConfig\.progress must be bool, got 'no'"),
     (
         "eval-timeout-as-text",
@@ -387,6 +394,12 @@ CLI_CASES = [
         "--exact-housing is a ManiSkill option",
     ),
     (["train", "--set", "optim.lr=fast", "--set", "data.demos=x.hdf5"], "optim.lr='fast'"),
+    # lists that mean sets: an item given twice, or an empty one, is an error
+    (["eval", "--policy", "random", "--tasks", "0,3,0"], "--tasks '0,3,0' names a task twice"),
+    (["train", "--set", "data.demos=x.hdf5", "--seeds", "0,,1"], "--seeds '0,,1' has an empty item"),
+    (["train", "--set", "data.demos=x.hdf5", "--seeds", "0,1,0"], "--seeds '0,1,0' repeats a seed"),
+    (["replicates", "{tmp}", "{tmp}/"], "is given twice; one evaluation folder per training seed"),
+    (["eval", "--checkpoint", "{tmp}/c", "--checkpoint", "{tmp}/c"], "--checkpoint {tmp}/c is given twice"),
 ]
 
 

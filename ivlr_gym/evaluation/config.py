@@ -185,7 +185,10 @@ def _task_ids(tasks: Any) -> tuple[int, ...]:
     fix = "a list of task ids, e.g. tasks=[0, 3]"
     if isinstance(tasks, (numbers.Integral, str)):
         raise TypeError(f"tasks must be {fix}, got {tasks!r}")
-    return tuple(_integer("tasks", t, fix) for t in tasks)
+    ids = tuple(_integer("tasks", t, fix) for t in tasks)
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"tasks {list(ids)} names a task twice ({fix}, each once)")
+    return ids
 
 
 def _integer(name: str, value: Any, fix: str) -> int:

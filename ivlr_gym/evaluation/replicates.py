@@ -156,6 +156,9 @@ def folder_replicates(
     paths = [Path(f) for f in folders]
     if len(paths) < 2:
         raise ValueError(f"replicates need two or more evaluation folders (one per training seed), got {len(paths)}")
+    twice = [str(p) for i, p in enumerate(paths) if p.resolve() in {q.resolve() for q in paths[:i]}]
+    if twice:
+        raise ValueError(f"{twice[0]} is given twice; one evaluation folder per training seed")
     if seeds is not None and len(seeds) != len(paths):
         raise ValueError(f"{len(seeds)} seeds for {len(paths)} folders; give one seed per folder, in order")
     if episodes is not None and episodes < 1:

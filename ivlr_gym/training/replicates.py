@@ -39,7 +39,10 @@ def parse_seeds(text: str | Sequence[int]) -> list[int]:
     """``"0,1,2"`` (or ``"0-2"``, or a list) → ``[0, 1, 2]``; duplicates are an error."""
     if isinstance(text, str):
         seeds: list[int] = []
-        for part in filter(None, (p.strip() for p in text.split(","))):
+        parts = [p.strip() for p in text.split(",")]
+        if "" in parts and any(parts):
+            raise ValueError(f"--seeds {text!r} has an empty item; e.g. --seeds 0,1,2")
+        for part in filter(None, parts):
             lo, sep, hi = part.partition("-")
             try:
                 seeds += list(range(int(lo), int(hi) + 1)) if sep and lo else [int(part)]
