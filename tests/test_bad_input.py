@@ -195,6 +195,37 @@ def _traces_without_stages(tmp: Path):
     return lambda: read_trace_lines(tmp / "traces.jsonl")
 
 
+def _trace_line(demo_id: str, source: str) -> str:
+    return json.dumps({"demo_id": demo_id, "instruction": "push the cube", "source": source, "stages": []}) + "\n"
+
+
+def _traces_with_a_demo_twice(tmp: Path):
+    from ivlr_gym.data.annotate.pseudotrace import read_trace_lines
+
+    (tmp / "traces.jsonl").write_text(_trace_line("demo_0", "d.hdf5") + _trace_line("demo_0", "d.hdf5"))
+    return lambda: read_trace_lines(tmp / "traces.jsonl")
+
+
+def _traces_of_another_demo_file(tmp: Path):
+    """Two demo files in one folder: the traces beside them are B's, and A is read or built."""
+    from ivlr_gym.training.config import DataConfig
+    from ivlr_gym.training.data import load_episodes
+
+    d = demo(0)
+    d.obs["gripper_states"] = np.zeros((4, 2), np.float32)
+    write_demos(tmp / "a.hdf5", [d])
+    (tmp / "traces.jsonl").write_text(_trace_line("demo_0", "b.hdf5"))
+    return lambda: load_episodes(DataConfig(demos=str(tmp / "a.hdf5")))
+
+
+def _traces_build_over_another_files(tmp: Path):
+    from ivlr_gym.data.annotate.pseudotrace import build_traces
+
+    write_demos(tmp / "a.hdf5", [demo(0)])
+    (tmp / "traces.jsonl").write_text(_trace_line("demo_0", "b.hdf5"))
+    return lambda: build_traces(tmp / "a.hdf5")
+
+
 def _truncated_parquet(tmp: Path):
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -360,6 +391,9 @@ CASES = [
         TraceFormatError,
         r"traces\.jsonl:1: field 'stages' is missing",
     ),
+    ("traces-demo-twice", _traces_with_a_demo_twice, TraceFormatError, r"traces\.jsonl:2: demo 'demo_0' already"),
+    ("traces-of-another-file", _traces_of_another_demo_file, TraceFormatError, r"holds the traces of b\.hdf5, not"),
+    ("traces-build-over-another", _traces_build_over_another_files, TraceFormatError, r"would overwrite those"),
     ("truncated-parquet", _truncated_parquet, IVLRError, r"file-000\.parquet is not a readable parquet file"),
 ]
 

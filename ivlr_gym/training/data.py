@@ -118,7 +118,7 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
         DataError: missing state keys, traces that do not match the demos (naming the ids),
             keyframe indices outside a demo.
     """
-    from ivlr_gym.data.annotate.pseudotrace import default_traces_path, read_trace_lines
+    from ivlr_gym.data.annotate.pseudotrace import check_built_from, default_traces_path, read_trace_lines
 
     path = Path(cfg.demos)
     if not path.exists():
@@ -133,7 +133,10 @@ def load_episodes(cfg: DataConfig, need_traces: bool = True) -> list[Episode]:
         tpath = Path(cfg.traces) if cfg.traces else default_traces_path(path)
         if not tpath.is_file():
             raise FileNotFoundError(f"{tpath} does not exist; build it with `ivlr-gym traces build {path}`")
-        traces = {line["demo_id"]: line for line in read_trace_lines(tpath)}
+        lines = read_trace_lines(tpath)
+        if not cfg.traces:  # found beside the demos: they must be these demos' traces
+            check_built_from(lines, tpath, path)
+        traces = {line["demo_id"]: line for line in lines}
         ids = {d.demo_id for d in demos}
         missing = sorted(ids - set(traces))
         if missing:

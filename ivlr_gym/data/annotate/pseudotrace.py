@@ -175,6 +175,15 @@ def build_traces(
         cfg = UVDConfig(**{**asdict(cfg), "max_boundaries": max_stages - 1})
     out = Path(out_jsonl) if out_jsonl is not None else default_traces_path(h5_path)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if out_jsonl is None and out.is_file():  # never overwrite another demo file's traces unasked
+        try:
+            earlier = read_trace_lines(out)
+        except TraceFormatError:
+            earlier = []  # unreadable: rebuilding it is the fix its error names
+        try:
+            check_built_from(earlier, out, h5_path)
+        except TraceFormatError as exc:
+            raise TraceFormatError(f"{exc} (building them here would overwrite those)") from None
     report = TraceBuildReport(out_path=str(out))
     tmp = out.with_suffix(out.suffix + ".partial")
     with writer_lock(out, "traces build", folder=False), tmp.open("w") as f:
@@ -197,7 +206,8 @@ def read_trace_lines(jsonl: str | Path) -> list[dict[str, Any]]:
     path = Path(jsonl)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist; build it with `ivlr-gym traces build FILE.hdf5`")
-    lines = []
+    lines: list[dict[str, Any]] = []
+    seen: dict[str, int] = {}
     for n, text in enumerate(path.read_text().splitlines(), 1):
         if not text.strip():
             continue
@@ -216,8 +226,26 @@ def read_trace_lines(jsonl: str | Path) -> list[dict[str, Any]]:
         for i, stage in enumerate(line["stages"]):
             if not isinstance(stage, dict) or "keyframe_index" not in stage:
                 raise TraceFormatError(f"{path}:{n}: stages[{i}] has no 'keyframe_index' (got {stage!r})")
+        if line["demo_id"] in seen:
+            raise TraceFormatError(
+                f"{path}:{n}: demo {line['demo_id']!r} already has a trace (line {seen[line['demo_id']]}); a traces "
+                "file holds one per demo: rebuild it with `ivlr-gym traces build`"
+            )
+        seen[line["demo_id"]] = n
         lines.append(line)
     return lines
+
+
+def check_built_from(lines: Sequence[dict[str, Any]], jsonl: str | Path, h5_path: str | Path) -> None:
+    """Refuse traces found beside ``h5_path`` that :func:`build_traces` made from another demo
+    file (their ``source``): two demo files in one folder share the default ``traces.jsonl``."""
+    name = Path(h5_path).name
+    other = sorted({str(line["source"]) for line in lines if line.get("source") not in (None, name)})
+    if other:
+        raise TraceFormatError(
+            f"{jsonl} holds the traces of {other[0]}, not of {name}: build {name}'s with "
+            f"`ivlr-gym traces build {h5_path} --out OTHER.jsonl` and give that file (data.traces / --traces)"
+        )
 
 
 def load_traces(
@@ -225,6 +253,8 @@ def load_traces(
 ) -> list[tuple[Demo, Trace]]:
     """(Demo, Trace) pairs; each stage's keyframe is cut from the demo's (normalised) frames."""
     lines = read_trace_lines(jsonl)
+    if Path(jsonl) == default_traces_path(h5_path):  # found beside the demos: they must be theirs
+        check_built_from(lines, jsonl, h5_path)
     if ids is not None:
         wanted = set(ids)
         available = [line["demo_id"] for line in lines]
