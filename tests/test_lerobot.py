@@ -301,7 +301,7 @@ def test_traces_and_training_data_from_a_folder_equal_the_hdf5s(h5, originals, t
     strip = lambda lines: [{k: v for k, v in line.items() if k not in ("source", "seconds")} for line in lines]  # noqa: E731
     assert strip(read_trace_lines(root / "traces.jsonl")) == strip(read_trace_lines(tmp_path / "h5_traces.jsonl"))
     (tmp_path / "h5dir").mkdir()
-    h5_copy = tmp_path / "h5dir" / "demos.hdf5"
+    h5_copy = tmp_path / "h5dir" / h5.name  # its traces name the file they were built from
     h5_copy.write_bytes(h5.read_bytes())
     (tmp_path / "h5dir" / "traces.jsonl").write_text((tmp_path / "h5_traces.jsonl").read_text())
     a = load_episodes(DataConfig(demos=str(h5_copy)))
