@@ -623,7 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
     bn.add_argument(
-        "what", choices=["env", "model", "collect", "train", "latency", "lerobot", "eval", "render", "serve"]
+        "what", choices=["env", "model", "collect", "train", "latency", "lerobot", "eval", "render", "serve", "ray"]
     )
     bn.add_argument(
         "--preset", default=None, help="latency: comma-separated presets (default tiny; showo2-1.5b is slow on a CPU)"

@@ -2,7 +2,7 @@
 
 * :mod:`~ivlr_gym.bench.timing` — the paired timing helper every benchmark shares;
 * :mod:`~ivlr_gym.bench.env` — ``bench env``: harness overhead, render on demand, parallel evaluation;
-  ``bench serve``: one policy served to the env workers vs a copy in each;
+  ``bench serve``: one policy served to the env workers vs a copy in each; ``bench ray``: Ray vs the local pool;
 * :mod:`~ivlr_gym.bench.model` — ``bench model`` and ``bench latency``;
 * :mod:`~ivlr_gym.bench.collect` — ``bench collect``: LIBERO demo collection, deferred vs live rendering;
 * :mod:`~ivlr_gym.bench.evaluation` — ``bench eval`` and ``bench render``: where an episode's and a
@@ -63,6 +63,11 @@ def main(what: str, args: Any) -> int:
         from ivlr_gym.bench.collect import bench_collect
 
         _print_rows([("LIBERO-Long task 0 demos/hour, both cameras 128 px (deferred vs live)", bench_collect())])
+        return 0
+    if what == "ray":
+        from ivlr_gym.bench.env import bench_ray
+
+        _print_rows([("eval episodes/h, 2 workers: Ray actors vs the local pool (ABBA)", bench_ray())])
         return 0
     if what == "serve":
         from ivlr_gym.bench.env import bench_policy_server

@@ -171,3 +171,23 @@ def bench_policy_server(episodes: int = 6, checkpoint: str = "checkpoints/pushcu
 
     own, served, ratio = paired(lambda: run(False), lambda: run(True), pairs=pairs)
     return {"own_eph": 3600 / own, "served_eph": 3600 / served, "ratio": 1 / ratio}
+
+
+def bench_ray(episodes: int = 8, pairs: int = 2) -> dict[str, float]:
+    """Episodes/hour (steady state) of 2 workers on state-only ManiSkill PickCube: Ray actors on a
+    local Ray vs this machine's process pool, blocks alternating ABBA; ``ratio`` = Ray / local
+    (the goal: within 5 %). Ray is started once, before the first block, so its start-up is not
+    an episode's cost."""
+    import ivlr_gym
+    from ivlr_gym.distributed import ray_session
+    from policies import RandomPolicy
+
+    def run(backend: str) -> float:
+        result = ivlr_gym.evaluate(RandomPolicy(), "IVLR-ManiSkill-PickCube-v0", episodes=episodes, workers=2,
+                                   backend=backend, progress=False, env_kwargs={"wrist": False})  # fmt: skip
+        done = sorted(r.finished_at for r in result.records)
+        return (done[-1] - done[1]) / (len(done) - 2)  # seconds per episode once both workers run
+
+    with ray_session(None):
+        local, ray, ratio = paired(lambda: run("local"), lambda: run("ray"), pairs=pairs)
+    return {"local_eph": 3600 / local, "ray_eph": 3600 / ray, "ratio": 1 / ratio}
