@@ -123,6 +123,15 @@ def bench_reset(pairs: int = 6, resets: int = 8) -> dict[str, float]:
     return {"forced_gc_ms": 1e3 * forced, "gc_every_8th_ms": 1e3 * amortised, "ratio": ratio}
 
 
+def steady_seconds(records: list[Any], workers: int) -> float:
+    """Seconds per episode once all ``workers`` run: from the ``workers``-th finished episode to
+    the last (worker start-up and the first episodes' imports excluded)."""
+    done = sorted(r.finished_at for r in records)
+    if len(done) <= workers:
+        raise ValueError(f"{len(done)} episodes on {workers} workers leave no steady state; run more episodes")
+    return (done[-1] - done[workers - 1]) / (len(done) - workers)
+
+
 def bench_parallel(episodes: int) -> dict[str, float]:
     """Episodes/hour of evaluate() on state-only ManiSkill PickCube with 1 and 2 workers.
 
@@ -145,7 +154,7 @@ def bench_parallel(episodes: int) -> dict[str, float]:
         )
         done = sorted(r.finished_at for r in result.records)
         out[f"total_eph_{workers}w"] = episodes * 3600 / (done[-1] - start)
-        out[f"steady_eph_{workers}w"] = (episodes - workers) * 3600 / (done[-1] - done[workers - 1])
+        out[f"steady_eph_{workers}w"] = 3600 / steady_seconds(result.records, workers)
     out["total_ratio"] = out["total_eph_2w"] / out["total_eph_1w"]
     out["ratio"] = out["steady_eph_2w"] / out["steady_eph_1w"]
     return out
@@ -163,11 +172,9 @@ def bench_policy_server(episodes: int = 6, checkpoint: str = "checkpoints/pushcu
     env_id = hint.get("id", "IVLR-ManiSkill-PushCube-v0")
 
     def run(served: bool) -> float:
-        start = time.time()
         result = ivlr_gym.evaluate(policy, env_id, episodes=episodes, workers=2, policy_server=served,
                                    progress=False, env_kwargs=hint.get("kwargs", {}))  # fmt: skip
-        done = sorted(r.finished_at for r in result.records)
-        return (done[-1] - done[1]) / max(len(done) - 2, 1) if len(done) > 2 else done[-1] - start
+        return steady_seconds(result.records, 2)
 
     own, served, ratio = paired(lambda: run(False), lambda: run(True), pairs=pairs)
     return {"own_eph": 3600 / own, "served_eph": 3600 / served, "ratio": 1 / ratio}
@@ -185,8 +192,7 @@ def bench_ray(episodes: int = 8, pairs: int = 2) -> dict[str, float]:
     def run(backend: str) -> float:
         result = ivlr_gym.evaluate(RandomPolicy(), "IVLR-ManiSkill-PickCube-v0", episodes=episodes, workers=2,
                                    backend=backend, progress=False, env_kwargs={"wrist": False})  # fmt: skip
-        done = sorted(r.finished_at for r in result.records)
-        return (done[-1] - done[1]) / (len(done) - 2)  # seconds per episode once both workers run
+        return steady_seconds(result.records, 2)
 
     with ray_session(None):
         local, ray, ratio = paired(lambda: run("local"), lambda: run("ray"), pairs=pairs)

@@ -182,7 +182,8 @@ class EpisodePool:
     of Ray actors (:class:`~ivlr_gym.evaluation.ray_pool.RayPool`) share: the pickled payload
     every worker rebuilds its env from (:func:`build_worker_env`), how many workers the episodes
     need, and how a failed episode is recorded (through ``finish``, which writes every record).
-    Subclasses take the same arguments and add their own state after ``super().__init__``."""
+    Subclasses take the same arguments, may give the workers stand-ins (:meth:`for_workers`) and
+    add their own state after ``super().__init__``."""
 
     def __init__(
         self,
@@ -196,6 +197,7 @@ class EpisodePool:
         finish: Callable[[EpisodeRecord], None],
     ) -> None:
         self.env_id, self.rebind, self.config, self.base, self.finish = env_id, rebind, config, base, finish
+        env_spec, policy = self.for_workers(env_spec, policy)
         # plain pickle bytes, made once: multiprocessing's pickler would hand torch tensors over as
         # shared file descriptors, which a spawned worker fails to map ("unable to resize file");
         # the config travels here too, for a generator among its env_kwargs
@@ -203,6 +205,10 @@ class EpisodePool:
         self.todo = list(todo)
         """The episodes to run, in order."""
         self.workers = min(config.workers, len(todo))
+
+    def for_workers(self, env_spec: Any, policy: Any) -> tuple[Any, Any]:
+        """The env spec and policy the workers get (a subclass may hand them stand-ins)."""
+        return env_spec, policy
 
     def record_failed(self, spec: EpisodeSpec, error: str) -> None:
         self.finish(failed_record(self.env_id, self.base.suite, self.base.task_names, spec, error))

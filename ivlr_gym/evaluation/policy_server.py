@@ -20,10 +20,8 @@ from __future__ import annotations
 
 import copy
 import queue as queue_mod
-import time
 import traceback
 from collections import deque
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -114,17 +112,6 @@ def served_stand_in(policy: Any) -> ServedPolicy:
     return (ServedTracePolicy if callable(getattr(policy, "generate_trace", None)) else ServedPolicy)(policy)
 
 
-@dataclass
-class ServerStats:
-    """What the server did: requests answered, in how many batches, and its busy seconds."""
-
-    requests: int = 0
-    batches: int = 0
-    largest_batch: int = 0
-    seconds: float = 0.0
-    by_kind: dict[str, int] = field(default_factory=dict)
-
-
 class PolicyServer:
     """Answers the requests of the workers' :class:`ServedPolicy` s, batch by batch."""
 
@@ -136,7 +123,6 @@ class PolicyServer:
         self.copies: dict[int, Any] = {}
         self.next_token = 0
         self.batched = getattr(type(policy), "predict_chunks", None)
-        self.stats = ServerStats()
 
     def channel(self) -> tuple[int, Any, Any]:
         """A new worker's (token, request queue, its reply queue); a restarted worker gets a new
@@ -157,7 +143,6 @@ class PolicyServer:
                 batch.append(self.requests.get_nowait())
             except queue_mod.Empty:
                 break
-        t0 = time.perf_counter()
         answers: dict[int, tuple[str, Any]] = {}
         chunks = []
         for i, (token, _, kind, reset, seed, obs) in enumerate(batch):
@@ -179,7 +164,6 @@ class PolicyServer:
         for i, (status, value) in answers.items():
             token, seq = batch[i][0], batch[i][1]
             self.replies[token].put((seq, status, value))
-        self._count(batch, time.perf_counter() - t0)
         return len(batch)
 
     def _chunks(self, requests: list[tuple], index: list[int]) -> dict[int, tuple[str, Any]]:
@@ -201,15 +185,6 @@ class PolicyServer:
             except Exception as exc:
                 answers[i] = ("error", (describe_exception(exc), traceback.format_exc()))
         return answers
-
-    def _count(self, batch: list[tuple], seconds: float) -> None:
-        s = self.stats
-        s.requests += len(batch)
-        s.batches += 1
-        s.largest_batch = max(s.largest_batch, len(batch))
-        s.seconds += seconds
-        for request in batch:
-            s.by_kind[request[2]] = s.by_kind.get(request[2], 0) + 1
 
     def retire(self, token: int) -> None:
         """Forget a worker that stopped (its copy and its queue)."""

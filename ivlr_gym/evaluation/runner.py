@@ -426,29 +426,24 @@ class WorkerPool(EpisodePool):
     beginning it never ran: it goes back to the queue (twice at most). A dead worker is replaced
     while episodes remain; results for episodes no slot holds any more are ignored."""
 
-    def __init__(
-        self,
-        env_id: str,
-        env_spec: Any,
-        policy: Any,
-        rebind: bool,
-        todo: list[EpisodeSpec],
-        config: EvalConfig,
-        *rest: Any,
-    ) -> None:  # EpisodePool's arguments
+    def __init__(self, *args: Any, **kwargs: Any) -> None:  # EpisodePool's arguments
         self.ctx = mp.get_context("spawn")
-        self.server = None
-        if config.policy_server:  # the workers get a stand-in; the policy stays here
-            self.server = PolicyServer(policy, self.ctx)
-            policy = served_stand_in(policy)
-            if rebind:  # the env's trace generator is the policy: the stand-in there too
-                env_spec = replace(env_spec, kwargs={**env_spec.kwargs, "trace_generator": policy})
-        super().__init__(env_id, env_spec, policy, rebind, todo, config, *rest)
+        self.server: PolicyServer | None = None
+        super().__init__(*args, **kwargs)
         self.results = self.ctx.Queue()
         self.pending = list(reversed(self.todo))
         self.slots: dict[int, _Slot] = {}
         self.unstarted: collections.Counter = collections.Counter()
         """Per episode, how often a worker died holding it before beginning it."""
+
+    def for_workers(self, env_spec: Any, policy: Any) -> tuple[Any, Any]:
+        if not self.config.policy_server:
+            return env_spec, policy
+        self.server = PolicyServer(policy, self.ctx)  # the policy stays here; the workers get a stand-in
+        stand_in = served_stand_in(policy)
+        if self.rebind:  # the env's trace generator is the policy: the stand-in there too
+            env_spec = replace(env_spec, kwargs={**env_spec.kwargs, "trace_generator": stand_in})
+        return env_spec, stand_in
 
     # ---- slots ------------------------------------------------------------------------------
     def start(self, wid: int) -> None:
